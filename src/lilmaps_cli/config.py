@@ -1,0 +1,127 @@
+"""Typed configuration with the paper's Table 1 defaults, and TOML/JSON round-trips.
+
+The mapping configuration is stored in every map file (as JSON) so that a map can be
+decoded, evaluated and resumed with exactly the settings that built it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+InputVariant = Literal["gt", "sem", "encoder"]
+UpdateRule = Literal["ema", "ema-printed", "mean", "none"]
+DecoderKind = Literal["full", "simple"]
+
+
+@dataclass
+class OctreeConfig:
+    """Sparse multi-level octree (Section 3.1). Levels are counted so that ``levels[-1]`` is
+    the finest, with voxel edge ``leaf_size``; each coarser level doubles the edge."""
+
+    levels: tuple[int, ...] = (8, 9, 10)
+    leaf_size: float = 0.05  # metres, finest level
+    feature_size: int = 16  # m, corner feature dimension
+
+    def voxel_sizes(self) -> list[float]:
+        finest = max(self.levels)
+        return [self.leaf_size * 2.0 ** (finest - lvl) for lvl in self.levels]
+
+
+@dataclass
+class DecoderConfig:
+    kind: DecoderKind = "full"
+    f_size: int = 512  # L
+    hidden_size: int = 64  # width of FC1 (full) / hidden layers (simple)
+    simple_feature_size: int = 96  # m for the simple decoder (paper Table 2)
+
+
+@dataclass
+class InputConfig:
+    """How a frame becomes a language point cloud (``lilmaps map --input``)."""
+
+    variant: InputVariant = "gt"
+    pixel_stride: int = 2  # back-project every n-th pixel in both directions
+    gt_cutoff: float = 0.05  # metres: nearest GT point farther than this -> no feature
+    encoder: str = "simulated"  # per-pixel encoder spec for variant "encoder"
+    max_depth: float = 10.0  # metres, farther pixels are ignored
+
+
+@dataclass
+class MappingConfig:
+    """Every Table 1 parameter and the run options of ``lilmaps map``."""
+
+    octree: OctreeConfig = field(default_factory=OctreeConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    inputs: InputConfig = field(default_factory=InputConfig)
+    tau: float = 0.02  # cosine DISTANCE threshold of Algorithm 1
+    decoder_iters: int = 100  # N_opt
+    map_iters: int = 100  # iterations of eq. (1) per frame
+    batch_size: int = 1024  # points per mapping iteration
+    lr_features: float = 1e-2  # corner features and F vectors (eq. 1)
+    lr_decoder: float = 1e-3  # decoder, new encodings and new F (Algorithm 1)
+    update: UpdateRule = "ema"
+    decoder_init: str = "adaptive"  # "adaptive" | "pretrained" | path to a MAP.h5
+    unique_samples: int = 4096  # features per frame considered by Unique (sampled)
+    device: str = "auto"
+    seed: int = 0
+    max_frames: int | None = None
+    frame_step: int = 1
+    checkpoint_every: int = 0  # frames; 0 = only at the end
+
+
+@dataclass
+class BaselineConfig:
+    """Explicit baselines (VLMaps 2D grid, 3D voxel fusion)."""
+
+    cell_size: float = 0.05
+    inputs: InputConfig = field(default_factory=InputConfig)
+    # VLMaps keeps points below the ceiling: drop points higher than this above the floor
+    max_height: float | None = None
+    max_frames: int | None = None
+    frame_step: int = 1
+
+
+T = TypeVar("T")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Dataclass -> plain JSON-compatible dict (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type[T], data: dict[str, Any]) -> T:
+    """Plain dict -> dataclass, recursing into nested dataclass fields; unknown keys are an
+    error so that a typo in a TOML file does not pass silently."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = from_dict(hint, value)  # type: ignore[arg-type]
+        elif f.name == "levels":
+            value = tuple(int(v) for v in value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def to_json(cfg: Any) -> str:
+    return json.dumps(to_dict(cfg), sort_keys=True)
+
+
+def load_toml(cls: type[T], path: str | Path) -> T:
+    with open(path, "rb") as fh:
+        return from_dict(cls, tomllib.load(fh))

@@ -1,0 +1,1 @@
+"""Dataset sources (synthetic, vlmaps, scannet, mesh) and the prepared-dataset store."""

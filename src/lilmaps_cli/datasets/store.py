@@ -1,0 +1,263 @@
+"""The prepared dataset (h5): the contract between ``prepare`` and ``map``/``eval``.
+
+Layout (DESIGN.md)::
+
+    attrs: format ("lilmaps-dataset"), version, source, text_encoder, prompt
+    labels/names        (K,) utf-8 strings
+    labels/embeddings   (K, D) float32, L2-normalised
+    gt/points           (N, 3) float32, world
+    gt/labels           (N,) int32 index into labels/names, -1 = unlabelled
+    camera/intrinsics   (3, 3) float64; attrs width, height
+    frames/pose         (T, 4, 4) float64 camera-to-world
+    frames/depth        (T, H, W) float32 metres, 0 = invalid   (chunked, compressed)
+    frames/semantic     (T, H, W) int32 label index, -1 = none   (optional)
+    frames/rgb          (T, H, W, 3) uint8                       (optional)
+
+Writing is streamed frame by frame (:class:`DatasetWriter`) into a temporary file that is
+renamed into place when complete. Reading is lazy (:class:`Dataset`): frames are read one
+at a time.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from ..errors import InputFormatError
+from ..fileio import atomic_path
+
+FORMAT = "lilmaps-dataset"
+VERSION = 1
+
+
+@dataclass
+class Frame:
+    """One RGB-D frame of a prepared dataset."""
+
+    index: int
+    pose: np.ndarray  # (4, 4) float64 camera-to-world
+    depth: np.ndarray  # (H, W) float32 metres, 0 = invalid
+    semantic: np.ndarray | None = None  # (H, W) int32 label index, -1 = none
+    rgb: np.ndarray | None = None  # (H, W, 3) uint8
+
+
+@dataclass
+class DatasetHeader:
+    """Everything of a dataset except the frames."""
+
+    source: str
+    label_names: list[str]
+    label_embeddings: np.ndarray  # (K, D) float32, L2-normalised
+    gt_points: np.ndarray  # (N, 3) float32
+    gt_labels: np.ndarray  # (N,) int32, -1 = unlabelled
+    intrinsics: np.ndarray  # (3, 3) float64
+    width: int
+    height: int
+    text_encoder: str = "minilm"
+    prompt: str = "{}"
+    extra: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable provenance
+
+
+def normalize_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    return x / np.maximum(n, 1e-12)
+
+
+class DatasetWriter:
+    """Streams a prepared dataset to ``path`` (atomically: the file appears when closed).
+
+    Use as a context manager::
+
+        with DatasetWriter(path, header, n_frames, with_semantic=True, with_rgb=True) as w:
+            for frame in frames:
+                w.add_frame(frame)
+    """
+
+    def __init__(self, path: str | Path, header: DatasetHeader, n_frames: int, *,
+                 with_semantic: bool = True, with_rgb: bool = True) -> None:
+        self.path = Path(path)
+        self.header = header
+        self.n_frames = n_frames
+        self.with_semantic = with_semantic
+        self.with_rgb = with_rgb
+        self._count = 0
+        self._atomic = None
+        self._file: h5py.File | None = None
+
+    def __enter__(self) -> DatasetWriter:
+        self._atomic = atomic_path(self.path)
+        tmp = self._atomic.__enter__()
+        self._file = h5py.File(tmp, "w")
+        self._write_header()
+        return self
+
+    def _write_header(self) -> None:
+        f, h = self._file, self.header
+        assert f is not None
+        f.attrs["format"] = FORMAT
+        f.attrs["version"] = VERSION
+        f.attrs["source"] = h.source
+        f.attrs["text_encoder"] = h.text_encoder
+        f.attrs["prompt"] = h.prompt
+        f.attrs["extra"] = json.dumps(h.extra)
+        emb = normalize_rows(h.label_embeddings)
+        if emb.shape[0] != len(h.label_names):
+            raise ValueError("label_embeddings and label_names disagree in length")
+        f.create_dataset("labels/names", data=np.array(h.label_names, dtype=h5py.string_dtype()))
+        f.create_dataset("labels/embeddings", data=emb)
+        f.create_dataset("gt/points", data=np.asarray(h.gt_points, np.float32),
+                         compression="gzip", compression_opts=1)
+        f.create_dataset("gt/labels", data=np.asarray(h.gt_labels, np.int32),
+                         compression="gzip", compression_opts=1)
+        cam = f.create_dataset("camera/intrinsics", data=np.asarray(h.intrinsics, np.float64))
+        cam.attrs["width"] = int(h.width)
+        cam.attrs["height"] = int(h.height)
+        t, hh, ww = self.n_frames, int(h.height), int(h.width)
+        f.create_dataset("frames/pose", shape=(t, 4, 4), dtype=np.float64)
+        f.create_dataset("frames/depth", shape=(t, hh, ww), dtype=np.float32,
+                         chunks=(1, hh, ww), compression="gzip", compression_opts=1)
+        if self.with_semantic:
+            f.create_dataset("frames/semantic", shape=(t, hh, ww), dtype=np.int32,
+                             chunks=(1, hh, ww), compression="gzip", compression_opts=1)
+        if self.with_rgb:
+            f.create_dataset("frames/rgb", shape=(t, hh, ww, 3), dtype=np.uint8,
+                             chunks=(1, hh, ww, 3), compression="gzip", compression_opts=1)
+
+    def add_frame(self, frame: Frame) -> None:
+        f = self._file
+        assert f is not None, "use DatasetWriter as a context manager"
+        i = self._count
+        if i >= self.n_frames:
+            raise ValueError(f"more frames than announced ({self.n_frames})")
+        f["frames/pose"][i] = frame.pose
+        f["frames/depth"][i] = frame.depth
+        if self.with_semantic:
+            f["frames/semantic"][i] = (frame.semantic if frame.semantic is not None else -1)
+        if self.with_rgb and frame.rgb is not None:
+            f["frames/rgb"][i] = frame.rgb
+        self._count += 1
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        assert self._file is not None and self._atomic is not None
+        if exc_type is None and self._count != self.n_frames:
+            self._file.close()
+            err = ValueError(f"wrote {self._count} frames, announced {self.n_frames}")
+            self._atomic.__exit__(type(err), err, None)
+            raise err
+        self._file.close()
+        self._atomic.__exit__(exc_type, exc, tb)
+
+
+def write_dataset(path: str | Path, header: DatasetHeader, frames: list[Frame]) -> None:
+    """Write a whole dataset at once (small datasets, tests)."""
+    with_sem = any(fr.semantic is not None for fr in frames)
+    with_rgb = any(fr.rgb is not None for fr in frames)
+    with DatasetWriter(path, header, len(frames), with_semantic=with_sem, with_rgb=with_rgb) as w:
+        for fr in frames:
+            w.add_frame(fr)
+
+
+class Dataset:
+    """Lazy reader of a prepared dataset. Use as a context manager or call :meth:`close`."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise InputFormatError("no such dataset file", path=self.path)
+        try:
+            self._f = h5py.File(self.path, "r")
+        except OSError as e:
+            raise InputFormatError(f"not an HDF5 file ({e})", path=self.path) from e
+        f = self._f
+        if f.attrs.get("format") != FORMAT:
+            fmt = f.attrs.get("format")
+            f.close()
+            raise InputFormatError(f"not a lilmaps dataset (format attribute is {fmt!r})",
+                                   path=self.path, field="format")
+        for key in ("labels/names", "labels/embeddings", "gt/points", "gt/labels",
+                    "camera/intrinsics", "frames/pose", "frames/depth"):
+            if key not in f:
+                f.close()
+                raise InputFormatError("missing dataset", path=self.path, field=key)
+        self.source: str = str(f.attrs.get("source", ""))
+        self.text_encoder: str = str(f.attrs.get("text_encoder", ""))
+        self.prompt: str = str(f.attrs.get("prompt", "{}"))
+        self.extra: dict[str, Any] = json.loads(f.attrs.get("extra", "{}"))
+        self.label_names: list[str] = [
+            n.decode() if isinstance(n, bytes) else str(n) for n in f["labels/names"][()]
+        ]
+        self.label_embeddings: np.ndarray = f["labels/embeddings"][()].astype(np.float32)
+        self.intrinsics: np.ndarray = f["camera/intrinsics"][()]
+        self.width = int(f["camera/intrinsics"].attrs["width"])
+        self.height = int(f["camera/intrinsics"].attrs["height"])
+        self.poses: np.ndarray = f["frames/pose"][()]
+        self.has_semantic = "frames/semantic" in f
+        self.has_rgb = "frames/rgb" in f
+        self._gt_points: np.ndarray | None = None
+        self._gt_labels: np.ndarray | None = None
+
+    # -- header -----------------------------------------------------------------------
+    @property
+    def n_frames(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def embedding_dim(self) -> int:
+        return int(self.label_embeddings.shape[1])
+
+    @property
+    def gt_points(self) -> np.ndarray:
+        if self._gt_points is None:
+            self._gt_points = self._f["gt/points"][()].astype(np.float32)
+        return self._gt_points
+
+    @property
+    def gt_labels(self) -> np.ndarray:
+        if self._gt_labels is None:
+            self._gt_labels = self._f["gt/labels"][()].astype(np.int32)
+        return self._gt_labels
+
+    def header(self) -> DatasetHeader:
+        return DatasetHeader(
+            source=self.source, label_names=list(self.label_names),
+            label_embeddings=self.label_embeddings, gt_points=self.gt_points,
+            gt_labels=self.gt_labels, intrinsics=self.intrinsics, width=self.width,
+            height=self.height, text_encoder=self.text_encoder, prompt=self.prompt,
+            extra=dict(self.extra))
+
+    # -- frames -----------------------------------------------------------------------
+    def frame(self, index: int) -> Frame:
+        if not 0 <= index < self.n_frames:
+            raise IndexError(f"frame {index} out of range 0..{self.n_frames - 1}")
+        f = self._f
+        return Frame(
+            index=index,
+            pose=self.poses[index],
+            depth=f["frames/depth"][index],
+            semantic=f["frames/semantic"][index] if self.has_semantic else None,
+            rgb=f["frames/rgb"][index] if self.has_rgb else None,
+        )
+
+    def frames(self, indices: list[int] | range | None = None) -> Iterator[Frame]:
+        for i in (range(self.n_frames) if indices is None else indices):
+            yield self.frame(i)
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    return Dataset(path)

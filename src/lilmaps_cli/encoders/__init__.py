@@ -1,0 +1,1 @@
+"""Text encoders (label and query embeddings) and per-pixel input variants."""

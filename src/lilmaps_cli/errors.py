@@ -1,0 +1,39 @@
+"""User-facing errors.
+
+Library code raises :class:`LilmapsError` (or a subclass) for bad input: the message is one
+line that names what is wrong and where (file, frame, field). The CLI prints it and exits
+with the error's ``exit_code``; a traceback is shown only with ``--debug``.
+"""
+
+from __future__ import annotations
+
+
+class LilmapsError(Exception):
+    """An error caused by the user's input or environment, not by a bug."""
+
+    exit_code = 2
+
+    def __init__(self, message: str, *, path: object | None = None, frame: int | None = None,
+                 field: str | None = None) -> None:
+        where = []
+        if path is not None:
+            where.append(str(path))
+        if frame is not None:
+            where.append(f"frame {frame}")
+        if field is not None:
+            where.append(f"field '{field}'")
+        self.message = message
+        self.path, self.frame, self.field = path, frame, field
+        super().__init__(f"{': '.join([', '.join(where), message]) if where else message}")
+
+
+class InputFormatError(LilmapsError):
+    """A file or folder does not have the layout or content its format requires."""
+
+    exit_code = 3
+
+
+class DependencyError(LilmapsError):
+    """An optional dependency, model or device is not available here."""
+
+    exit_code = 4

@@ -1,0 +1,77 @@
+"""Camera geometry shared by readers, input variants and baselines.
+
+Conventions (DESIGN.md): world right-handed, z up, metres; camera OpenCV (x right, y down,
+z forward); poses are 4x4 camera-to-world float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def intrinsics_from_hfov(width: int, height: int, hfov_deg: float = 90.0) -> np.ndarray:
+    """Pinhole intrinsics with square pixels and the principal point at the image centre."""
+    fx = (width / 2.0) / np.tan(np.deg2rad(hfov_deg) / 2.0)
+    return np.array([[fx, 0.0, width / 2.0], [0.0, fx, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def pixel_grid(height: int, width: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices (flattened) of the pixels sampled with ``stride``."""
+    rows, cols = np.mgrid[0:height:stride, 0:width:stride]
+    return rows.ravel(), cols.ravel()
+
+
+def backproject(depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray, stride: int = 1,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Back-project valid depth pixels into the world.
+
+    Returns ``(points (N, 3) float32 world, rows (N,), cols (N,))`` for pixels with finite
+    depth > 0, sampled on a grid with ``stride``. Pixel centres are at integer + 0.5.
+    """
+    h, w = depth.shape
+    rows, cols = pixel_grid(h, w, stride)
+    z = depth[rows, cols].astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    rows, cols, z = rows[valid], cols[valid], z[valid]
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    x = (cols + 0.5 - cx) / fx * z
+    y = (rows + 0.5 - cy) / fy * z
+    cam = np.stack([x, y, z], axis=1)
+    world = cam @ pose[:3, :3].T + pose[:3, 3]
+    return world.astype(np.float32), rows, cols
+
+
+def project(points: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points into the camera: returns ``(uv (N, 2) pixel coords, z (N,))``."""
+    world_to_cam = np.linalg.inv(pose)
+    cam = points @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics[0, 0] * cam[:, 0] / z + intrinsics[0, 2]
+        v = intrinsics[1, 1] * cam[:, 1] / z + intrinsics[1, 2]
+    return np.stack([u, v], axis=1), z
+
+
+def is_rigid(pose: np.ndarray, atol: float = 1e-4) -> bool:
+    """True if ``pose`` is a finite 4x4 rigid transform (orthonormal rotation, det +1)."""
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        return False
+    r = pose[:3, :3]
+    return (np.allclose(r @ r.T, np.eye(3), atol=atol) and abs(np.linalg.det(r) - 1.0) < atol
+            and np.allclose(pose[3], [0, 0, 0, 1], atol=atol))
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+    """Camera-to-world pose (OpenCV camera) at ``eye`` looking at ``target`` (world z up)."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float)
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
+    return pose

@@ -1,0 +1,128 @@
+"""One interface for every kind of language map (LiLMaps and the explicit baselines).
+
+``eval`` and ``query`` use only this interface, so they work on LiLMaps maps and on the
+baselines' maps alike. Every map file is HDF5 with ``attrs["format"] == "lilmaps-map"`` and
+``attrs["kind"]`` naming the implementation; each file also carries the dataset's label
+names and embeddings and its text-encoder spec (so a map can be queried on its own).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import h5py
+import numpy as np
+
+from .errors import InputFormatError
+
+MAP_FORMAT = "lilmaps-map"
+
+
+@dataclass
+class MapHeader:
+    """What every map file says about where it came from."""
+
+    kind: str  # "lilmaps" | "fusion3d" | "vlmaps2d"
+    dataset_source: str
+    dataset_path: str
+    text_encoder: str
+    prompt: str
+    label_names: list[str]
+    label_embeddings: np.ndarray  # (K, D) float32
+    config: dict[str, Any] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)  # frames, seconds, ...
+
+
+@runtime_checkable
+class SemanticMap(Protocol):
+    header: MapHeader
+
+    @property
+    def embedding_dim(self) -> int: ...
+
+    def decode(self, points: np.ndarray, batch_size: int = 65536) -> np.ndarray:
+        """Language features (N, D) float32 at world points (N, 3); rows are zero where the
+        map has nothing (outside the mapped region). Memory is bounded by ``batch_size``."""
+        ...
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which points lie in the mapped region (an observed cell/fine voxel)."""
+        ...
+
+    def occupied_points(self) -> np.ndarray:
+        """(M, 3) float32 centres of the observed cells / fine voxels (for query)."""
+        ...
+
+    def nbytes(self) -> int:
+        """Bytes of the map's stored representation (parameters or cells)."""
+        ...
+
+
+def write_map_header(f: h5py.File, header: MapHeader) -> None:
+    f.attrs["format"] = MAP_FORMAT
+    f.attrs["kind"] = header.kind
+    f.attrs["dataset_source"] = header.dataset_source
+    f.attrs["dataset_path"] = header.dataset_path
+    f.attrs["text_encoder"] = header.text_encoder
+    f.attrs["prompt"] = header.prompt
+    f.attrs["config"] = json.dumps(header.config, sort_keys=True)
+    f.attrs["stats"] = json.dumps(header.stats, sort_keys=True)
+    if "labels" in f:
+        del f["labels"]
+    f.create_dataset("labels/names",
+                     data=np.array(header.label_names, dtype=h5py.string_dtype()))
+    f.create_dataset("labels/embeddings", data=np.asarray(header.label_embeddings, np.float32))
+
+
+def read_map_header(f: h5py.File, path: str | Path = "") -> MapHeader:
+    if f.attrs.get("format") != MAP_FORMAT:
+        raise InputFormatError(
+            f"not a lilmaps map (format attribute is {f.attrs.get('format')!r})",
+            path=path, field="format")
+    try:
+        return MapHeader(
+            kind=str(f.attrs["kind"]),
+            dataset_source=str(f.attrs.get("dataset_source", "")),
+            dataset_path=str(f.attrs.get("dataset_path", "")),
+            text_encoder=str(f.attrs.get("text_encoder", "")),
+            prompt=str(f.attrs.get("prompt", "{}")),
+            label_names=[n.decode() if isinstance(n, bytes) else str(n)
+                         for n in f["labels/names"][()]],
+            label_embeddings=f["labels/embeddings"][()].astype(np.float32),
+            config=json.loads(f.attrs.get("config", "{}")),
+            stats=json.loads(f.attrs.get("stats", "{}")),
+        )
+    except KeyError as e:
+        raise InputFormatError(f"map file lacks {e}", path=path) from e
+
+
+def map_kind(path: str | Path) -> str:
+    p = Path(path)
+    if not p.exists():
+        raise InputFormatError("no such map file", path=p)
+    try:
+        with h5py.File(p, "r") as f:
+            return read_map_header(f, p).kind
+    except OSError as e:
+        raise InputFormatError(f"not an HDF5 file ({e})", path=p) from e
+
+
+def load_map(path: str | Path, device: str = "cpu") -> SemanticMap:
+    """Open any map file (LiLMaps or a baseline) behind the :class:`SemanticMap` interface."""
+    kind = map_kind(path)
+    if kind == "lilmaps":
+        from .mapping.mapfile import load_lilmaps_map
+
+        return load_lilmaps_map(path, device=device)
+    if kind == "fusion3d":
+        from .baselines.fusion3d import load_fusion3d_map
+
+        return load_fusion3d_map(path)
+    if kind == "vlmaps2d":
+        from .baselines.vlmaps2d import load_vlmaps2d_map
+
+        return load_vlmaps2d_map(path)
+    raise InputFormatError(f"unknown map kind {kind!r}", path=path, field="kind")
