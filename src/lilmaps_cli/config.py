@@ -125,3 +125,21 @@ def to_json(cfg: Any) -> str:
 def load_toml(cls: type[T], path: str | Path) -> T:
     with open(path, "rb") as fh:
         return from_dict(cls, tomllib.load(fh))
+
+
+@dataclass
+class PrepareOptions:
+    """Options of ``lilmaps prepare`` shared by every source."""
+
+    seed: int = 0
+    frames: int | None = None  # None: the source's own count (synthetic default 300)
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 90.0
+    text_encoder: str = "minilm"
+    prompt: str = "{}"
+    density: float = 2500.0  # GT points per m^2 (one per 2 cm x 2 cm)
+    sem_noise: float = 0.1  # synthetic only: fraction of edge/discontinuity pixels mislabelled
+    render: bool = False  # scannet without frames: render a trajectory from the mesh
+    with_rgb: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)  # source-specific options

@@ -1,0 +1,119 @@
+"""Per-pixel input variants: how a frame becomes a language point cloud.
+
+- ``gt``: each back-projected pixel takes the embedding of the nearest ground-truth point
+  (k-d tree), none beyond ``gt_cutoff`` (the paper's LiLMaps_GT).
+- ``sem``: the label of the frame's semantic image (LiLMaps_SEM). Simulated semantic errors
+  are baked into the images by ``prepare`` (``--sem-noise``).
+- ``encoder``: a per-pixel vision-language encoder (LiLMaps_ENC), see
+  :mod:`lilmaps_cli.encoders.pixel_encoders`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..config import InputConfig
+from ..datasets.store import Dataset, Frame
+from ..errors import InputFormatError
+from ..geometry import backproject
+from .inputs import InputSource, LanguagePointCloud
+
+
+def _depth_limited(frame: Frame, max_depth: float) -> np.ndarray:
+    depth = frame.depth
+    if max_depth and max_depth > 0:
+        depth = np.where(depth <= max_depth, depth, 0.0).astype(np.float32)
+    return depth
+
+
+@dataclass
+class GTInput:
+    """LiLMaps_GT: label of the nearest GT point within ``cutoff`` metres."""
+
+    dataset: Dataset
+    cfg: InputConfig
+    name: str = "gt"
+
+    def __post_init__(self) -> None:
+        labelled = self.dataset.gt_labels >= 0
+        self._tree = cKDTree(self.dataset.gt_points[labelled])
+        self._labels = self.dataset.gt_labels[labelled].astype(np.int64)
+        self._palette = self.dataset.label_embeddings
+
+    def __call__(self, frame: Frame) -> LanguagePointCloud:
+        depth = _depth_limited(frame, self.cfg.max_depth)
+        pts, _, _ = backproject(depth, self.dataset.intrinsics, frame.pose, self.cfg.pixel_stride)
+        dist, nn = self._tree.query(pts, k=1, distance_upper_bound=self.cfg.gt_cutoff, workers=-1)
+        ok = np.isfinite(dist)
+        return LanguagePointCloud(pts[ok], self._labels[nn[ok]], self._palette)
+
+
+@dataclass
+class SemanticInput:
+    """LiLMaps_SEM: the label of the semantic image at each pixel."""
+
+    dataset: Dataset
+    cfg: InputConfig
+    name: str = "sem"
+
+    def __post_init__(self) -> None:
+        if not self.dataset.has_semantic:
+            raise InputFormatError("dataset has no semantic images; --input sem needs them",
+                                   path=self.dataset.path, field="frames/semantic")
+
+    def __call__(self, frame: Frame) -> LanguagePointCloud:
+        assert frame.semantic is not None
+        depth = _depth_limited(frame, self.cfg.max_depth)
+        pts, rows, cols = backproject(depth, self.dataset.intrinsics, frame.pose,
+                                      self.cfg.pixel_stride)
+        lab = frame.semantic[rows, cols].astype(np.int64)
+        if lab.size and lab.max() >= len(self.dataset.label_names):
+            raise InputFormatError(f"semantic label {int(lab.max())} out of range",
+                                   path=self.dataset.path, frame=frame.index,
+                                   field="frames/semantic")
+        ok = lab >= 0
+        return LanguagePointCloud(pts[ok], lab[ok], self.dataset.label_embeddings)
+
+
+@dataclass
+class EncoderInput:
+    """LiLMaps_ENC: features of a per-pixel encoder, looked up at each back-projected pixel
+    (nearest cell of the encoder's feature grid)."""
+
+    dataset: Dataset
+    cfg: InputConfig
+    seed: int = 0
+    name: str = "encoder"
+
+    def __post_init__(self) -> None:
+        from .pixel_encoders import make_pixel_encoder
+
+        self._encoder = make_pixel_encoder(self.cfg.encoder, self.dataset, seed=self.seed)
+
+    def __call__(self, frame: Frame) -> LanguagePointCloud:
+        feats = self._encoder.encode(frame)  # (h, w, D) at the encoder's resolution
+        gh, gw, d = feats.shape
+        depth = _depth_limited(frame, self.cfg.max_depth)
+        pts, rows, cols = backproject(depth, self.dataset.intrinsics, frame.pose,
+                                      self.cfg.pixel_stride)
+        r = np.minimum((rows * gh) // self.dataset.height, gh - 1)
+        c = np.minimum((cols * gw) // self.dataset.width, gw - 1)
+        cell = (r * gw + c).astype(np.int64)
+        palette = feats.reshape(-1, d).astype(np.float32)
+        norms = np.linalg.norm(palette, axis=1)
+        ok = norms[cell] > 1e-8  # cells the encoder left empty carry no feature
+        palette = palette / np.maximum(norms, 1e-12)[:, None]
+        return LanguagePointCloud(pts[ok], cell[ok], palette)
+
+
+def make_input_source(dataset: Dataset, cfg: InputConfig, seed: int = 0) -> InputSource:
+    if cfg.variant == "gt":
+        return GTInput(dataset, cfg)
+    if cfg.variant == "sem":
+        return SemanticInput(dataset, cfg)
+    if cfg.variant == "encoder":
+        return EncoderInput(dataset, cfg, seed=seed)
+    raise ValueError(f"unknown input variant {cfg.variant!r} (gt, sem, encoder)")

@@ -1,0 +1,1 @@
+"""Scenes: the labelled mesh, the procedural apartments, GT sampling, ray-cast rendering."""
