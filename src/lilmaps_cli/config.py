@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
+
+import tomllib
 
 InputVariant = Literal["gt", "sem", "encoder"]
 UpdateRule = Literal["ema", "ema-printed", "mean", "none"]
