@@ -1,0 +1,163 @@
+"""``lilmaps info FILE``: what a prepared dataset or a map file holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from ..errors import InputFormatError
+from .common import guarded, out
+
+
+def file_format(path: Path) -> str:
+    """``"lilmaps-dataset"`` or ``"lilmaps-map"``; an :class:`InputFormatError` otherwise."""
+    import h5py
+
+    if not path.exists():
+        raise InputFormatError("no such file", path=path)
+    if path.is_dir():
+        raise InputFormatError("is a folder, not a dataset or map file", path=path)
+    try:
+        with h5py.File(path, "r") as f:
+            fmt = f.attrs.get("format")
+    except OSError:
+        raise InputFormatError("not a lilmaps dataset or map (not an HDF5 file)",
+                               path=path) from None
+    if fmt not in ("lilmaps-dataset", "lilmaps-map"):
+        raise InputFormatError(f"not a lilmaps dataset or map (format attribute is {fmt!r})",
+                               path=path, field="format")
+    return str(fmt)
+
+
+def describe_dataset(path: Path) -> dict[str, Any]:
+    """Source, frames, resolution, labels with GT point counts, encoder, ... of a dataset."""
+    import numpy as np
+
+    from ..datasets.store import Dataset
+
+    with Dataset(path) as ds:
+        labels = ds.gt_labels
+        counts = np.bincount(labels[labels >= 0], minlength=len(ds.label_names))
+        k = ds.intrinsics
+        return {
+            "file": str(path), "type": "dataset", "source": ds.source,
+            "frames": ds.n_frames, "width": ds.width, "height": ds.height,
+            "hfov_deg": float(np.degrees(2 * np.arctan(ds.width / (2 * k[0, 0])))),
+            "gt_points": int(labels.shape[0]), "gt_unlabelled": int((labels < 0).sum()),
+            "labels": {n: int(c) for n, c in zip(ds.label_names, counts, strict=True)},
+            "text_encoder": ds.text_encoder, "prompt": ds.prompt,
+            "embedding_dim": ds.embedding_dim, "has_semantic": ds.has_semantic,
+            "has_rgb": ds.has_rgb, "extra": ds.extra, "file_bytes": path.stat().st_size,
+        }
+
+
+def describe_map(path: Path) -> dict[str, Any]:
+    """Kind, config, stats, labels, text encoder and size of a map file."""
+    import h5py
+
+    from ..maps import read_map_header
+
+    with h5py.File(path, "r") as f:
+        h = read_map_header(f, path)
+    d: dict[str, Any] = {
+        "file": str(path), "type": "map", "kind": h.kind, "dataset_source": h.dataset_source,
+        "dataset_path": h.dataset_path, "text_encoder": h.text_encoder, "prompt": h.prompt,
+        "labels": len(h.label_names), "label_names": h.label_names,
+        "embedding_dim": int(h.label_embeddings.shape[1]) if h.label_embeddings.ndim == 2
+        else 0, "config": h.config, "stats": h.stats, "file_bytes": path.stat().st_size,
+    }
+    if "map_bytes" in h.stats:
+        d["map_bytes"] = int(h.stats["map_bytes"])
+    else:  # ask the map itself (needs its implementation, e.g. torch for LiLMaps)
+        from ..errors import LilmapsError
+        from ..maps import load_map
+
+        try:
+            d["map_bytes"] = int(load_map(path).nbytes())
+        except (LilmapsError, ImportError):
+            pass
+    return d
+
+
+def _row(t: Any, key: str, value: str) -> None:
+    """A key/value row; file-derived text is escaped so rich shows it verbatim."""
+    from rich.markup import escape
+
+    t.add_row(key, escape(value))
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
+
+
+def _print_dataset(d: dict[str, Any]) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(show_header=False, title=escape(f"dataset {d['file']}"), title_justify="left")
+    t.add_column(style="bold")
+    t.add_column()
+    _row(t, "source", d["source"])
+    _row(t, "frames", f"{d['frames']} at {d['width']} x {d['height']} "
+              f"(hfov {d['hfov_deg']:.1f} deg)")
+    _row(t, "GT points", f"{d['gt_points']} ({d['gt_unlabelled']} unlabelled)")
+    _row(t, "labels", str(len(d["labels"])))
+    _row(t, "text encoder", f"{d['text_encoder']} (dim {d['embedding_dim']}, "
+              f"prompt {d['prompt']!r})")
+    _row(t, "images", "depth" + (" + semantic" if d["has_semantic"] else "")
+              + (" + rgb" if d["has_rgb"] else ""))
+    if d["extra"]:
+        _row(t, "extra", json.dumps(d["extra"], sort_keys=True))
+    _row(t, "file size", _mb(d["file_bytes"]))
+    out.print(t)
+    lt = Table(title="labels", title_justify="left")
+    lt.add_column("#", justify="right")
+    lt.add_column("label")
+    lt.add_column("GT points", justify="right")
+    lt.add_column("%", justify="right")
+    total = max(1, sum(d["labels"].values()))
+    for i, (name, n) in enumerate(d["labels"].items()):
+        lt.add_row(str(i), escape(name), str(n), f"{100 * n / total:.1f}")
+    out.print(lt)
+
+
+def _print_map(d: dict[str, Any]) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(show_header=False, title=escape(f"map {d['file']}"), title_justify="left")
+    t.add_column(style="bold")
+    t.add_column()
+    _row(t, "kind", d["kind"])
+    _row(t, "dataset", f"{d['dataset_source']} ({d['dataset_path']})")
+    _row(t, "labels", f"{d['labels']}: " + ", ".join(d["label_names"][:12])
+              + (", ..." if d["labels"] > 12 else ""))
+    _row(t, "text encoder", f"{d['text_encoder']} (dim {d['embedding_dim']}, "
+              f"prompt {d['prompt']!r})")
+    if "map_bytes" in d:
+        _row(t, "map size", _mb(d["map_bytes"]))
+    _row(t, "file size", _mb(d["file_bytes"]))
+    for k, v in sorted(d["stats"].items()):
+        _row(t, f"stats.{k}", f"{v:.4g}" if isinstance(v, float) else str(v))
+    _row(t, "config", json.dumps(d["config"], sort_keys=True))
+    out.print(t)
+
+
+@guarded
+def info_command(
+    path: Path = typer.Argument(..., help="A prepared dataset or a map file (.h5)."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+) -> None:
+    """Summarise a prepared dataset (source, frames, resolution, labels with GT point
+    counts, text encoder) or a map (kind, config, stats, labels, size)."""
+    fmt = file_format(path)
+    d = describe_dataset(path) if fmt == "lilmaps-dataset" else describe_map(path)
+    if as_json:
+        typer.echo(json.dumps(d, indent=2, default=str))
+    elif fmt == "lilmaps-dataset":
+        _print_dataset(d)
+    else:
+        _print_map(d)

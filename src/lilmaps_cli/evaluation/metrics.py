@@ -1,0 +1,274 @@
+"""Map quality against ground truth: A, mR, mP, mIoU (the paper's Table 1) and per-class F1.
+
+The map is decoded at every labelled GT point and each point is classified by cosine
+argmax over the dataset's label embeddings (or a subset of its labels). Definitions, on
+the confusion matrix ``cm`` (K GT classes x K predicted classes + 1 "unmapped" column):
+
+- A GT point outside the mapped region (``map.inside`` False), or where the map decodes
+  an all-zero feature, is predicted as "unmapped" (-1): it counts as wrong, in the
+  accuracy and in its class's recall, but as a prediction of no class (it adds to no
+  class's false positives). ``coverage`` = fraction of labelled GT points inside the
+  mapped region.
+- Unlabelled GT points (label -1), and with ``labels=`` GT points whose label is not in
+  the chosen subset, are ignored entirely.
+- ``accuracy`` = correct points / all (considered) labelled GT points.
+- Per class c: ``support`` = GT points of c (row sum, unmapped included), ``predicted`` =
+  points predicted as c (column sum), ``tp`` = cm[c, c];
+  recall = tp / support, precision = tp / predicted, IoU = tp / (support + predicted - tp),
+  F1 = 2 tp / (support + predicted). A ratio with a zero denominator is defined as 0
+  (e.g. the precision of a class that is never predicted); its class is then either
+  excluded from a mean or counts as 0 there, as follows.
+- ``mean_recall``, ``mean_precision``, ``miou`` (and ``mean_f1``): means over the classes
+  PRESENT IN THE GT (support > 0). A present class that is never predicted contributes
+  precision 0.
+- ``*_all`` (the variant averaging over the whole label set, as OpenScene reports):
+  means over every class of the label set except those absent from the GT AND never
+  predicted (their IoU is 0/0, undefined, so they are excluded); a class absent from the
+  GT but predicted contributes 0 to all three means (IoU and precision are 0, and its
+  recall is taken as 0: predicting a class the scene does not have is penalised).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datasets.store import Dataset, normalize_rows
+from ..errors import InputFormatError, LilmapsError
+from ..maps import SemanticMap, load_map
+
+UNMAPPED = -1
+
+#: the paper's Table 2 F1 ranges, top first (lower edge inclusive, upper exclusive; 1.0 in the top bin)
+TABLE2_BINS: tuple[tuple[float, float], ...] = (
+    (0.9, 1.0), (0.8, 0.9), (0.7, 0.8), (0.5, 0.7), (0.0, 0.5))
+
+
+# -- pure confusion-matrix functions -----------------------------------------------------
+def confusion_matrix(gt: np.ndarray, pred: np.ndarray, n_classes: int) -> np.ndarray:
+    """(K, K + 1) int64 counts: rows GT class, columns predicted class, the last column
+    "unmapped" (``pred == -1``). ``gt`` must be in [0, K), ``pred`` in [-1, K)."""
+    gt = np.asarray(gt, dtype=np.int64)
+    pred = np.asarray(pred, dtype=np.int64)
+    k = int(n_classes)
+    if gt.shape != pred.shape:
+        raise ValueError("gt and pred differ in shape")
+    if gt.size and (gt.min() < 0 or gt.max() >= k):
+        raise ValueError("gt labels must be in [0, n_classes)")
+    if pred.size and (pred.min() < -1 or pred.max() >= k):
+        raise ValueError("predictions must be in [-1, n_classes)")
+    col = np.where(pred < 0, k, pred)
+    return np.bincount(gt * (k + 1) + col, minlength=k * (k + 1)).reshape(k, k + 1)
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    num = np.asarray(num, dtype=np.float64)
+    den = np.asarray(den, dtype=np.float64)
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+
+
+@dataclass
+class ClassMetrics:
+    """Per-class arrays (K,) derived from a confusion matrix."""
+
+    tp: np.ndarray
+    support: np.ndarray
+    predicted: np.ndarray
+    recall: np.ndarray
+    precision: np.ndarray
+    iou: np.ndarray
+    f1: np.ndarray
+
+
+def class_metrics(cm: np.ndarray) -> ClassMetrics:
+    """Recall, precision, IoU, F1 per class from a (K, K + 1) confusion matrix (0/0 -> 0)."""
+    cm = np.asarray(cm, dtype=np.int64)
+    k = cm.shape[0]
+    tp = np.diagonal(cm[:, :k]).copy()
+    support = cm.sum(axis=1)
+    predicted = cm[:, :k].sum(axis=0)
+    return ClassMetrics(
+        tp=tp, support=support, predicted=predicted,
+        recall=_ratio(tp, support), precision=_ratio(tp, predicted),
+        iou=_ratio(tp, support + predicted - tp), f1=_ratio(2 * tp, support + predicted))
+
+
+def summary_metrics(cm: np.ndarray) -> dict[str, float]:
+    """Accuracy and the class means (module docstring) of a confusion matrix."""
+    cm = np.asarray(cm, dtype=np.int64)
+    c = class_metrics(cm)
+    total = int(cm.sum())
+    present = c.support > 0
+    in_all = present | (c.predicted > 0)
+
+    def mean(x: np.ndarray, sel: np.ndarray) -> float:
+        return float(x[sel].mean()) if sel.any() else 0.0
+
+    return {
+        "accuracy": float(c.tp.sum() / total) if total else 0.0,
+        "mean_recall": mean(c.recall, present),
+        "mean_precision": mean(c.precision, present),
+        "miou": mean(c.iou, present),
+        "mean_f1": mean(c.f1, present),
+        # recall of an absent class is 0/0 -> 0 by _ratio, which is the rule for *_all
+        "mean_recall_all": mean(c.recall, in_all),
+        "mean_precision_all": mean(c.precision, in_all),
+        "miou_all": mean(c.iou, in_all),
+        "n_classes_present": int(present.sum()),
+        "n_classes_all": int(in_all.sum()),
+    }
+
+
+def f1_histogram(per_class: Mapping[str, Mapping[str, float]],
+                 bins: Sequence[tuple[float, float]] = TABLE2_BINS) -> list[dict[str, Any]]:
+    """Count the classes whose F1 falls in each ``(low, high)`` range (paper Table 2).
+
+    A class goes to the FIRST bin (in the order given) with ``low <= f1 < high``; an upper
+    edge of 1.0 or more is inclusive (F1 = 1.0 is in the top bin). So F1 exactly 0.9 is in
+    (0.9, 1.0), 0.8 in (0.8, 0.9), 0.0 in (0.0, 0.5). Only classes present in the GT
+    (``support`` > 0, when given) are counted. Comparisons allow 1e-9 of float rounding.
+    Returns ``[{"low", "high", "count", "classes": [names sorted by F1 descending]}]``.
+    """
+    eps = 1e-9
+    out = [{"low": float(lo), "high": float(hi), "count": 0, "classes": []}
+           for lo, hi in bins]
+    ranked = sorted(per_class.items(), key=lambda kv: (-float(kv[1]["f1"]), kv[0]))
+    for name, m in ranked:
+        if "support" in m and int(m["support"]) <= 0:
+            continue
+        f = float(m["f1"])
+        for b in out:
+            top = b["high"] >= 1.0 - eps
+            if f >= b["low"] - eps and (f < b["high"] - eps or (top and f <= b["high"] + eps)):
+                b["count"] += 1
+                b["classes"].append(name)
+                break
+    return out
+
+
+# -- evaluating a map -----------------------------------------------------------------
+def classify(features: np.ndarray, label_embeddings: np.ndarray) -> np.ndarray:
+    """Cosine argmax (N,) int64 of features over label embeddings; -1 for all-zero rows."""
+    feats = np.asarray(features, dtype=np.float32)
+    sims = feats @ normalize_rows(label_embeddings).T
+    pred = np.argmax(sims, axis=1).astype(np.int64)
+    pred[~np.any(feats != 0, axis=1)] = UNMAPPED
+    return pred
+
+
+@dataclass
+class EvalResult:
+    """Metrics of one map on one dataset (fractions in [0, 1])."""
+
+    label_names: list[str]
+    confusion: np.ndarray  # (K, K + 1), last column "unmapped"
+    coverage: float
+    n_points: int
+    map_kind: str = ""
+    map_config: dict[str, Any] = field(default_factory=dict)
+    map_stats: dict[str, Any] = field(default_factory=dict)
+    dataset_source: str = ""
+    map_bytes: int = 0
+
+    def summary(self) -> dict[str, float]:
+        return summary_metrics(self.confusion)
+
+    @property
+    def accuracy(self) -> float:
+        return self.summary()["accuracy"]
+
+    @property
+    def miou(self) -> float:
+        return self.summary()["miou"]
+
+    def per_class(self) -> dict[str, dict[str, float]]:
+        c = class_metrics(self.confusion)
+        return {name: {"recall": float(c.recall[i]), "precision": float(c.precision[i]),
+                       "iou": float(c.iou[i]), "f1": float(c.f1[i]),
+                       "support": int(c.support[i]), "predicted": int(c.predicted[i])}
+                for i, name in enumerate(self.label_names)}
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: accuracy, mean_recall, mean_precision, miou, mean_f1, coverage,
+        the *_all means, per_class, n_points, n_unmapped, labels, map_kind, map_config,
+        map_stats, map_bytes, dataset_source."""
+        d: dict[str, Any] = dict(self.summary())
+        d["coverage"] = float(self.coverage)
+        d["per_class"] = self.per_class()
+        d["n_points"] = int(self.n_points)
+        d["n_unmapped"] = int(self.confusion[:, -1].sum())
+        d["labels"] = list(self.label_names)
+        d["map_kind"] = self.map_kind
+        d["map_config"] = self.map_config
+        d["map_stats"] = self.map_stats
+        d["map_bytes"] = int(self.map_bytes)
+        d["dataset_source"] = self.dataset_source
+        return d
+
+
+def _select_labels(names: list[str], labels: Sequence[str] | None, path: Path) -> np.ndarray:
+    """Indices into ``names`` of the evaluated label set."""
+    if labels is None:
+        return np.arange(len(names), dtype=np.int64)
+    index = {n: i for i, n in enumerate(names)}
+    unknown = [n for n in labels if n not in index]
+    if unknown:
+        raise LilmapsError(f"labels not in the dataset: {', '.join(map(repr, unknown))}",
+                           path=path, field="labels/names")
+    if len(set(labels)) != len(labels) or not labels:
+        raise LilmapsError("--labels must name distinct labels, at least one", path=path)
+    return np.array([index[n] for n in labels], dtype=np.int64)
+
+
+def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path, *,
+                 labels: Sequence[str] | None = None, batch_size: int = 65536
+                 ) -> EvalResult:
+    """Evaluate a map (a file any kind, or a SemanticMap object) on a prepared dataset.
+
+    ``labels``: evaluate on this subset of the dataset's label names only (classification
+    is over the subset; GT points of other labels are ignored). See the module docstring
+    for every definition.
+    """
+    m = load_map(map_or_path) if isinstance(map_or_path, str | Path) else map_or_path
+    dpath = Path(dataset_path)
+    with Dataset(dpath) as ds:
+        names = list(ds.label_names)
+        sel = _select_labels(names, labels, dpath)
+        emb = ds.label_embeddings[sel]
+        if emb.shape[1] != m.embedding_dim:
+            raise InputFormatError(
+                f"the map's features have dimension {m.embedding_dim}, the dataset's label "
+                f"embeddings {emb.shape[1]} (was the map built from another dataset?)",
+                path=dpath, field="labels/embeddings")
+        # dataset label index -> evaluated class index (-1: ignored)
+        remap = np.full(len(names), -1, dtype=np.int64)
+        remap[sel] = np.arange(sel.shape[0])
+        gt_all = ds.gt_labels.astype(np.int64)
+        keep = gt_all >= 0
+        keep[keep] = remap[gt_all[keep]] >= 0
+        points = ds.gt_points[keep]
+        gt = remap[gt_all[keep]]
+        source = ds.source
+
+    k = sel.shape[0]
+    cm = np.zeros((k, k + 1), dtype=np.int64)
+    n_inside = 0
+    step = max(1, int(batch_size))
+    for s in range(0, points.shape[0], step):
+        p = points[s:s + step]
+        inside = np.asarray(m.inside(p), dtype=bool)
+        pred = classify(m.decode(p, batch_size=step), emb)
+        pred[~inside] = UNMAPPED
+        n_inside += int(inside.sum())
+        cm += confusion_matrix(gt[s:s + step], pred, k)
+    n = int(points.shape[0])
+    header = m.header
+    return EvalResult(
+        label_names=[names[i] for i in sel], confusion=cm,
+        coverage=n_inside / n if n else 0.0, n_points=n, map_kind=header.kind,
+        map_config=dict(header.config), map_stats=dict(header.stats),
+        dataset_source=source, map_bytes=int(m.nbytes()))

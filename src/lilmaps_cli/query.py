@@ -1,0 +1,340 @@
+"""3D language-based detection (the paper's Fig. 6): query a map with text.
+
+The map is decoded on its occupied region (:meth:`SemanticMap.occupied_points`) and every
+point is scored by the cosine similarity of its feature with the text's embedding:
+
+- text equal to one of the map's label names (exactly, else ignoring case and surrounding
+  spaces) uses that label's stored embedding, so a map of a dataset prepared with a
+  ``table:`` encoder can be queried for its own labels without the table at hand;
+- other text goes through the map's text encoder (``header.text_encoder`` with the map's
+  prompt, or ``text_encoder_override``); a :class:`DependencyError` says so when that
+  encoder cannot be made here. (A label name always uses the stored embedding: it is the
+  one the map was built and evaluated against.)
+
+Ranking is by that cosine (the paper's "highest correspondences"). Because raw CLIP
+cosines are all alike (0.2-0.3), each point also gets a *relevancy* relative to the label
+set: ``cos(f, query) - max cos(f, l)`` over the labels ``l`` other than the query's own
+label, which is the label nearest to the query embedding (the label itself for a
+label-name query; e.g. "sofa" for "a couch"). Relevancy > 0 means the point resembles the
+query more than any other label: against the label set it would be classified as the
+query. It is reported per point (PLY property) and per cluster.
+
+The top points are the ``top_k`` best (default: the top 2 %) plus any tying with the k-th
+score. Outputs: a PLY coloured by score (matplotlib ``coolwarm``, blue low -> red high, over the
+non-top points' range) with the top points in pure red; optionally a top-down PNG; and
+the clusters of the top points -- connected components of the top points under a radius
+of 1.8 x the map's point spacing (so 26-connected on a voxel grid) -- with centroid,
+extent and size, sorted by mean score to 3 decimals (ties: larger first).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .datasets.store import normalize_rows
+from .errors import DependencyError, LilmapsError
+from .fileio import atomic_path
+from .maps import MapHeader, SemanticMap, load_map
+from .plyio import write_ply
+
+DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not given
+TIE_TOLERANCE = 1e-6  # scores this close to the k-th best are top points too
+TOP_COLOR = np.array([255, 0, 0], dtype=np.uint8)
+INVALID_COLOR = np.array([128, 128, 128], dtype=np.uint8)
+
+
+@dataclass
+class Cluster:
+    rank: int
+    size: int  # top points in the cluster
+    centroid: np.ndarray  # (3,) metres
+    bbox_min: np.ndarray  # (3,)
+    bbox_max: np.ndarray  # (3,)
+    mean_score: float
+    max_score: float
+    mean_relevancy: float
+
+    @property
+    def extent(self) -> np.ndarray:
+        return self.bbox_max - self.bbox_min
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rank": self.rank, "size": self.size,
+                "centroid": [float(v) for v in self.centroid],
+                "extent": [float(v) for v in self.extent],
+                "bbox_min": [float(v) for v in self.bbox_min],
+                "bbox_max": [float(v) for v in self.bbox_max],
+                "mean_score": self.mean_score, "max_score": self.max_score,
+                "mean_relevancy": self.mean_relevancy}
+
+
+@dataclass
+class QueryResult:
+    text: str
+    embedding_source: str  # "label:NAME" or "encoder:SPEC"
+    map_kind: str
+    n_points: int  # occupied points scored
+    n_top: int
+    threshold: float  # lowest score among the top points
+    clusters: list[Cluster]
+    ply_path: Path
+    png_path: Path | None = None
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32), repr=False)
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False)
+    relevancy: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False)
+    top: np.ndarray = field(default_factory=lambda: np.zeros(0, bool), repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"text": self.text, "embedding_source": self.embedding_source,
+                "map_kind": self.map_kind, "n_points": self.n_points, "n_top": self.n_top,
+                "threshold": self.threshold, "ply": str(self.ply_path),
+                "png": str(self.png_path) if self.png_path else None,
+                "clusters": [c.to_dict() for c in self.clusters]}
+
+
+# -- the query's embedding ----------------------------------------------------------------
+def find_label(names: list[str], text: str) -> int | None:
+    """Index of the label named ``text`` (exact, else case- and space-insensitive)."""
+    if text in names:
+        return names.index(text)
+    folded = [n.strip().casefold() for n in names]
+    key = text.strip().casefold()
+    return folded.index(key) if key in folded else None
+
+
+def query_embedding(header: MapHeader, text: str, text_encoder_override: str | None = None
+                    ) -> tuple[np.ndarray, str, int | None]:
+    """``(embedding (D,), source, label index or None)`` of the query text."""
+    i = find_label(header.label_names, text)
+    if i is not None:
+        emb = normalize_rows(header.label_embeddings[i:i + 1])[0]
+        return emb, f"label:{header.label_names[i]}", i
+    spec = text_encoder_override or header.text_encoder
+    if not spec:
+        raise DependencyError(f"{text!r} is not one of the map's labels and the map names no "
+                              "text encoder; pass --text-encoder")
+    try:
+        from .encoders.text import make_text_encoder
+
+        encoder = make_text_encoder(spec, header.prompt)
+        emb = np.asarray(encoder.encode([text]), dtype=np.float32)[0]
+    except (ImportError, OSError, ValueError, RuntimeError, KeyError, LilmapsError) as e:
+        reason = getattr(e, "message", None) or str(e) or type(e).__name__
+        raise DependencyError(
+            f"{text!r} is not one of the map's labels, and the text encoder {spec!r} is not "
+            f"available here to embed it ({reason}); query one of the "
+            f"{len(header.label_names)} labels (lilmaps info MAP lists them) or pass "
+            "--text-encoder") from e
+    d = int(header.label_embeddings.shape[1])
+    if emb.shape[0] != d:
+        raise LilmapsError(f"text encoder {spec!r} gives {emb.shape[0]}-dimensional "
+                           f"embeddings, the map holds {d}-dimensional features")
+    return normalize_rows(emb[None])[0], f"encoder:{spec}", i
+
+
+# -- scoring, selection, clusters ---------------------------------------------------------
+def score_points(m: SemanticMap, points: np.ndarray, query: np.ndarray,
+                 label_embeddings: np.ndarray, query_label: int | None,
+                 batch_size: int = 65536) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(score (M,), relevancy (M,), valid (M,))``: cosine to the query, its margin over
+    the best label other than the query's own (``query_label``, else the label nearest to
+    the query), and which points decode to a non-zero feature."""
+    labels = normalize_rows(label_embeddings)
+    other = np.ones(labels.shape[0], dtype=bool)
+    if labels.shape[0]:
+        own = query_label if query_label is not None else int(np.argmax(labels @ query))
+        other[own] = False
+    n = points.shape[0]
+    score = np.full(n, -1.0, dtype=np.float32)
+    rel = np.full(n, -2.0, dtype=np.float32)
+    valid = np.zeros(n, dtype=bool)
+    step = max(1, int(batch_size))
+    for s in range(0, n, step):
+        f = np.asarray(m.decode(points[s:s + step], batch_size=step), dtype=np.float32)
+        ok = np.any(f != 0, axis=1)
+        f = normalize_rows(f[ok])
+        sc = f @ query
+        best_other = (f @ labels[other].T).max(axis=1) if other.any() else np.full_like(sc, -1)
+        idx = np.arange(s, s + ok.shape[0])[ok]
+        score[idx], rel[idx], valid[idx] = sc, sc - best_other, True
+    return score, rel, valid
+
+
+def select_top(score: np.ndarray, valid: np.ndarray, top_k: int | None) -> np.ndarray:
+    """(M,) bool: the ``top_k`` valid points of highest score (default: the top 2 %), and
+    every other point that ties with the k-th score (within 1e-6): maps built from label
+    embeddings give whole objects exactly the same score, and cutting a tie would pick
+    an arbitrary part of them."""
+    n_valid = int(valid.sum())
+    if top_k is None:
+        top_k = max(1, math.ceil(DEFAULT_TOP_FRACTION * n_valid))
+    k = min(int(top_k), n_valid)
+    if k <= 0:
+        return np.zeros(score.shape[0], dtype=bool)
+    cand = score[valid]
+    kth = float(np.partition(cand, cand.shape[0] - k)[cand.shape[0] - k])
+    return valid & (score >= kth - TIE_TOLERANCE)
+
+
+def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance of (a sample of) the points."""
+    from scipy.spatial import cKDTree
+
+    if points.shape[0] < 2:
+        return 0.05
+    rng = np.random.default_rng(seed)
+    pts = points if points.shape[0] <= sample else points[
+        rng.choice(points.shape[0], sample, replace=False)]
+    d, _ = cKDTree(points).query(pts, k=2)
+    med = float(np.median(d[:, 1]))
+    return med if med > 0 else 0.05
+
+
+def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
+                       relevancy: np.ndarray, radius: float, *, min_size: int = 3,
+                       max_clusters: int = 10) -> list[Cluster]:
+    """Connected components of the top points (neighbours within ``radius``), sorted by
+    mean score rounded to 3 decimals (ties: larger first). Clusters under ``min_size``
+    points are dropped unless no cluster reaches it."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(top)
+    if idx.size == 0:
+        return []
+    p = points[idx].astype(np.float64)
+    pairs = cKDTree(p).query_pairs(float(radius), output_type="ndarray")
+    graph = coo_matrix((np.ones(pairs.shape[0]), (pairs[:, 0], pairs[:, 1])),
+                       shape=(idx.size, idx.size))
+    n_comp, comp = connected_components(graph, directed=False)
+    size = np.bincount(comp, minlength=n_comp)
+    sc = score[idx].astype(np.float64)
+    mean_score = np.bincount(comp, weights=sc, minlength=n_comp) / size
+    mean_rel = np.bincount(comp, weights=relevancy[idx].astype(np.float64),
+                           minlength=n_comp) / size
+    centroid = np.stack([np.bincount(comp, weights=p[:, a], minlength=n_comp) / size
+                         for a in range(3)], axis=1)
+    order = np.argsort(comp, kind="stable")
+    starts = np.r_[0, np.cumsum(size)[:-1]]
+    ps = p[order]
+    bmin = np.minimum.reduceat(ps, starts, axis=0)
+    bmax = np.maximum.reduceat(ps, starts, axis=0)
+    smax = np.maximum.reduceat(sc[order], starts)
+    keep = np.flatnonzero(size >= min_size)
+    if keep.size == 0:
+        keep = np.arange(n_comp)
+    # mean score to 3 decimals first (float noise must not outrank size), then size
+    keep = keep[np.lexsort((-size[keep], -np.round(mean_score[keep], 3)))][:max_clusters]
+    return [Cluster(rank=r + 1, size=int(size[c]), centroid=centroid[c],
+                    bbox_min=bmin[c], bbox_max=bmax[c], mean_score=float(mean_score[c]),
+                    max_score=float(smax[c]), mean_relevancy=float(mean_rel[c]))
+            for r, c in enumerate(keep)]
+
+
+def score_colors(score: np.ndarray, top: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(M, 3) uint8: ``coolwarm`` over the non-top scores, top points pure red, points
+    without a feature grey."""
+    from matplotlib import colormaps
+
+    rest = valid & ~top
+    colors = np.tile(INVALID_COLOR, (score.shape[0], 1))
+    if rest.any():
+        lo = float(score[rest].min())
+        hi = float(score[top].min()) if top.any() else float(score[rest].max())
+        t = np.clip((score[rest] - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
+        colors[rest] = (colormaps["coolwarm"](t)[:, :3] * 255).round().astype(np.uint8)
+    colors[top] = TOP_COLOR
+    return colors
+
+
+def write_topdown_png(path: str | Path, points: np.ndarray, score: np.ndarray,
+                      top: np.ndarray, valid: np.ndarray, clusters: list[Cluster],
+                      title: str, spacing: float | None = None) -> None:
+    """Top-down scatter of the occupied points coloured by score (higher scores drawn over
+    lower ones), top points red, cluster ranks at their centroids; axes in metres; square markers about one cell wide (the
+    points' ``spacing``). Written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 7), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    rest = np.flatnonzero(valid & ~top)
+    # best drawn last (on top): what resembles the query stays visible under a ceiling
+    rest = rest[np.argsort(score[rest], kind="stable")]
+    lo = float(score[valid].min()) if valid.any() else 0.0
+    hi = float(score[valid].max()) if valid.any() else 1.0
+    norm = Normalize(vmin=lo, vmax=max(hi, lo + 1e-6))
+    spacing = spacing if spacing is not None else point_spacing(points)
+    span = float(np.ptp(points[:, :2], axis=0).max()) + spacing if points.size else 1.0
+    side_pt = spacing / span * 420.0  # the axes are about 420 pt wide
+    size = float(np.clip(side_pt, 0.7, 15.0)) ** 2
+    ax.scatter(points[rest, 0], points[rest, 1], c=score[rest], cmap="coolwarm", norm=norm,
+               s=size, marker="s", linewidths=0)
+    t = np.flatnonzero(top)
+    ax.scatter(points[t, 0], points[t, 1], c="red", s=size, marker="s", linewidths=0,
+               label=f"top {t.size} points")
+    for c in clusters:
+        ax.annotate(str(c.rank), (float(c.centroid[0]), float(c.centroid[1])),
+                    color="black", fontsize=9, fontweight="bold", ha="center", va="center",
+                    bbox={"boxstyle": "circle,pad=0.2", "fc": "white", "alpha": 0.8})
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.colorbar(ScalarMappable(norm=norm, cmap="coolwarm"), ax=ax,
+                 label="cosine similarity to the query", shrink=0.8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+
+
+def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path, *,
+              top_k: int | None = None, png: str | Path | None = None,
+              text_encoder_override: str | None = None, cluster_radius: float | None = None,
+              min_cluster_size: int = 3, max_clusters: int = 10, device: str = "cpu",
+              batch_size: int = 65536) -> QueryResult:
+    """Score the map's occupied points against ``text``, write the coloured PLY (and the
+    PNG) and return the clusters of the ``top_k`` best points (default: the top 2 %)."""
+    if not text.strip():
+        raise LilmapsError("the query text is empty")
+    m = (load_map(map_path, device=device) if isinstance(map_path, str | Path)
+         else map_path)
+    header = m.header
+    q, source, qlabel = query_embedding(header, text, text_encoder_override)
+    if q.shape[0] != m.embedding_dim:
+        raise LilmapsError(f"the query embedding has dimension {q.shape[0]}, the map's "
+                           f"features {m.embedding_dim}")
+    points = np.asarray(m.occupied_points(), dtype=np.float32)
+    if points.shape[0] == 0:
+        raise LilmapsError("the map is empty (no occupied points)")
+    score, rel, valid = score_points(m, points, q, header.label_embeddings, qlabel,
+                                     batch_size=batch_size)
+    top = select_top(score, valid, top_k)
+    spacing = point_spacing(points)
+    radius = cluster_radius if cluster_radius is not None else 1.8 * spacing
+    clusters = cluster_top_points(points, top, score, rel, radius, min_size=min_cluster_size,
+                                  max_clusters=max_clusters)
+    write_ply(out_ply, points, score_colors(score, top, valid),
+              {"score": score, "relevancy": rel})
+    png_path = None
+    if png is not None:
+        png_path = Path(png)
+        write_topdown_png(png_path, points, score, top, valid, clusters,
+                          f'"{text}": top {int(top.sum())} of {points.shape[0]} points',
+                          spacing=spacing)
+    return QueryResult(
+        text=text, embedding_source=source, map_kind=header.kind,
+        n_points=int(points.shape[0]), n_top=int(top.sum()),
+        threshold=float(score[top].min()) if top.any() else float("nan"),
+        clusters=clusters, ply_path=Path(out_ply), png_path=png_path, points=points,
+        scores=score, relevancy=rel, top=top)

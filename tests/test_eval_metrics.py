@@ -1,0 +1,216 @@
+"""Metrics against hand-computed confusion matrices, and evaluate_map on a written dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
+from lilmaps_cli.errors import LilmapsError
+from lilmaps_cli.evaluation.metrics import (
+    class_metrics,
+    confusion_matrix,
+    evaluate_map,
+    f1_histogram,
+    summary_metrics,
+)
+from lilmaps_cli.maps import MapHeader
+
+# 3 classes, 10 points; -1 = unmapped (outside the map)
+GT = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 2])
+PRED = np.array([0, 0, 1, -1, 1, 1, 0, 2, -1, 1])
+
+
+def test_confusion_matrix_by_hand():
+    cm = confusion_matrix(GT, PRED, 3)
+    #                       pred 0  1  2  unmapped
+    expected = np.array([[2, 1, 0, 1],   # gt 0
+                         [1, 2, 0, 0],   # gt 1
+                         [0, 1, 1, 1]])  # gt 2
+    np.testing.assert_array_equal(cm, expected)
+
+
+def test_class_metrics_by_hand():
+    c = class_metrics(confusion_matrix(GT, PRED, 3))
+    np.testing.assert_array_equal(c.tp, [2, 2, 1])
+    np.testing.assert_array_equal(c.support, [4, 3, 3])
+    np.testing.assert_array_equal(c.predicted, [3, 4, 1])  # unmapped predicts no class
+    np.testing.assert_allclose(c.recall, [2 / 4, 2 / 3, 1 / 3])
+    np.testing.assert_allclose(c.precision, [2 / 3, 2 / 4, 1 / 1])
+    np.testing.assert_allclose(c.iou, [2 / 5, 2 / 5, 1 / 3])
+    np.testing.assert_allclose(c.f1, [4 / 7, 4 / 7, 2 / 4])
+
+
+def test_summary_by_hand():
+    s = summary_metrics(confusion_matrix(GT, PRED, 3))
+    assert s["accuracy"] == pytest.approx(5 / 10)
+    assert s["mean_recall"] == pytest.approx((1 / 2 + 2 / 3 + 1 / 3) / 3)
+    assert s["mean_precision"] == pytest.approx((2 / 3 + 1 / 2 + 1) / 3)
+    assert s["miou"] == pytest.approx((2 / 5 + 2 / 5 + 1 / 3) / 3)
+    assert s["mean_f1"] == pytest.approx((4 / 7 + 4 / 7 + 1 / 2) / 3)
+    # every class is present: the label-set variant is the same
+    assert s["miou_all"] == pytest.approx(s["miou"])
+    assert s["n_classes_present"] == 3
+
+
+def test_never_predicted_and_absent_classes():
+    # label set of 5: class 2 present but never predicted, class 3 absent but predicted,
+    # class 4 absent and never predicted
+    gt = np.array([0, 0, 1, 1, 2, 2])
+    pred = np.array([0, 3, 1, 1, 0, -1])
+    cm = confusion_matrix(gt, pred, 5)
+    c = class_metrics(cm)
+    np.testing.assert_allclose(c.recall, [1 / 2, 1, 0, 0, 0])
+    np.testing.assert_allclose(c.precision, [1 / 2, 1, 0, 0, 0])  # 0/0 -> 0 for class 2
+    np.testing.assert_allclose(c.iou, [1 / 3, 1, 0, 0, 0])
+    np.testing.assert_allclose(c.f1, [1 / 2, 1, 0, 0, 0])
+    s = summary_metrics(cm)
+    assert s["accuracy"] == pytest.approx(3 / 6)
+    # means over the GT classes 0, 1, 2
+    assert s["mean_recall"] == pytest.approx((0.5 + 1 + 0) / 3)
+    assert s["mean_precision"] == pytest.approx((0.5 + 1 + 0) / 3)
+    assert s["miou"] == pytest.approx((1 / 3 + 1 + 0) / 3)
+    # label-set variant: class 3 (predicted, absent) counts as 0, class 4 is excluded
+    assert s["n_classes_all"] == 4
+    assert s["mean_recall_all"] == pytest.approx(1.5 / 4)
+    assert s["mean_precision_all"] == pytest.approx(1.5 / 4)
+    assert s["miou_all"] == pytest.approx((1 / 3 + 1) / 4)
+
+
+def test_all_unmapped_and_empty():
+    cm = confusion_matrix(np.array([0, 1]), np.array([-1, -1]), 2)
+    s = summary_metrics(cm)
+    assert s["accuracy"] == 0.0 and s["mean_precision"] == 0.0 and s["miou"] == 0.0
+    s0 = summary_metrics(confusion_matrix(np.zeros(0, int), np.zeros(0, int), 2))
+    assert s0["accuracy"] == 0.0 and s0["n_classes_present"] == 0
+
+
+def test_confusion_matrix_rejects_bad_labels():
+    with pytest.raises(ValueError):
+        confusion_matrix(np.array([3]), np.array([0]), 3)
+    with pytest.raises(ValueError):
+        confusion_matrix(np.array([0]), np.array([-2]), 3)
+
+
+def test_f1_histogram_edges():
+    # F1 computed exactly as the metrics do: tp 9, support 10, predicted 10 -> 0.9
+    c = class_metrics(np.array([[9, 1, 0], [1, 9, 0]]))
+    assert c.f1[0] == pytest.approx(0.9)
+    per_class = {
+        "a": {"f1": 1.0, "support": 5}, "b": {"f1": float(c.f1[0]), "support": 10},
+        "c": {"f1": 0.8999, "support": 3}, "d": {"f1": 0.8, "support": 3},
+        "e": {"f1": 0.7, "support": 3}, "f": {"f1": 0.5, "support": 3},
+        "g": {"f1": 0.49, "support": 3}, "h": {"f1": 0.0, "support": 3},
+        "absent": {"f1": 0.0, "support": 0},
+    }
+    hist = f1_histogram(per_class)
+    assert [(b["low"], b["high"]) for b in hist] == [
+        (0.9, 1.0), (0.8, 0.9), (0.7, 0.8), (0.5, 0.7), (0.0, 0.5)]
+    assert [b["count"] for b in hist] == [2, 2, 1, 1, 2]
+    assert hist[0]["classes"] == ["a", "b"]
+    assert hist[1]["classes"] == ["c", "d"]
+    assert hist[4]["classes"] == ["g", "h"]  # 'absent' is not counted
+    custom = f1_histogram(per_class, bins=((0.75, 1.0), (0.0, 0.75)))
+    assert [b["count"] for b in custom] == [4, 4]
+
+
+# -- evaluate_map on a dataset written by the store --------------------------------------
+NAMES = ["floor", "wall", "chair"]
+
+
+def _embeddings(d: int = 8) -> np.ndarray:
+    e = np.zeros((3, d), np.float32)
+    e[0, 0] = e[1, 1] = e[2, 2] = 1.0
+    return e
+
+
+def _write(path: Path) -> None:
+    # 8 labelled points: x < 0 floor, 0 <= x < 1 wall, x >= 1 chair; one unlabelled;
+    # z > 5 lies outside the fake map
+    pts = np.array([[-1, 0, 0], [-2, 0, 0], [-3, 0, 9],   # floor (one outside)
+                    [0.5, 0, 0], [0.6, 0, 0],              # wall
+                    [1.5, 0, 0], [1.6, 0, 0], [1.7, 0, 9],  # chair (one outside)
+                    [0.0, 0, 0]], np.float32)
+    labels = np.array([0, 0, 0, 1, 1, 2, 2, 2, -1], np.int32)
+    header = DatasetHeader(source="test:metrics", label_names=NAMES,
+                           label_embeddings=_embeddings(), gt_points=pts, gt_labels=labels,
+                           intrinsics=np.eye(3), width=4, height=3)
+    write_dataset(path, header, [Frame(0, np.eye(4), np.ones((3, 4), np.float32))])
+
+
+class FakeMap:
+    """Predicts 'floor' for x < 0.55 (so one wall point is wrong), 'chair' beyond; nothing
+    above z = 5."""
+
+    def __init__(self, d: int = 8) -> None:
+        self.header = MapHeader(kind="fake", dataset_source="test:metrics", dataset_path="",
+                                text_encoder="", prompt="{}", label_names=NAMES,
+                                label_embeddings=_embeddings(d), config={"a": 1})
+        self.d = d
+        self.decode_calls = 0
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.d
+
+    def inside(self, points):
+        return points[:, 2] < 5
+
+    def decode(self, points, batch_size=65536):
+        self.decode_calls += 1
+        out = np.zeros((len(points), self.d), np.float32)
+        out[:, 0] = np.where(points[:, 0] < 0.55, 2.0, 0.0)  # unnormalised on purpose
+        out[:, 2] = np.where(points[:, 0] >= 0.55, 0.5, 0.0)
+        out[:, 1] = 0.1
+        return out
+
+    def occupied_points(self):
+        return np.zeros((0, 3), np.float32)
+
+    def nbytes(self):
+        return 123
+
+
+def test_evaluate_map_by_hand(tmp_path):
+    ds = tmp_path / "scene.h5"
+    _write(ds)
+    fake = FakeMap()
+    res = evaluate_map(fake, ds, batch_size=3)
+    assert fake.decode_calls == 3  # 8 labelled points in batches of 3
+    d = res.to_dict()
+    # floor: 2 right, 1 unmapped; wall: 1 floor, 1 chair; chair: 2 right, 1 unmapped
+    np.testing.assert_array_equal(res.confusion, [[2, 0, 0, 1], [1, 0, 1, 0], [0, 0, 2, 1]])
+    assert d["n_points"] == 8 and d["n_unmapped"] == 2
+    assert d["accuracy"] == pytest.approx(4 / 8)
+    assert d["coverage"] == pytest.approx(6 / 8)
+    assert d["mean_recall"] == pytest.approx((2 / 3 + 0 + 2 / 3) / 3)
+    assert d["mean_precision"] == pytest.approx((2 / 3 + 0 + 2 / 3) / 3)
+    assert d["miou"] == pytest.approx((2 / 4 + 0 + 2 / 4) / 3)
+    assert d["per_class"]["wall"] == {"recall": 0.0, "precision": 0.0, "iou": 0.0, "f1": 0.0,
+                                      "support": 2, "predicted": 0}
+    assert d["per_class"]["floor"]["f1"] == pytest.approx(2 * 2 / (3 + 3))
+    assert d["map_kind"] == "fake" and d["map_config"] == {"a": 1}
+    assert d["dataset_source"] == "test:metrics" and d["map_bytes"] == 123
+    for key in ("mean_recall_all", "mean_precision_all", "miou_all"):
+        assert 0.0 <= d[key] <= 1.0
+
+
+def test_evaluate_map_label_subset(tmp_path):
+    ds = tmp_path / "scene.h5"
+    _write(ds)
+    res = evaluate_map(FakeMap(), ds, labels=["chair", "floor"])
+    # wall points are ignored; classes are (chair, floor)
+    assert res.label_names == ["chair", "floor"]
+    np.testing.assert_array_equal(res.confusion, [[2, 0, 1], [0, 2, 1]])
+    assert res.to_dict()["accuracy"] == pytest.approx(4 / 6)
+    with pytest.raises(LilmapsError, match="sofa"):
+        evaluate_map(FakeMap(), ds, labels=["sofa"])
+
+
+def test_evaluate_map_dimension_mismatch(tmp_path):
+    ds = tmp_path / "scene.h5"
+    _write(ds)
+    with pytest.raises(LilmapsError, match="dimension"):
+        evaluate_map(FakeMap(d=16), ds)
