@@ -1,0 +1,177 @@
+"""Frame files of real datasets (png / jpg / npy / pose txt) read with errors that say where.
+
+Every reader takes the frame index so that an error names the file, the frame and the field.
+Also the helpers that list a folder of frame files in the numeric order of their index
+(``000012.png``, ``5LpN3gDmAk7_12.npy`` and ``12.jpg`` all have index 12).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputFormatError
+
+_INDEX = re.compile(r"(\d+)$")
+
+
+def frame_index(path: Path) -> int | None:
+    """The integer at the end of the file's stem, or None."""
+    m = _INDEX.search(path.stem)
+    return int(m.group(1)) if m else None
+
+
+def indexed_files(folder: Path, suffixes: tuple[str, ...], field: str) -> list[tuple[int, Path]]:
+    """``(index, path)`` of the frame files in ``folder`` sorted by index.
+
+    Raises when the folder is missing, holds no such file, a name has no index or two files
+    share one.
+    """
+    if not folder.is_dir():
+        raise InputFormatError("missing folder", path=folder, field=field)
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes]
+    if not files:
+        raise InputFormatError(f"no {'/'.join(suffixes)} files in folder", path=folder,
+                               field=field)
+    out: dict[int, Path] = {}
+    for p in files:
+        i = frame_index(p)
+        if i is None:
+            raise InputFormatError("file name has no frame index (expected e.g. 000012"
+                                   f"{p.suffix})", path=p, field=field)
+        if i in out:
+            raise InputFormatError(f"two files for frame index {i}: {out[i].name}, {p.name}",
+                                   path=folder, frame=i, field=field)
+        out[i] = p
+    return sorted(out.items())
+
+
+def check_same_indices(lists: dict[str, tuple[Path, list[tuple[int, Path]]]]) -> None:
+    """All frame-file lists must have the same count and the same indices."""
+    items = list(lists.items())
+    field0, (folder0, files0) = items[0]
+    idx0 = [i for i, _ in files0]
+    for field, (folder, files) in items[1:]:
+        idx = [i for i, _ in files]
+        if len(idx) != len(idx0):
+            raise InputFormatError(
+                f"frame counts disagree: {len(idx0)} in {field0} ({folder0}), {len(idx)} in "
+                f"{field}", path=folder, field=field)
+        if idx != idx0:
+            k = next(j for j in range(len(idx)) if idx[j] != idx0[j])
+            raise InputFormatError(
+                f"frame indices disagree with {field0}: {idx[k]} here, {idx0[k]} there",
+                path=folder, frame=idx0[k], field=field)
+
+
+def image_size(path: Path, frame: int, field: str) -> tuple[int, int]:
+    """(width, height) of an image file without decoding its pixels."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return int(im.width), int(im.height)
+    except (OSError, UnidentifiedImageError) as e:
+        raise InputFormatError(f"cannot read image ({e})", path=path, frame=frame,
+                               field=field) from e
+
+
+def read_rgb(path: Path, frame: int, field: str = "rgb",
+             size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from a png/jpg; resized (bilinear) to ``size`` = (w, h) if given."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            if size is not None and im.size != tuple(size):
+                im = im.resize(tuple(size), Image.BILINEAR)
+            return np.asarray(im, dtype=np.uint8).copy()
+    except (OSError, UnidentifiedImageError) as e:
+        raise InputFormatError(f"cannot read image ({e})", path=path, frame=frame,
+                               field=field) from e
+
+
+def read_depth_png_mm(path: Path, frame: int, field: str = "depth") -> np.ndarray:
+    """(H, W) float32 metres from a 16-bit png in millimetres (0 = invalid)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
+                raise InputFormatError(f"depth png must be 16-bit millimetres, got mode "
+                                       f"{im.mode}", path=path, frame=frame, field=field)
+            arr = np.asarray(im)
+    except (OSError, UnidentifiedImageError) as e:
+        raise InputFormatError(f"cannot read depth image ({e})", path=path, frame=frame,
+                               field=field) from e
+    if arr.ndim != 2:
+        raise InputFormatError(f"depth image must be single-channel, got shape {arr.shape}",
+                               path=path, frame=frame, field=field)
+    if np.any(arr < 0):
+        raise InputFormatError("negative depth", path=path, frame=frame, field=field)
+    return (arr.astype(np.float32) / 1000.0).astype(np.float32)
+
+
+def npy_shape(path: Path, frame: int, field: str) -> tuple[int, ...]:
+    """Shape of an .npy array, reading only its header."""
+    try:
+        return tuple(np.load(path, mmap_mode="r", allow_pickle=False).shape)
+    except (OSError, ValueError) as e:
+        raise InputFormatError(f"cannot read .npy ({e})", path=path, frame=frame,
+                               field=field) from e
+
+
+def read_npy(path: Path, frame: int, field: str) -> np.ndarray:
+    """An array from an .npy file (no pickle); a trailing singleton channel is dropped."""
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputFormatError(f"cannot read .npy ({e})", path=path, frame=frame,
+                               field=field) from e
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2:
+        raise InputFormatError(f"expected an (H, W) array, got shape {arr.shape}", path=path,
+                               frame=frame, field=field)
+    return arr
+
+
+def check_depth(depth: np.ndarray, path: Path, frame: int, field: str = "depth") -> np.ndarray:
+    """Depth in metres must be finite and >= 0 (0 = invalid); returns it as float32."""
+    depth = np.asarray(depth, dtype=np.float32)
+    bad_nan = ~np.isfinite(depth)
+    if bad_nan.any():
+        r, c = np.argwhere(bad_nan)[0]
+        raise InputFormatError(f"NaN or infinite depth ({int(bad_nan.sum())} pixels, first at "
+                               f"row {r}, col {c})", path=path, frame=frame, field=field)
+    neg = depth < 0
+    if neg.any():
+        r, c = np.argwhere(neg)[0]
+        raise InputFormatError(f"negative depth ({int(neg.sum())} pixels, first at row {r}, "
+                               f"col {c}: {depth[r, c]:.3f})", path=path, frame=frame,
+                               field=field)
+    return depth
+
+
+def check_shape(arr: np.ndarray, width: int, height: int, path: Path, frame: int,
+                field: str) -> None:
+    if arr.shape[:2] != (height, width):
+        raise InputFormatError(f"image is {arr.shape[1]}x{arr.shape[0]}, the sequence is "
+                               f"{width}x{height}", path=path, frame=frame, field=field)
+
+
+def read_numbers(path: Path, frame: int | None, field: str) -> np.ndarray:
+    """All whitespace-separated numbers of a small text file, as float64."""
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise InputFormatError(f"cannot read file ({e})", path=path, frame=frame,
+                               field=field) from e
+    try:
+        return np.array([float(t) for t in text.split()], dtype=np.float64)
+    except ValueError as e:
+        raise InputFormatError(f"not a list of numbers ({e})", path=path, frame=frame,
+                               field=field) from e
