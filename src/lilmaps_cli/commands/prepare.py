@@ -1,0 +1,111 @@
+"""``lilmaps prepare SOURCE -o scene.h5``: a scene -> the prepared dataset (GT + frames)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from ..errors import LilmapsError
+from .common import guarded, out, progress_task
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """``"640x480"`` -> ``(640, 480)``."""
+    parts = text.lower().replace(" ", "").split("x")
+    try:
+        w, h = (int(p) for p in parts)
+    except ValueError:
+        raise LilmapsError(f"--resolution must be WIDTHxHEIGHT like 640x480, got {text!r}",
+                           field="resolution") from None
+    if w <= 0 or h <= 0 or w > 8192 or h > 8192:
+        raise LilmapsError(f"--resolution must be within 1x1..8192x8192, got {text!r}",
+                           field="resolution")
+    return w, h
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """``"540,540,540,360"`` -> ``(fx, fy, cx, cy)``."""
+    try:
+        vals = tuple(float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
+        raise LilmapsError(f"--intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {text!r}",
+                           field="intrinsics")
+    return vals  # type: ignore[return-value]
+
+
+def _summary_table(summary: Any) -> Any:
+    from rich.table import Table
+
+    t = Table(title="Prepared dataset", show_header=False, title_justify="left")
+    t.add_column("what", style="bold")
+    t.add_column("value")
+    t.add_row("source", summary.source)
+    t.add_row("frames", f"{summary.frames} at {summary.width}x{summary.height}")
+    t.add_row("frames/s", f"{summary.fps:.2f}")
+    t.add_row("GT points", f"{summary.n_gt_points:,}")
+    t.add_row("labels", f"{len(summary.labels)}: {', '.join(summary.labels)}")
+    t.add_row("text encoder", f"{summary.text_encoder} ({summary.embedding_dim}-D)")
+    t.add_row("wall time", f"{summary.seconds:.1f} s")
+    t.add_row("file", str(summary.path))
+    return t
+
+
+@guarded
+def prepare_command(
+    source: str = typer.Argument(..., help="synthetic[:NAME] (apartment, studio, large-house, "
+                                 "random, random-N), vlmaps:DIR, scannet:DIR or mesh:PATH."),
+    output: Path = typer.Option(..., "-o", "--out", help="Dataset file (.h5) to write."),
+    seed: int = typer.Option(0, help="Random seed (trajectory, GT sampling, semantic noise; "
+                             "the layout of synthetic:random)."),
+    frames: int | None = typer.Option(None, help="Number of frames [synthetic: 300; real "
+                                      "datasets: all]."),
+    resolution: str = typer.Option("640x480", help="Rendered image size WIDTHxHEIGHT."),
+    hfov: float = typer.Option(90.0, help="Horizontal field of view of rendered frames (deg)."),
+    text_encoder: str = typer.Option("minilm", help="minilm | table:PATH.npz | "
+                                     "openclip:ARCH:WEIGHTS."),
+    prompt: str = typer.Option("{}", help='Prompt template, e.g. "a {} in a scene".'),
+    density: float = typer.Option(2500.0, help="Ground-truth points per m^2."),
+    sem_noise: float = typer.Option(0.1, help="Synthetic: fraction of object-edge pixels "
+                                    "with a wrong label (0 disables)."),
+    render: bool = typer.Option(False, "--render", help="scannet without exported frames: "
+                                "render a trajectory from the mesh."),
+    no_rgb: bool = typer.Option(False, "--no-rgb", help="Do not store RGB images."),
+    mesh: Path | None = typer.Option(None, "--mesh", help="vlmaps: the Matterport3D "
+                                     "house_segmentations/<scene>.ply."),
+    category_mapping: Path | None = typer.Option(None, "--category-mapping",
+                                                 help="vlmaps: Matterport3D "
+                                                 "category_mapping.tsv."),
+    intrinsics: str | None = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy "
+                                          "(overrides --hfov)."),
+    label_names: Path | None = typer.Option(None, "--label-names", help="mesh: names file, "
+                                            "one label name per line (line i = id i)."),
+    scannet20: bool = typer.Option(False, "--scannet20", help="scannet: keep only the "
+                                   "ScanNet20 benchmark classes."),
+) -> None:
+    """Prepare a scene: ground-truth points, RGB-D(-S) frames and label embeddings."""
+    from ..config import PrepareOptions
+    from ..datasets.prepare import prepare_dataset
+
+    width, height = parse_resolution(resolution)
+    extra: dict[str, Any] = {}
+    if mesh is not None:
+        extra["mesh"] = str(mesh)
+    if category_mapping is not None:
+        extra["category_mapping"] = str(category_mapping)
+    if intrinsics is not None:
+        extra["intrinsics"] = parse_intrinsics(intrinsics)
+    if label_names is not None:
+        extra["label_names"] = str(label_names)
+    if scannet20:
+        extra["scannet20"] = True
+    opts = PrepareOptions(seed=seed, frames=frames, width=width, height=height, hfov_deg=hfov,
+                          text_encoder=text_encoder, prompt=prompt, density=density,
+                          sem_noise=sem_noise, render=render, with_rgb=not no_rgb,
+                          extra=extra)
+    with progress_task("preparing", unit="frames") as on_progress:
+        summary = prepare_dataset(source, output, opts, on_progress=on_progress)
+    out.print(_summary_table(summary))

@@ -1,0 +1,166 @@
+"""``prepare``: a scene source -> the prepared dataset h5 (GT points, frames, label embeddings).
+
+``prepare_dataset(spec, out, opts)`` parses the source spec (``synthetic[:NAME]``,
+``vlmaps:DIR``, ``scannet:DIR``, ``mesh:PATH``), gets a :class:`SceneSource` from its
+reader, embeds the label names with the text encoder ``opts.text_encoder`` (prompt
+``opts.prompt``), and streams the frames into :class:`DatasetWriter`, which writes to a
+temporary file renamed into place at the end: an interrupted or failed prepare leaves no
+file under the output name (and an older file there untouched).
+
+Label names are stored in natural text form (``"tv monitor"``, not ``tv_monitor``) so that
+queries by name find them; the names a reader gave, when different, are kept in
+``extra["source_label_names"]``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import PrepareOptions
+from ..errors import InputFormatError, LilmapsError
+from ..labels import natural_name
+from ..progress import ProgressCallback, report
+from .source import SceneSource
+from .store import DatasetHeader, DatasetWriter
+
+SCHEMES = ("synthetic", "vlmaps", "scannet", "mesh")
+SPEC_HELP = "synthetic[:NAME], vlmaps:DIR, scannet:DIR, mesh:PATH"
+
+
+@dataclass
+class PrepareSummary:
+    path: Path
+    source: str
+    frames: int
+    width: int
+    height: int
+    n_gt_points: int
+    labels: list[str]
+    seconds: float
+    text_encoder: str = ""
+    embedding_dim: int = 0
+    fps: float = 0.0  # frames per second of rendering/reading + writing
+
+
+def parse_source_spec(spec: str) -> tuple[str, str | None]:
+    """``"vlmaps:/data/x"`` -> ``("vlmaps", "/data/x")``; ``"synthetic"`` -> (..., None)."""
+    spec = spec.strip()
+    scheme, sep, arg = spec.partition(":")
+    scheme = scheme.lower()
+    if scheme not in SCHEMES:
+        raise LilmapsError(f"unknown source {spec!r} (expected {SPEC_HELP})")
+    if scheme == "synthetic":
+        return scheme, (arg or None)
+    if not sep or not arg:
+        raise LilmapsError(f"source {scheme!r} needs a path: {scheme}:"
+                           f"{'PATH' if scheme == 'mesh' else 'DIR'}")
+    return scheme, arg
+
+
+def load_source(spec: str, opts: PrepareOptions) -> SceneSource:
+    """The :class:`SceneSource` named by ``spec`` (readers imported on demand)."""
+    scheme, arg = parse_source_spec(spec)
+    if scheme == "synthetic":
+        from .synthetic import load_synthetic_source
+
+        return load_synthetic_source(arg, opts)
+    assert arg is not None
+    if scheme == "vlmaps":
+        from .vlmaps import load_vlmaps_source
+
+        return load_vlmaps_source(Path(arg), opts)
+    if scheme == "scannet":
+        from .scannet import load_scannet_source
+
+        return load_scannet_source(Path(arg), opts)
+    from .meshsource import load_mesh_source
+
+    return load_mesh_source(Path(arg), opts)
+
+
+def make_encoder(spec: str, prompt: str):
+    """The text encoder (a seam for tests; imports the encoders on demand)."""
+    from ..encoders.text import make_text_encoder
+
+    return make_text_encoder(spec, prompt)
+
+
+def _check_source(src: SceneSource) -> None:
+    k = len(src.label_names)
+    if k == 0:
+        raise InputFormatError("the source has no labels", path=src.spec, field="labels")
+    if len(src.gt_points) == 0:
+        raise InputFormatError("the source has no ground-truth points", path=src.spec,
+                               field="gt/points")
+    if len(src.gt_points) != len(src.gt_labels):
+        raise InputFormatError("ground-truth points and labels differ in number",
+                               path=src.spec, field="gt/labels")
+    if len(src.gt_labels) and int(np.max(src.gt_labels)) >= k:
+        raise InputFormatError(f"ground-truth label {int(np.max(src.gt_labels))} is out of "
+                               f"range for {k} labels", path=src.spec, field="gt/labels")
+    if src.n_frames <= 0:
+        raise InputFormatError("the source has no frames", path=src.spec, field="frames")
+
+
+def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions,
+                    on_progress: ProgressCallback | None = None) -> PrepareSummary:
+    """Prepare ``source_spec`` into the dataset file ``out_path`` (atomically)."""
+    t0 = time.perf_counter()
+    out_path = Path(out_path)
+    parse_source_spec(source_spec)  # bad specs fail before any work
+    encoder = make_encoder(opts.text_encoder, opts.prompt)
+    src = load_source(source_spec, opts)
+    _check_source(src)
+    names = [natural_name(n) for n in src.label_names]
+    if len(set(names)) != len(names):
+        raise InputFormatError("label names are not unique after normalisation: "
+                               f"{names}", path=src.spec, field="labels")
+    emb = np.asarray(encoder.encode(names), np.float32)
+    if emb.shape != (len(names), encoder.dim):
+        raise LilmapsError(f"text encoder {encoder.spec!r} returned {emb.shape} embeddings "
+                           f"for {len(names)} labels")
+    extra = dict(src.extra)
+    if names != list(src.label_names):
+        extra["source_label_names"] = list(src.label_names)
+    extra["text_encoder_dim"] = int(encoder.dim)
+    extra["frames"] = int(src.n_frames)
+    header = DatasetHeader(
+        source=src.spec, label_names=names, label_embeddings=emb, gt_points=src.gt_points,
+        gt_labels=src.gt_labels, intrinsics=np.asarray(src.intrinsics, np.float64),
+        width=int(src.width), height=int(src.height), text_encoder=encoder.spec,
+        prompt=encoder.prompt, extra=extra)
+    with_rgb = bool(src.has_rgb and opts.with_rgb)
+    count = 0
+    t_frames = time.perf_counter()
+    with DatasetWriter(out_path, header, src.n_frames, with_semantic=src.has_semantic,
+                       with_rgb=with_rgb) as writer:
+        for frame in src.frames():
+            _check_frame(frame, src, count)
+            writer.add_frame(frame)
+            count += 1
+            elapsed = time.perf_counter() - t_frames
+            report(on_progress, count, src.n_frames, fps=count / max(elapsed, 1e-9))
+        if count != src.n_frames:
+            raise InputFormatError(f"the source yielded {count} frames, announced "
+                                   f"{src.n_frames}", path=src.spec, field="frames")
+    seconds = time.perf_counter() - t0
+    return PrepareSummary(
+        path=out_path, source=src.spec, frames=count, width=int(src.width),
+        height=int(src.height), n_gt_points=int(len(src.gt_points)), labels=names,
+        seconds=seconds, text_encoder=encoder.spec, embedding_dim=int(encoder.dim),
+        fps=count / max(time.perf_counter() - t_frames, 1e-9))
+
+
+def _check_frame(frame, src: SceneSource, k: int) -> None:
+    if k >= src.n_frames:
+        raise InputFormatError(f"the source yielded more than the {src.n_frames} frames it "
+                               "announced", path=src.spec, frame=k, field="frames")
+    if frame.depth.shape != (src.height, src.width):
+        raise InputFormatError(f"depth is {frame.depth.shape[1]}x{frame.depth.shape[0]}, "
+                               f"expected {src.width}x{src.height}", path=src.spec, frame=k,
+                               field="depth")
+

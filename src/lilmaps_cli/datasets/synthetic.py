@@ -1,0 +1,116 @@
+"""``synthetic[:NAME]``: the built-in procedural apartments as a :class:`SceneSource`.
+
+NAME is a preset (``apartment`` — the default —, ``studio``, ``large-house``), ``random``
+(a random layout drawn from ``--seed``) or ``random-N`` (the random layout number N).
+Presets are fixed layouts: ``--seed`` varies only the trajectory (waypoint jitter, turn
+directions), the ground-truth sampling and the semantic noise, so runs with different seeds
+map the same apartment.
+
+Frames are ray-cast lazily along a collision-free tour of every room at 1.5 m camera
+height (:mod:`lilmaps_cli.scenes.trajectory`); the stored semantic images carry the
+simulator's edge errors (:mod:`lilmaps_cli.scenes.semnoise`, ``--sem-noise``, default 0.1)
+while depth, RGB and the ground-truth points are exact. Labels are the mpcat40 classes that
+occur, in mpcat40 order, named in natural text (``"tv monitor"``); the raw mpcat40 names and
+indices go into the dataset's ``extra``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from ..config import PrepareOptions
+from ..errors import LilmapsError
+from ..geometry import intrinsics_from_hfov
+from ..scenes.apartment import PRESET_NAMES, SyntheticScene, build_apartment
+from .source import SceneSource
+from .store import Frame
+
+DEFAULT_FRAMES = 300
+CAMERA_HEIGHT = 1.5
+
+
+def camera_matrix(opts: PrepareOptions) -> np.ndarray:
+    """``opts.extra["intrinsics"]`` (fx, fy, cx, cy) if given, else ``opts.hfov_deg``."""
+    given = opts.extra.get("intrinsics")
+    if given is None:
+        if not 1.0 <= opts.hfov_deg <= 179.0:
+            raise LilmapsError(f"--hfov must be within 1..179 degrees, got {opts.hfov_deg}",
+                               field="hfov")
+        return intrinsics_from_hfov(opts.width, opts.height, opts.hfov_deg)
+    vals = [float(v) for v in (given.split(",") if isinstance(given, str) else given)]
+    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
+        raise LilmapsError(f"intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {given}",
+                           field="intrinsics")
+    fx, fy, cx, cy = vals
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def check_options(opts: PrepareOptions) -> None:
+    if opts.width <= 0 or opts.height <= 0:
+        raise LilmapsError(f"resolution must be positive, got {opts.width}x{opts.height}",
+                           field="resolution")
+    if opts.frames is not None and opts.frames <= 0:
+        raise LilmapsError(f"--frames must be positive, got {opts.frames}", field="frames")
+    if not opts.density > 0:
+        raise LilmapsError(f"--density must be positive, got {opts.density}", field="density")
+    if not 0.0 <= opts.sem_noise <= 1.0:
+        raise LilmapsError(f"--sem-noise must be within 0..1, got {opts.sem_noise}",
+                           field="sem_noise")
+
+
+def synthetic_scene(name: str | None, seed: int) -> SyntheticScene:
+    try:
+        return build_apartment(name, seed)
+    except (KeyError, ValueError):
+        raise LilmapsError(f"unknown synthetic scene {name!r} (expected one of "
+                           f"{', '.join(PRESET_NAMES)}, random-N)") from None
+
+
+def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource:
+    """The synthetic scene ``name`` (None = ``apartment``) rendered with ``opts``."""
+    from ..scenes.render import MeshRenderer
+    from ..scenes.sampling import sample_surface_points
+    from ..scenes.semnoise import add_semantic_noise
+    from ..scenes.trajectory import generate_trajectory
+
+    check_options(opts)
+    scene = synthetic_scene(name, opts.seed)
+    n = int(opts.frames) if opts.frames is not None else DEFAULT_FRAMES
+    height = float(opts.extra.get("camera_height", CAMERA_HEIGHT))
+    intr = camera_matrix(opts)
+    poses = generate_trajectory(scene.mesh, n, opts.seed, camera_height=height,
+                                waypoints=np.array([r.viewpoint for r in scene.rooms]),
+                                start=scene.start)
+    points, labels = sample_surface_points(scene.mesh, opts.density, opts.seed)
+    mesh, width, hgt, with_rgb = scene.mesh, opts.width, opts.height, opts.with_rgb
+    noise, seed = float(opts.sem_noise), int(opts.seed)
+
+    def frames() -> Iterator[Frame]:
+        renderer = MeshRenderer(mesh)
+        for k, pose in enumerate(poses):
+            view = renderer.render(pose, intr, width, hgt, with_rgb=with_rgb)
+            sem = add_semantic_noise(view.semantic, view.depth, noise, seed, k)
+            yield Frame(index=k, pose=pose, depth=view.depth, semantic=sem,
+                        rgb=view.rgb if with_rgb else None)
+
+    extra = {
+        "reader": "synthetic",
+        "scene": scene.name,
+        "layout_seed": scene.layout_seed,
+        "seed": seed,
+        "label_source": "mpcat40",
+        "mpcat40_names": scene.mpcat40_names,
+        "mpcat40_ids": scene.mpcat40_ids,
+        "sem_noise": noise,
+        "density": float(opts.density),
+        "camera_height": height,
+        "rooms": [{"name": r.name, "kind": r.kind, "lo": r.lo.round(3).tolist(),
+                   "hi": r.hi.round(3).tolist()} for r in scene.rooms],
+        "mesh_faces": mesh.n_faces,
+    }
+    return SceneSource(
+        spec=f"synthetic:{scene.name}", label_names=list(mesh.label_names),
+        gt_points=points, gt_labels=labels, intrinsics=intr, width=width, height=hgt,
+        n_frames=len(poses), frames=frames, has_semantic=True, has_rgb=with_rgb, extra=extra)

@@ -1,0 +1,226 @@
+"""``prepare``: synthetic scenes end to end into the dataset store; atomic; the CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from lilmaps_cli.cli import app
+from lilmaps_cli.config import PrepareOptions
+from lilmaps_cli.datasets import prepare as prep
+from lilmaps_cli.datasets.store import open_dataset
+from lilmaps_cli.errors import LilmapsError
+from lilmaps_cli.geometry import is_rigid
+from lilmaps_cli.labels import natural_name
+from lilmaps_cli.scenes.apartment import build_apartment
+from lilmaps_cli.scenes.semnoise import boundary_mask
+
+TINY = PrepareOptions(frames=5, width=48, height=36, density=150.0)
+
+
+class HashEncoder:
+    """A deterministic stand-in text encoder: 8-D vectors from a hash of the prompted text."""
+
+    spec = "hash"
+    dim = 8
+
+    def __init__(self, prompt: str = "{}") -> None:
+        self.prompt = prompt
+
+    def encode(self, texts: list[str]) -> np.ndarray:
+        rows = []
+        for t in texts:
+            h = hashlib.sha256(self.prompt.format(t).encode()).digest()
+            rows.append(np.frombuffer(h[:32], np.uint8)[:8].astype(np.float32) - 127.5)
+        x = np.array(rows, np.float32).reshape(-1, 8)
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+@pytest.fixture
+def hash_encoder(monkeypatch):
+    monkeypatch.setattr(prep, "make_encoder", lambda spec, prompt: HashEncoder(prompt))
+
+
+@pytest.fixture(scope="module")
+def studio_table(tmp_path_factory) -> Path:
+    """A text-encoder table (real ``table:`` format) holding the studio's label names."""
+    names = build_apartment("studio").mesh.label_names
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(len(names), 16)).astype(np.float32)
+    path = tmp_path_factory.mktemp("table") / "studio.npz"
+    np.savez(path, labels=np.array(names), embeddings=emb)
+    return path
+
+
+def test_prepare_studio_end_to_end(tmp_path, hash_encoder):
+    out = tmp_path / "studio.h5"
+    seen = []
+    summary = prep.prepare_dataset("synthetic:studio", out, replace(TINY, prompt="a {} here"),
+                                   on_progress=lambda d, t, s: seen.append((d, t)))
+    assert seen == [(i, 5) for i in range(1, 6)]
+    assert summary.frames == 5 and (summary.width, summary.height) == (48, 36)
+    assert summary.source == "synthetic:studio" and summary.path == out
+    with open_dataset(out) as ds:
+        assert ds.source == "synthetic:studio" and ds.n_frames == 5
+        assert (ds.width, ds.height) == (48, 36)
+        assert ds.text_encoder == "hash" and ds.prompt == "a {} here"
+        mp = ds.extra["mpcat40_names"]
+        assert ds.label_names == [natural_name(n) for n in mp] == summary.labels
+        assert all("_" not in n for n in ds.label_names) and len(ds.label_names) >= 20
+        assert ds.extra["label_source"] == "mpcat40" and ds.extra["sem_noise"] == 0.1
+        np.testing.assert_allclose(ds.label_embeddings, HashEncoder("a {} here").encode(
+            ds.label_names), rtol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(ds.label_embeddings, axis=1), 1.0, rtol=1e-5)
+        area = build_apartment("studio").mesh.face_areas().sum()
+        assert len(ds.gt_points) == pytest.approx(area * 150.0, abs=2)
+        assert ds.gt_labels.min() >= 0 and ds.gt_labels.max() < len(ds.label_names)
+        assert ds.has_rgb and ds.has_semantic
+        for fr in ds.frames():
+            assert is_rigid(fr.pose) and fr.pose[2, 3] == pytest.approx(1.5)
+            assert fr.depth.shape == (36, 48) and (fr.depth > 0).mean() > 0.99
+            assert fr.semantic.min() >= -1 and fr.semantic.max() < len(ds.label_names)
+            assert fr.rgb.shape == (36, 48, 3) and fr.rgb.max() > 0
+
+
+def test_semantic_noise_only_on_edges(tmp_path, hash_encoder):
+    clean, noisy = tmp_path / "clean.h5", tmp_path / "noisy.h5"
+    prep.prepare_dataset("synthetic:studio", clean, replace(TINY, sem_noise=0.0, frames=3))
+    prep.prepare_dataset("synthetic:studio", noisy, replace(TINY, sem_noise=0.5, frames=3))
+    with open_dataset(clean) as a, open_dataset(noisy) as b:
+        assert b.extra["sem_noise"] == 0.5
+        changed = 0
+        for fa, fb in zip(a.frames(), b.frames(), strict=True):
+            np.testing.assert_array_equal(fa.depth, fb.depth)
+            diff = fa.semantic != fb.semantic
+            assert not (diff & ~boundary_mask(fa.semantic, 1)).any()
+            changed += int(diff.sum())
+        assert changed > 0
+
+
+def test_table_encoder_and_no_rgb(tmp_path, studio_table):
+    out = tmp_path / "t.h5"
+    opts = replace(TINY, frames=2, text_encoder=f"table:{studio_table}", with_rgb=False)
+    summary = prep.prepare_dataset("synthetic:studio", out, opts)
+    with open_dataset(out) as ds:
+        assert ds.text_encoder.startswith("table:") and ds.embedding_dim == 16
+        assert not ds.has_rgb and ds.n_frames == 2
+    assert summary.embedding_dim == 16
+
+
+class Boom(RuntimeError):
+    pass
+
+
+def _listing(folder: Path) -> list[str]:
+    return sorted(os.listdir(folder))
+
+
+def test_interrupted_prepare_leaves_no_file(tmp_path, monkeypatch, hash_encoder):
+    out = tmp_path / "scene.h5"
+    real = prep.load_source
+
+    def failing_source(spec, opts):
+        src = real(spec, opts)
+        frames = src.frames
+
+        def broken():
+            for k, fr in enumerate(frames()):
+                if k == 2:
+                    raise Boom("renderer died")
+                yield fr
+
+        return replace(src, frames=broken)
+
+    monkeypatch.setattr(prep, "load_source", failing_source)
+    with pytest.raises(Boom):
+        prep.prepare_dataset("synthetic:studio", out, TINY)
+    assert _listing(tmp_path) == []
+    # an existing file under the output name survives an interrupted rewrite untouched
+    out.write_bytes(b"old contents")
+    with pytest.raises(Boom):
+        prep.prepare_dataset("synthetic:studio", out, TINY)
+    assert out.read_bytes() == b"old contents" and _listing(tmp_path) == ["scene.h5"]
+
+
+def test_ctrl_c_during_prepare_leaves_no_file(tmp_path, hash_encoder):
+    def interrupt(done, total, stats):
+        if done == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        prep.prepare_dataset("synthetic:studio", tmp_path / "x.h5", TINY, on_progress=interrupt)
+    assert _listing(tmp_path) == []
+
+
+def test_source_specs():
+    assert prep.parse_source_spec("synthetic") == ("synthetic", None)
+    assert prep.parse_source_spec("synthetic:large-house") == ("synthetic", "large-house")
+    assert prep.parse_source_spec("vlmaps:/data/seq_1") == ("vlmaps", "/data/seq_1")
+    assert prep.parse_source_spec("mesh:a:b.ply") == ("mesh", "a:b.ply")
+    with pytest.raises(LilmapsError, match=r"synthetic\[:NAME\], vlmaps:DIR, scannet:DIR, mesh:PATH"):
+        prep.parse_source_spec("habitat:/x")
+    with pytest.raises(LilmapsError, match="needs a path"):
+        prep.parse_source_spec("scannet")
+    with pytest.raises(LilmapsError, match="unknown synthetic scene"):
+        prep.load_source("synthetic:castle", TINY)
+    with pytest.raises(LilmapsError, match="sem-noise"):
+        prep.load_source("synthetic", replace(TINY, sem_noise=1.5))
+    with pytest.raises(LilmapsError, match="frames"):
+        prep.load_source("synthetic", replace(TINY, frames=0))
+
+
+runner = CliRunner()
+
+
+def test_cli_prepare_writes_a_dataset(tmp_path, studio_table):
+    out = tmp_path / "cli.h5"
+    res = runner.invoke(app, ["prepare", "synthetic:studio", "-o", str(out), "--frames", "2",
+                              "--resolution", "32x24", "--density", "100", "--seed", "3",
+                              "--text-encoder", f"table:{studio_table}", "--no-rgb"])
+    assert res.exit_code == 0, res.output
+    assert "Prepared dataset" in res.output
+    with open_dataset(out) as ds:
+        assert ds.n_frames == 2 and (ds.width, ds.height) == (32, 24) and not ds.has_rgb
+        assert ds.extra["seed"] == 3
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--resolution", "640-480"], "resolution"),
+    (["--resolution", "0x10"], "resolution"),
+    (["--intrinsics", "1,2,3"], "intrinsics"),
+    (["--sem-noise", "2"], "sem-noise"),
+])
+def test_cli_bad_input_is_one_line(tmp_path, args, message, monkeypatch):
+    monkeypatch.setattr(prep, "make_encoder", lambda spec, prompt: HashEncoder(prompt))
+    res = runner.invoke(app, ["prepare", "synthetic", "-o", str(tmp_path / "x.h5"), *args])
+    assert res.exit_code == 2
+    assert message in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_cli_passes_reader_options(tmp_path, monkeypatch):
+    captured = {}
+
+    def fake_prepare(source, out, opts, on_progress=None):
+        captured.update(source=source, out=out, opts=opts)
+        return prep.PrepareSummary(Path(out), source, 1, 8, 6, 10, ["a"], 0.1, "hash", 8, 1.0)
+
+    monkeypatch.setattr(prep, "prepare_dataset", fake_prepare)
+    res = runner.invoke(app, ["prepare", "vlmaps:/data/seq", "-o", str(tmp_path / "v.h5"),
+                              "--mesh", "/m/house.ply", "--category-mapping", "/m/cm.tsv",
+                              "--intrinsics", "540,540,540,360", "--label-names", "/m/n.txt",
+                              "--scannet20", "--render", "--hfov", "70", "--prompt", "a {}"])
+    assert res.exit_code == 0, res.output
+    opts = captured["opts"]
+    assert captured["source"] == "vlmaps:/data/seq"
+    assert opts.extra == {"mesh": "/m/house.ply", "category_mapping": "/m/cm.tsv",
+                          "intrinsics": (540.0, 540.0, 540.0, 360.0),
+                          "label_names": "/m/n.txt", "scannet20": True}
+    assert opts.render and opts.hfov_deg == 70.0 and opts.prompt == "a {}"
+    assert (opts.width, opts.height) == (640, 480) and opts.with_rgb
