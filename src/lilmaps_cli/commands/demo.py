@@ -1,0 +1,185 @@
+"""``lilmaps demo``: the whole story on a built-in apartment, in minutes.
+
+Prepares the synthetic apartment (fewer, smaller frames than the paper's) and keeps the GT
+points its frames observe (:mod:`lilmaps_cli.evaluation.observed`: a synthetic mesh has
+surfaces no camera sees, a scanned dataset like the paper's Matterport3D has not), runs a
+reduced ablation (every row of the paper's tables, the tau sweep and the cost table, with fewer
+frames and iterations), prints the tables, checks the expected results, writes the plots
+and a query example, and says where everything is. ``--full`` runs the paper's settings
+(300 frames of 640x480, 100 mapping and decoder iterations per frame). Rerunning the same
+command reuses what is already done (the scene and every finished cell).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from ..errors import LilmapsError
+from .common import console, guarded, out
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """How big the demo is: the scene and the ablation's iteration counts."""
+
+    name: str
+    frames: int | None  # None: the source's own count (300)
+    width: int
+    height: int
+    density: float  # GT points per m^2
+    map_iters: int | None  # None: the paper's defaults (MappingConfig)
+    decoder_iters: int | None
+    pixel_stride: int | None  # None: MappingConfig's default (2)
+    taus: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1)
+    other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")
+    sweep_counts_only: bool = True
+
+
+#: the default demo (sizes measured on the 2-core development machine, see README)
+REDUCED = DemoSize(name="reduced", frames=24, width=160, height=120, density=400.0,
+                   map_iters=30, decoder_iters=50, pixel_stride=1)
+#: a smoke run (the end-to-end test)
+QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
+                 map_iters=16, decoder_iters=40, pixel_stride=1, taus=(0.01, 0.02, 0.05),
+                 other_vocabularies=("nuscenes16",))
+#: the paper's settings (300 frames of 640x480, 100 iterations): hours on a CPU
+FULL = DemoSize(name="full", frames=None, width=640, height=480, density=2500.0,
+                map_iters=None, decoder_iters=None, pixel_stride=None, sweep_counts_only=False)
+
+QUERY_TEXT = "a sofa"
+
+
+def demo_grid_options(size: DemoSize, *, device: str = "auto", seed: int = 0) -> Any:
+    from ..config import InputConfig, MappingConfig
+    from ..evaluation.ablation import GridOptions
+
+    base = MappingConfig()
+    if size.pixel_stride is not None:
+        base.inputs = InputConfig(pixel_stride=size.pixel_stride)
+    return GridOptions(taus=size.taus, map_iters=size.map_iters,
+                       decoder_iters=size.decoder_iters, device=device, seed=seed,
+                       sweep_counts_only=size.sweep_counts_only,
+                       other_vocabularies=size.other_vocabularies, base=base)
+
+
+def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
+    """The apartment under ``outdir`` with its GT restricted to what the frames observe
+    (named by its size; reused when it is there)."""
+    from ..config import PrepareOptions
+    from ..datasets.prepare import prepare_dataset
+    from ..evaluation.observed import restrict_gt_to_observed
+    from .common import progress_task
+
+    folder = outdir / f"scene_{size.name}_s{seed}"
+    raw, observed = folder / "apartment_raw.h5", folder / "apartment.h5"
+    if observed.exists():
+        console.print(f"scene: reusing {observed}", highlight=False)
+        return observed
+    if not raw.exists():
+        opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width,
+                              height=size.height, density=size.density)
+        with progress_task("preparing the apartment", unit="frames") as on_progress:
+            summary = prepare_dataset("synthetic:apartment", raw, opts, on_progress=on_progress)
+        console.print(f"scene: {summary.frames} frames {summary.width}x{summary.height}, "
+                      f"{summary.n_gt_points} GT points, {len(summary.labels)} labels, "
+                      f"{summary.seconds:.1f} s", highlight=False)
+    with progress_task("keeping the GT the frames observe", unit="frames") as on_progress:
+        kept, total = restrict_gt_to_observed(raw, observed, on_progress=on_progress)
+    console.print(f"scene: {kept} of {total} GT points ({100 * kept / max(1, total):.0f} %) "
+                  f"are observed by the frames -> {observed}", highlight=False)
+    return observed
+
+
+def _query_map(grid: Any, results: dict[str, Any]) -> tuple[str, Path] | None:
+    """The map the query example runs on: LiLMaps_SEM (realistic input), else LiLMaps_GT."""
+    for label in ("LiLMaps_SEM", "LiLMaps_GT", "LiLMaps_ENC"):
+        for r in grid.rows_of("quality"):
+            if r.label == label and r.cell_id in results:
+                return label, Path(results[r.cell_id].map_file)
+    return None
+
+
+@guarded
+def demo_command(
+    outdir: Path = typer.Option(Path("lilmaps-demo"), "-o", "--out",
+                                help="Where the scene, maps, tables and plots go."),
+    full: bool = typer.Option(False, "--full",
+                              help="The paper's settings (300 frames 640x480, 100 iterations)"
+                              ": hours on a CPU."),
+    quick: bool = typer.Option(False, "--quick",
+                               help="A smaller smoke run (16 frames, 10 iterations)."),
+    jobs: int = typer.Option(2, "--jobs", "-j", min=1,
+                             help="Local worker processes (each with cores/jobs threads)."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the scene and the runs."),
+) -> None:
+    """Prepare a built-in apartment, run a reduced ablation (every row of the paper's
+    tables), print the tables, write the plots and a query example."""
+    import time
+
+    from ..evaluation.report import expected_checks
+    from ..query import run_query
+    from .evaluate import run_ablation_cli
+
+    t0 = time.perf_counter()
+    if full and quick:
+        raise LilmapsError("--full and --quick exclude each other")
+    size = FULL if full else QUICK if quick else REDUCED
+    outdir.mkdir(parents=True, exist_ok=True)
+    scene = prepare_demo_scene(outdir, size, seed=seed)
+    results_dir = outdir / f"ablation_{size.name}_s{seed}"
+    grid, outcome, report = run_ablation_cli([scene], results_dir,
+                                             demo_grid_options(size, device=device, seed=seed),
+                                             jobs=jobs)
+    checks = expected_checks(grid, outcome.results)
+    from rich.table import Table
+
+    table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
+                  title_justify="left")
+    for col in ("check", "result", "numbers"):
+        table.add_column(col)
+    for c in checks:
+        table.add_row(c.name, "[green]pass[/]" if c.passed else "[red]FAIL[/]", c.detail)
+    out.print(table)
+
+    query_files: list[Path] = []
+    picked = _query_map(grid, outcome.results)
+    if picked is not None:
+        label, rel = picked
+        stem = "query_" + QUERY_TEXT.split()[-1]
+        ply, png = outdir / f"{stem}.ply", outdir / f"{stem}.png"
+        try:
+            with console.status(f"querying the {label} map for {QUERY_TEXT!r}"):
+                res = run_query(results_dir / rel, QUERY_TEXT, ply, png=png)
+        except LilmapsError as e:
+            console.print(f"[yellow]query example skipped:[/] {e}", highlight=False)
+        else:
+            query_files = [ply, png]
+            best = res.clusters[0] if res.clusters else None
+            where = ("" if best is None else " best cluster at "
+                     + ", ".join(f"{v:.2f}" for v in best.centroid) + " m")
+            console.print(f"query {QUERY_TEXT!r} on {label}: {res.n_top} of {res.n_points} "
+                          f"points in red;{where}", highlight=False)
+    minutes = (time.perf_counter() - t0) / 60
+    console.print(f"\n[bold]demo finished in {minutes:.1f} min.[/] Everything is under "
+                  f"{outdir}/:", highlight=False)
+    lines = [("scene", scene), ("report (all tables)", report.files.get("report.md")),
+             ("results (long CSV)", report.files.get("results.csv")),
+             ("LaTeX tables", report.files.get("tables.tex")),
+             ("tau-sweep plot", report.files.get("tau_sweep.png")),
+             ("F1 per class", report.files.get("f1_per_class.png")),
+             ("maps and per-cell results", results_dir / "cells")]
+    lines += [("query example", p) for p in query_files]
+    for what, path in lines:
+        if path is not None:
+            console.print(f"  {what:<26} {path}", highlight=False)
+    console.print(f"  try: lilmaps query {results_dir / rel if picked else 'MAP.h5'} "
+                  f"\"a place to sleep\" -o bed.ply --png bed.png", highlight=False)
+    failed = [c for c in checks if not c.passed]
+    if failed:
+        console.print(f"[yellow]{len(failed)} expected result(s) not reached at this size: "
+                      "see the table above (reported, not tuned away).[/]", highlight=False)

@@ -1,0 +1,292 @@
+"""``lilmaps eval``: one map against its dataset, or ``--ablation`` over scenes."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from ..errors import LilmapsError
+from .common import console, guarded, out
+
+# ablation-only options: (parameter name, flag) — refused without --ablation
+_ABLATION_ONLY = (("outdir", "-o/--out"), ("quick", "--quick"), ("jobs", "--jobs"),
+                  ("executor", "--executor"), ("ray_address", "--ray-address"),
+                  ("ray_num_cpus", "--ray-num-cpus"), ("ray_num_gpus", "--ray-num-gpus"),
+                  ("taus", "--taus"), ("max_frames", "--max-frames"),
+                  ("map_iters", "--map-iters"), ("decoder_iters", "--decoder-iters"),
+                  ("device", "--device"), ("seed", "--seed"), ("other_labels", "--other-labels"),
+                  ("encoder", "--encoder"), ("sweep_counts_only", "--sweep-counts-only"))
+
+
+@guarded
+def eval_command(
+    paths: list[Path] | None = typer.Argument(
+        None, help="MAP.h5 to evaluate; with --ablation: the prepared scenes SCENE.h5 ...",
+        show_default=False),
+    dataset: Path | None = typer.Option(None, "--dataset", "-d",
+                                        help="Prepared dataset the map was built from."),
+    json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
+    labels: str | None = typer.Option(
+        None, "--labels", help="Evaluate on these label names only (comma-separated)."),
+    ablation: bool = typer.Option(False, "--ablation",
+                                  help="Run the paper's ablation grid on the given scenes."),
+    outdir: Path | None = typer.Option(None, "-o", "--out",
+                                       help="[--ablation] Output directory (resumable)."),
+    quick: bool = typer.Option(False, "--quick",
+                               help="[--ablation] Smoke run: few frames and iterations."),
+    jobs: int | None = typer.Option(None, "--jobs", "-j", min=1,
+                                    help="[--ablation] Local worker processes [default: 1]."),
+    executor: str | None = typer.Option(None, "--executor",
+                                        help="[--ablation] local | ray [default: local]."),
+    ray_address: str | None = typer.Option(
+        None, "--ray-address", help="[--ablation] Ray cluster address (e.g. auto, ray://...)."),
+    ray_num_cpus: float | None = typer.Option(None, "--ray-num-cpus",
+                                              help="[--ablation] CPUs per Ray task [1]."),
+    ray_num_gpus: float | None = typer.Option(None, "--ray-num-gpus",
+                                              help="[--ablation] GPUs per Ray task [0]."),
+    taus: str | None = typer.Option(
+        None, "--taus", help="[--ablation] Tau sweep, e.g. 0.005,0.01,0.02,0.05,0.1."),
+    max_frames: int | None = typer.Option(None, "--max-frames", min=1,
+                                          help="[--ablation] Frames per scene."),
+    map_iters: int | None = typer.Option(None, "--map-iters", min=1,
+                                         help="[--ablation] Mapping iterations per frame."),
+    decoder_iters: int | None = typer.Option(None, "--decoder-iters", min=1,
+                                             help="[--ablation] Decoder iterations (N_opt)."),
+    device: str | None = typer.Option(None, "--device",
+                                      help="[--ablation] auto | cpu | cuda[:N] [auto]."),
+    seed: int | None = typer.Option(None, "--seed", help="[--ablation] Seed [0]."),
+    encoder: str | None = typer.Option(
+        None, "--encoder", help="[--ablation] Per-pixel encoder spec of the ENC rows."),
+    sweep_counts_only: bool | None = typer.Option(
+        None, "--sweep-counts-only/--sweep-full-runs",
+        help="[--ablation] Tau-sweep cells off the default tau only count the stored "
+        "features (no iterations, no evaluation; the count is the same) [--quick: on]."),
+    other_labels: list[str] | None = typer.Option(
+        None, "--other-labels",
+        help="[--ablation] Other vocabulary for the pretrained-decoder row: a built-in "
+        "name (scannet20, nuscenes16, matterport21), a table PATH.npz or a SCENE.h5; "
+        "repeatable [scannet20, nuscenes16]."),
+) -> None:
+    """Evaluate MAP.h5 on its dataset (A, mR, mP, mIoU, coverage, per-class metrics), or
+    with --ablation run the paper's tables, the tau sweep and the cost table."""
+    args = dict(locals())
+    paths = list(paths or [])
+    if not ablation:
+        given = [flag for name, flag in _ABLATION_ONLY if _given(args[name])]
+        if given:
+            raise LilmapsError(f"{', '.join(given)} only apply with --ablation")
+        if len(paths) != 1:
+            raise LilmapsError("give exactly one MAP.h5 (or use --ablation SCENE.h5 ...)"
+                               if paths else "missing MAP.h5 argument")
+        if dataset is None:
+            raise LilmapsError("--dataset SCENE.h5 is required to evaluate a map")
+        evaluate_one(paths[0], dataset, json_out=json_out,
+                     labels=[s.strip() for s in labels.split(",") if s.strip()]
+                     if labels else None)
+        return
+    for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
+                       ("labels", "--labels")):
+        if args[name] is not None:
+            raise LilmapsError(f"{flag} does not apply with --ablation (the scenes are the "
+                               "positional arguments; results go to -o OUTDIR)")
+    if not paths:
+        raise LilmapsError("--ablation needs at least one prepared scene: "
+                           "lilmaps eval --ablation SCENE.h5 [SCENE2.h5 ...] -o OUTDIR")
+    if outdir is None:
+        raise LilmapsError("--ablation needs an output directory: -o OUTDIR")
+    if (executor or "local") not in ("local", "ray"):
+        raise LilmapsError(f"unknown --executor {executor!r} (local, ray)")
+    if executor == "ray" and jobs is not None:
+        raise LilmapsError("--jobs is for the local executor; Ray runs as many tasks as the "
+                           "cluster fits (--ray-num-cpus / --ray-num-gpus per task)")
+    if executor != "ray" and any(v is not None for v in (ray_address, ray_num_cpus,
+                                                          ray_num_gpus)):
+        raise LilmapsError("--ray-address / --ray-num-cpus / --ray-num-gpus need --executor ray")
+    from ..evaluation.ablation import GridOptions
+
+    opts = GridOptions.quick() if quick else GridOptions()
+    overrides: dict[str, Any] = {}
+    if taus is not None:
+        overrides["taus"] = parse_taus(taus)
+    for name, value in (("max_frames", max_frames), ("map_iters", map_iters),
+                        ("decoder_iters", decoder_iters), ("device", device), ("seed", seed),
+                        ("encoder", encoder), ("sweep_counts_only", sweep_counts_only)):
+        if value is not None:
+            overrides[name] = value
+    if other_labels:
+        overrides["other_vocabularies"] = tuple(other_labels)
+    opts = replace(opts, **overrides)
+    run_ablation_cli(paths, outdir, opts, executor=executor or "local", jobs=jobs or 1,
+                     ray_address=ray_address, ray_num_cpus=ray_num_cpus or 1.0,
+                     ray_num_gpus=ray_num_gpus or 0.0)
+
+
+def _given(value: Any) -> bool:
+    return not (value is None or value is False or (isinstance(value, list | tuple)
+                                                     and not value))
+
+
+def parse_taus(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise LilmapsError(f"--taus must be comma-separated numbers, got {text!r}") from None
+    if not values or any(not 0 < v < 2 for v in values):
+        raise LilmapsError(f"--taus must be cosine distances in (0, 2), got {text!r}")
+    return values
+
+
+# -- one map ------------------------------------------------------------------------------
+
+def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
+    """(summary table, per-class table) of an ``EvalResult.to_dict()``."""
+    from rich.table import Table
+
+    summary = Table(title=title, title_justify="left")
+    for col in ("A", "mR", "mP", "mIoU", "coverage", "mR (all)", "mP (all)", "mIoU (all)",
+                "points"):
+        summary.add_column(col, justify="right")
+    summary.add_row(*(f"{100 * result[k]:.1f}" for k in (
+        "accuracy", "mean_recall", "mean_precision", "miou", "coverage", "mean_recall_all",
+        "mean_precision_all", "miou_all")), str(result.get("n_points", "")))
+    per = Table(title="per class (%)", title_justify="left")
+    for col in ("class", "recall", "precision", "IoU", "F1", "support"):
+        per.add_column(col, justify="left" if col == "class" else "right")
+    for name, m in result["per_class"].items():
+        if int(m.get("support", 0)) == 0 and int(m.get("predicted", 0)) == 0:
+            continue
+        per.add_row(name, *(f"{100 * m[k]:.1f}" for k in ("recall", "precision", "iou", "f1")),
+                    str(int(m["support"])))
+    return summary, per
+
+
+def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
+                 labels: list[str] | None) -> dict[str, Any]:
+    from ..evaluation.metrics import evaluate_map
+    from ..fileio import write_text_atomic
+
+    with console.status(f"evaluating {map_path.name} on {dataset.name}"):
+        result = evaluate_map(map_path, dataset, labels=labels).to_dict()
+    summary, per = metrics_tables(result, f"{map_path.name} ({result.get('map_kind', '')}) "
+                                          f"on {dataset.name}, in %")
+    out.print(summary)
+    out.print(per)
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps(result, indent=1, sort_keys=True) + "\n")
+        console.print(f"wrote {json_out}", highlight=False)
+    return result
+
+
+# -- the ablation -------------------------------------------------------------------------
+
+def _cell_names(grid: Any) -> dict[str, str]:
+    names: dict[str, str] = {}
+    multi = len(grid.scenes) > 1
+    for r in grid.rows:
+        label = r.label if r.table != "tau" else f"LiLMaps_{r.input} tau={r.tau:g}"
+        names.setdefault(r.cell_id, f"{r.scene}: {label}" if multi else label)
+    for cid, spec in grid.cells.items():
+        if spec.method == "vocab-decoder":
+            names[cid] = f"pretrain decoder [{(spec.vocab or {}).get('name')}]"
+    return names
+
+
+@contextmanager
+def grid_progress(grid: Any, n_done: int) -> Iterator[Any]:
+    """A rich display: an overall bar over cells and one frame bar per running cell."""
+    from rich.markup import escape
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from ..evaluation.ablation import GridEvents
+    from .common import StatsColumn
+
+    names = {cid: escape(name) for cid, name in _cell_names(grid).items()}
+    progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
+                        MofNCompleteColumn(), TextColumn("{task.fields[unit]}"),
+                        TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                        StatsColumn(), console=console, transient=False)
+    with progress:
+        overall = progress.add_task("ablation", total=len(grid.cells), completed=n_done,
+                                    unit="cells", stats={})
+        tasks: dict[str, Any] = {}
+
+        def start(cid: str) -> None:
+            if cid not in tasks:
+                tasks[cid] = progress.add_task(f"  {names.get(cid, cid)}", total=None,
+                                               unit="frames", stats={})
+
+        def step(cid: str, done: int, total: int, stats: Mapping[str, float]) -> None:
+            start(cid)
+            progress.update(tasks[cid], completed=done, total=total, stats=dict(stats))
+
+        def finish(cid: str) -> None:
+            if cid in tasks:
+                progress.remove_task(tasks.pop(cid))
+            progress.advance(overall)
+
+        def done(cid: str, result: Any) -> None:
+            finish(cid)
+            m = result.metrics
+            tail = (f"A {100 * m['accuracy']:.1f}  mIoU {100 * m['miou']:.1f}  " if m else "")
+            progress.console.print(f"[green]done[/] {names.get(cid, cid)}  {tail}"
+                                   f"{result.seconds:.1f} s", highlight=False)
+
+        def error(cid: str, message: str) -> None:
+            finish(cid)
+            progress.console.print(f"[red]failed[/] {names.get(cid, cid)}: {escape(message)}",
+                                   highlight=False)
+
+        yield GridEvents(on_start=start, on_progress=step, on_done=done, on_error=error)
+
+
+def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: str = "local",
+                     jobs: int = 1, ray_address: str | None = None, ray_num_cpus: float = 1.0,
+                     ray_num_gpus: float = 0.0, print_tables: bool = True) -> Any:
+    """Build the grid, run what is not done yet with a progress display, write the report,
+    print the tables. Raises after writing the report when cells failed."""
+    from ..evaluation.ablation import ResultStore, build_grid, run_grid
+    from ..evaluation.executors import make_executor
+    from ..evaluation.report import make_manifest, write_report
+    from ..evaluation.tables import to_rich
+    from .common import debug_enabled
+
+    grid = build_grid([str(p) for p in scenes], opts)
+    for note in grid.notes:
+        console.print(f"[yellow]note:[/] {note}", highlight=False)
+    ex = make_executor(executor, jobs=jobs, ray_address=ray_address, ray_num_cpus=ray_num_cpus,
+                       ray_num_gpus=ray_num_gpus, debug=debug_enabled())
+    n_done = len(ResultStore(outdir).load_grid(grid))
+    console.print(f"ablation: {len(grid.cells)} cells ({n_done} already done) on "
+                  f"{len(grid.scenes)} scene(s), executor {ex.name}"
+                  + (f" x{jobs}" if ex.name == "processes" else "") + f" -> {outdir}",
+                  highlight=False)
+    with grid_progress(grid, n_done) as events:
+        outcome = run_grid(grid, outdir, ex, events=events)
+    manifest = make_manifest(grid, opts, executor=ex.name, argv=sys.argv,
+                             failed=outcome.failed)
+    report = write_report(outdir, grid, outcome.results, manifest=manifest,
+                          failed=outcome.failed)
+    if print_tables:
+        for t in report.tables:
+            out.print(to_rich(t))
+    console.print(f"wrote {outdir}/: " + ", ".join(sorted(p.name for p in report.files.values())),
+                  highlight=False)
+    if outcome.failed:
+        raise LilmapsError(f"{len(outcome.failed)} of {len(grid.cells)} cells failed (see "
+                           f"{outdir / 'report.md'}); rerun the same command to retry them")
+    return grid, outcome, report

@@ -1,0 +1,279 @@
+"""Run a set of independent jobs: in this process, in local processes, or as Ray tasks.
+
+A job is ``fn(payload, on_progress) -> result`` where ``fn`` is an importable top-level
+function and ``payload``/``result`` are plain data. Every executor calls, from the caller's
+thread, ``on_start(key)`` when a job is handed out, ``on_progress(key, done, total, stats)``
+as the job reports (local and process executors; Ray tasks report only start and end),
+and either ``on_done(key, result)`` or ``on_error(key, message)``. A failing job never
+stops the others; the caller decides what a failure means.
+
+- ``SequentialExecutor``: one job after the other in this process (the default).
+- ``ProcessExecutor``: ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
+  method (safe with torch and threads); progress travels back through a queue handed to the
+  workers at start-up.
+- ``RayExecutor``: Ray tasks on an existing cluster (``address``) or a local instance, with
+  ``num_cpus``/``num_gpus`` per task. Ray is the optional extra ``lilmaps-cli[ray]`` and is
+  imported only here, only when used. On a multi-node cluster the datasets and the output
+  directory must be on a file system every node sees under the same paths.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import queue as queue_mod
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from ..errors import DependencyError, LilmapsError
+
+JobFn = Callable[[Any, Any], Any]  # fn(payload, on_progress) -> result
+
+
+@dataclass
+class JobEvents:
+    """Callbacks an executor drives (all optional, all called from the caller's thread)."""
+
+    on_start: Callable[[str], None] | None = None
+    on_progress: Callable[[str, int, int, Mapping[str, float]], None] | None = None
+    on_done: Callable[[str, Any], None] | None = None
+    on_error: Callable[[str, str], None] | None = None
+
+    def start(self, key: str) -> None:
+        if self.on_start:
+            self.on_start(key)
+
+    def progress(self, key: str, done: int, total: int, stats: Mapping[str, float]) -> None:
+        if self.on_progress:
+            self.on_progress(key, done, total, stats)
+
+    def done(self, key: str, result: Any) -> None:
+        if self.on_done:
+            self.on_done(key, result)
+
+    def error(self, key: str, message: str) -> None:
+        if self.on_error:
+            self.on_error(key, message)
+
+
+class Executor(Protocol):
+    name: str
+
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
+        """Run ``fn(payload, on_progress)`` for every ``(key, payload)``; report via events."""
+        ...
+
+
+def _error_text(exc: BaseException) -> str:
+    if isinstance(exc, LilmapsError):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}"
+
+
+class SequentialExecutor:
+    """One job after another in this process."""
+
+    name = "local"
+
+    def __init__(self, debug: bool = False) -> None:
+        self.debug = debug
+
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
+        for key, payload in jobs:
+            events.start(key)
+
+            def on_progress(done: int, total: int, stats: Mapping[str, float],
+                            _key: str = key) -> None:
+                events.progress(_key, done, total, stats)
+
+            try:
+                result = fn(payload, on_progress)
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - one failing cell must not stop the grid
+                if self.debug:
+                    traceback.print_exc()
+                events.error(key, _error_text(exc))
+                continue
+            events.done(key, result)
+
+
+# -- local processes ----------------------------------------------------------------------
+
+_WORKER_QUEUE: Any = None
+
+
+def _init_worker(q: Any) -> None:
+    global _WORKER_QUEUE
+    _WORKER_QUEUE = q
+
+
+def _pool_call(fn: JobFn, key: str, payload: Any) -> Any:
+    """Runs in a worker process: announce the start, relay progress through the queue."""
+    q = _WORKER_QUEUE
+    if q is not None:
+        q.put(("start", key, 0, 0, {}))
+
+    def on_progress(done: int, total: int, stats: Mapping[str, float]) -> None:
+        if q is not None:
+            q.put(("progress", key, int(done), int(total),
+                   {k: float(v) for k, v in stats.items()}))
+
+    try:
+        return fn(payload, on_progress)
+    except LilmapsError as exc:
+        # re-raise as a plain error with the one-line message (always picklable)
+        raise RuntimeError(_error_text(exc)) from None
+
+
+class ProcessExecutor:
+    """``jobs`` local worker processes (spawn start method)."""
+
+    name = "processes"
+
+    def __init__(self, jobs: int = 2) -> None:
+        if jobs < 1:
+            raise LilmapsError(f"--jobs must be at least 1 (got {jobs})", field="jobs")
+        self.jobs = int(jobs)
+
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
+        if not jobs:
+            return
+        ctx = multiprocessing.get_context("spawn")
+        q = ctx.Queue()
+        pending: dict[Future[Any], str] = {}
+        with ProcessPoolExecutor(max_workers=min(self.jobs, len(jobs)), mp_context=ctx,
+                                 initializer=_init_worker, initargs=(q,)) as pool:
+            for key, payload in jobs:
+                pending[pool.submit(_pool_call, fn, key, payload)] = key
+            try:
+                while pending:
+                    self._drain(q, events)
+                    finished, _ = wait(list(pending), timeout=0.2, return_when=FIRST_COMPLETED)
+                    self._drain(q, events)
+                    for fut in finished:
+                        key = pending.pop(fut)
+                        exc = fut.exception()
+                        if exc is not None:
+                            events.error(key, exc.args[0] if isinstance(exc, RuntimeError)
+                                         and exc.args else _error_text(exc))
+                        else:
+                            events.done(key, fut.result())
+            except BaseException:
+                for fut in pending:
+                    fut.cancel()
+                raise
+        q.close()
+
+    @staticmethod
+    def _drain(q: Any, events: JobEvents) -> None:
+        while True:
+            try:
+                kind, key, done, total, stats = q.get_nowait()
+            except queue_mod.Empty:
+                return
+            if kind == "start":
+                events.start(key)
+            else:
+                events.progress(key, done, total, stats)
+
+
+# -- Ray -----------------------------------------------------------------------------------
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as e:
+        raise DependencyError(
+            "the Ray executor needs ray: pip install 'lilmaps-cli[ray]'") from e
+    return ray
+
+
+def _ray_call(fn: JobFn, payload: Any) -> Any:
+    try:
+        return fn(payload, None)
+    except LilmapsError as exc:
+        raise RuntimeError(_error_text(exc)) from None
+
+
+class RayExecutor:
+    """Ray tasks with ``num_cpus``/``num_gpus`` each, on ``address`` (``None``: a running
+    instance if this process already joined one, else a new local one; ``"auto"``: the
+    cluster this machine belongs to)."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, num_cpus: float = 1.0,
+                 num_gpus: float = 0.0) -> None:
+        self.address = address
+        self.num_cpus = float(num_cpus)
+        self.num_gpus = float(num_gpus)
+        self._ray = _import_ray()
+
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
+        if not jobs:
+            return
+        ray = self._ray
+        started_here = False
+        if not ray.is_initialized():
+            try:
+                ray.init(address=self.address, include_dashboard=False,
+                         log_to_driver=False, ignore_reinit_error=True)
+            except (ConnectionError, RuntimeError, ValueError) as e:
+                raise DependencyError(f"cannot connect to Ray at {self.address!r}: {e}") from e
+            started_here = True
+        try:
+            task = ray.remote(num_cpus=self.num_cpus, num_gpus=self.num_gpus)(_ray_call)
+            refs: dict[Any, str] = {}
+            for key, payload in jobs:
+                refs[task.remote(fn, payload)] = key
+                events.start(key)
+            remaining = list(refs)
+            while remaining:
+                ready, remaining = ray.wait(remaining, num_returns=1, timeout=1.0)
+                for ref in ready:
+                    key = refs[ref]
+                    try:
+                        result = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 - report and go on
+                        cause = getattr(exc, "cause", None) or exc
+                        msg = (cause.args[0] if isinstance(cause, RuntimeError) and cause.args
+                               else _error_text(cause))
+                        events.error(key, str(msg).strip().splitlines()[0])
+                        continue
+                    events.done(key, result)
+        finally:
+            if started_here:
+                ray.shutdown()
+
+
+def make_executor(kind: str = "local", *, jobs: int = 1, ray_address: str | None = None,
+                  ray_num_cpus: float = 1.0, ray_num_gpus: float = 0.0,
+                  debug: bool = False) -> Executor:
+    """``local`` with ``jobs == 1``: sequential in this process; ``local`` with more: a spawn
+    process pool; ``ray``: Ray tasks."""
+    if kind == "local":
+        if jobs < 1:
+            raise LilmapsError(f"--jobs must be at least 1 (got {jobs})", field="jobs")
+        return SequentialExecutor(debug=debug) if jobs == 1 else ProcessExecutor(jobs)
+    if kind == "ray":
+        return RayExecutor(ray_address, num_cpus=ray_num_cpus, num_gpus=ray_num_gpus)
+    raise LilmapsError(f"unknown executor {kind!r} (local, ray)", field="executor")
+
+
+def threads_per_job(executor: Executor, cpu_count: int | None = None) -> int:
+    """Torch threads for each job so that parallel jobs do not oversubscribe the cores."""
+    import os
+
+    cpus = cpu_count or os.cpu_count() or 1
+    if isinstance(executor, ProcessExecutor):
+        return max(1, cpus // executor.jobs)
+    if isinstance(executor, RayExecutor):
+        return max(1, int(executor.num_cpus))
+    return cpus
+
+
+__all__ = ["Executor", "JobEvents", "ProcessExecutor", "RayExecutor", "SequentialExecutor",
+           "make_executor", "threads_per_job"]

@@ -1,0 +1,199 @@
+"""Everything the ablation writes to OUTDIR from its cell results (all files atomic).
+
+    report.md        all tables (markdown), the figures, notes, failed cells
+    results.csv      long format, one line per cell (tables.RESULT_COLUMNS)
+    map_quality.csv, decoders.csv, tau_sweep.csv, cost.csv   one per table
+    tables.tex       every table as a LaTeX booktabs table
+    tau_sweep.png    the feature-count figure; f1_per_class.png the decoders' F1 per class
+    manifest.json    versions, options, cell specs and ids, seeds, command line, host
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from ..fileio import write_text_atomic
+from .ablation import Grid, GridOptions
+from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
+from .runs import CellResult
+from .tables import (
+    Table,
+    cost_table,
+    decoders_table,
+    quality_table,
+    results_csv,
+    tau_table,
+    to_csv,
+    to_latex,
+    to_markdown,
+)
+
+PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "matplotlib", "ray")
+
+
+@dataclass
+class AblationReport:
+    tables: list[Table]
+    files: dict[str, Path] = field(default_factory=dict)  # what -> path
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Check:
+    """One of the issue's expected results, on one scene."""
+
+    name: str
+    passed: bool
+    detail: str
+
+
+COMPARABLE_ACCURACY = 0.05  # "comparable accuracy": within 5 points of Fusion3D's
+
+
+def expected_checks(grid: Grid, results: Mapping[str, CellResult]) -> list[Check]:
+    """The expected results on a scene (issue 4): LiLMaps_GT A >= 90 %; LiLMaps_SEM beats
+    LiLMaps*_SEM in mIoU; LiLMaps beats VLMaps2D on A, mR, mP and mIoU (same input); the
+    LiLMaps map needs >= 10x fewer bytes than Fusion3D's at comparable accuracy (same input,
+    accuracy at most 5 points lower). Checks whose cells are missing are left out."""
+    checks: list[Check] = []
+    keys = (("accuracy", "A"), ("mean_recall", "mR"), ("mean_precision", "mP"),
+            ("miou", "mIoU"))
+    for scene in grid.scenes:
+        cell: dict[str, CellResult] = {}
+        for r in grid.rows_of("quality"):
+            if r.scene == scene and r.cell_id in results and results[r.cell_id].metrics:
+                cell[r.label] = results[r.cell_id]
+        pre = f"{scene}: " if len(grid.scenes) > 1 else ""
+
+        def m(label: str, key: str, _cell: dict[str, CellResult] = cell) -> float:
+            return float(_cell[label].metrics[key])  # type: ignore[index]
+
+        if "LiLMaps_GT" in cell:
+            a = m("LiLMaps_GT", "accuracy")
+            checks.append(Check(f"{pre}LiLMaps_GT accuracy >= 90 %", a >= 0.9,
+                                f"A {100 * a:.1f}"))
+        if "LiLMaps_SEM" in cell and "LiLMaps*_SEM" in cell:
+            a, b = m("LiLMaps_SEM", "miou"), m("LiLMaps*_SEM", "miou")
+            checks.append(Check(f"{pre}LiLMaps_SEM beats LiLMaps*_SEM in mIoU", a > b,
+                                f"mIoU {100 * a:.1f} vs {100 * b:.1f}"))
+        for inp in ("GT", "SEM", "ENC"):
+            ours, vl, fu = f"LiLMaps_{inp}", f"VLMaps2D_{inp}", f"Fusion3D_{inp}"
+            if ours in cell and vl in cell:
+                worse = [n for k, n in keys if m(ours, k) <= m(vl, k)]
+                detail = ", ".join(f"{n} {100 * m(ours, k):.1f} vs {100 * m(vl, k):.1f}"
+                                   for k, n in keys)
+                checks.append(Check(f"{pre}{ours} beats {vl} on every metric", not worse,
+                                    detail))
+            if ours in cell and fu in cell:
+                ratio = cell[fu].map_bytes / max(1, cell[ours].map_bytes)
+                da = m(fu, "accuracy") - m(ours, "accuracy")
+                ok = ratio >= 10 and da <= COMPARABLE_ACCURACY
+                checks.append(Check(
+                    f"{pre}{ours} map >= 10x smaller than {fu} at comparable accuracy", ok,
+                    f"{ratio:.1f}x smaller; A {100 * m(ours, 'accuracy'):.1f} vs "
+                    f"{100 * m(fu, 'accuracy'):.1f}"))
+    return checks
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0]}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequence[str],
+                  failed: Mapping[str, str] | None = None) -> dict[str, Any]:
+    return {
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": list(argv),
+        "versions": versions(),
+        "host": {"name": platform.node(), "platform": platform.platform(),
+                 "machine": platform.machine(), "cpus": os.cpu_count()},
+        "executor": executor,
+        "seed": opts.seed,
+        "options": opts.to_dict(),
+        "scenes": grid.scenes,
+        "cells": {cid: spec.to_dict() for cid, spec in grid.cells.items()},
+        "rows": [{"table": r.table, "scene": r.scene, "label": r.label, "cell_id": r.cell_id}
+                 for r in grid.rows],
+        "failed": dict(failed or {}),
+        "notes": list(grid.notes),
+    }
+
+
+def build_tables(grid: Grid, results: Mapping[str, CellResult]) -> list[Table]:
+    tables = [quality_table(grid.rows, results), decoders_table(grid.rows, results),
+              tau_table(grid.rows, results, grid.n_classes), cost_table(grid.rows, results)]
+    return [t for t in tables if t.rows]
+
+
+def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResult], *,
+                 manifest: Mapping[str, Any], failed: Mapping[str, str] | None = None
+                 ) -> AblationReport:
+    """Render every table and figure from the results at hand (missing cells show as
+    ``-``) and write them to ``outdir``."""
+    out = Path(outdir)
+    tables = build_tables(grid, results)
+    report = AblationReport(tables=tables, notes=list(grid.notes))
+    for t in tables:
+        report.files[f"{t.name}.csv"] = out / f"{t.name}.csv"
+        write_text_atomic(out / f"{t.name}.csv", to_csv(t))
+    write_text_atomic(out / "results.csv", results_csv(grid.rows, results))
+    report.files["results.csv"] = out / "results.csv"
+    write_text_atomic(out / "tables.tex", "% lilmaps ablation tables (needs \\usepackage"
+                      "{booktabs})\n\n" + "\n".join(to_latex(t) for t in tables))
+    report.files["tables.tex"] = out / "tables.tex"
+
+    figures: list[str] = []
+    counts = {s: c for s, c in tau_counts(grid.rows, results).items()
+              if any(v is not None for per in c.values() for v in per.values())}
+    if counts:
+        tau_sweep_plot(counts, grid.n_classes, out / "tau_sweep.png")
+        report.files["tau_sweep.png"] = out / "tau_sweep.png"
+        figures.append("![Stored features per tau](tau_sweep.png)")
+    scenes = list(dict.fromkeys(r.scene for r in grid.rows if r.table == "decoders"))
+    for scene in scenes:
+        per_variant = {r.label: results[r.cell_id].metrics["per_class"]  # type: ignore[index]
+                       for r in grid.rows if r.table == "decoders" and r.scene == scene
+                       and r.cell_id in results and results[r.cell_id].metrics}
+        if not per_variant:
+            continue
+        name = "f1_per_class.png" if len(scenes) == 1 else f"f1_per_class_{scene}.png"
+        f1_per_class_plot(per_variant, out / name, title=f"F1 per class ({scene}, decoders)")
+        report.files[name] = out / name
+        figures.append(f"![F1 per class, {scene}]({name})")
+
+    md = ["# lilmaps ablation", "",
+          f"Scenes: {', '.join(f'{n} (`{p}`)' for n, p in grid.scenes.items())}.  ",
+          f"Cells: {len(results)} of {len(grid.cells)} finished. Created "
+          f"{manifest.get('created', '')} with `{' '.join(manifest.get('command', []))}`.", ""]
+    for t in tables:
+        md += [to_markdown(t), ""]
+    md += [f + "\n" for f in figures]
+    checks = expected_checks(grid, results)
+    if checks:
+        md += ["## Expected results", ""] + [
+            f"- {'pass' if c.passed else '**FAIL**'}: {c.name} ({c.detail})" for c in checks
+        ] + [""]
+    if grid.notes:
+        md += ["## Notes", ""] + [f"- {n}" for n in grid.notes] + [""]
+    if failed:
+        md += ["## Failed cells", ""] + [f"- `{k}`: {v}" for k, v in failed.items()] + [""]
+    write_text_atomic(out / "report.md", "\n".join(md))
+    report.files["report.md"] = out / "report.md"
+    write_text_atomic(out / "manifest.json", json.dumps(manifest, indent=1, sort_keys=True))
+    report.files["manifest.json"] = out / "manifest.json"
+    return report

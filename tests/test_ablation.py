@@ -1,0 +1,512 @@
+"""The ablation grid (rows, cells, ids), its resumable store, the tables and the plots.
+
+The jobs here are stand-ins (a monkeypatched ``run_cell``); the real cells run in
+tests/test_executors_ray.py and tests/test_demo_e2e.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
+from lilmaps_cli.errors import LilmapsError
+from lilmaps_cli.evaluation import runs
+from lilmaps_cli.evaluation.ablation import GridOptions, RowRef, build_grid, run_grid
+from lilmaps_cli.evaluation.executors import SequentialExecutor
+from lilmaps_cli.evaluation.plots import f1_per_class_plot, tau_sweep_plot
+from lilmaps_cli.evaluation.runs import CellResult, CellSpec, cell_id
+from lilmaps_cli.evaluation.tables import (
+    cost_table,
+    decoders_table,
+    f1_ranges,
+    human_bytes,
+    quality_table,
+    results_csv,
+    tau_table,
+    to_csv,
+    to_latex,
+    to_markdown,
+)
+
+
+def tiny_scene(path: Path, *, semantic: bool = True, text_encoder: str = "minilm") -> Path:
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(3, 8)).astype(np.float32)
+    header = DatasetHeader(
+        source="test:tiny", label_names=["wall", "floor", "sofa"], label_embeddings=emb,
+        gt_points=rng.uniform(0, 1, (30, 3)).astype(np.float32),
+        gt_labels=np.array([0, 1, 2, -1, 1] * 6, np.int32),
+        intrinsics=np.array([[4.0, 0, 4], [0, 4, 3], [0, 0, 1]]), width=8, height=6,
+        text_encoder=text_encoder)
+    frames = [Frame(index=i, pose=np.eye(4), depth=np.ones((6, 8), np.float32),
+                    semantic=np.zeros((6, 8), np.int32) if semantic else None)
+              for i in range(2)]
+    write_dataset(path, header, frames)
+    return path
+
+
+@pytest.fixture()
+def scene(tmp_path: Path) -> Path:
+    return tiny_scene(tmp_path / "tiny.h5")
+
+
+# -- grid ---------------------------------------------------------------------------------
+
+def test_grid_rows_and_cells(scene: Path) -> None:
+    grid = build_grid([scene], GridOptions())
+    quality = [r.label for r in grid.rows_of("quality")]
+    assert quality == [
+        "LiLMaps*_GT", "LiLMaps_GT", "LiLMaps^mean_GT", "Fusion3D_GT", "VLMaps2D_GT",
+        "LiLMaps*_SEM", "LiLMaps_SEM", "LiLMaps^mean_SEM", "Fusion3D_SEM", "VLMaps2D_SEM",
+        "LiLMaps*_ENC", "LiLMaps_ENC", "LiLMaps^mean_ENC", "Fusion3D_ENC", "VLMaps2D_ENC"]
+    assert [r.label for r in grid.rows_of("decoders")] == [
+        "LiLMaps^simple_Adaptive", "LiLMaps^simple_Pretrained",
+        "LiLMaps^simple_Pretrained[scannet20]", "LiLMaps^simple_Pretrained[nuscenes16]"]
+    tau = grid.rows_of("tau")
+    assert [(r.input, r.tau) for r in tau] == [
+        (i, t) for i in ("GT", "ENC") for t in (0.005, 0.01, 0.02, 0.05, 0.1)]
+    # LiLMaps_GT and the GT sweep cell at the default tau are one cell
+    by_label = {r.label: r.cell_id for r in grid.rows}
+    assert by_label["LiLMaps_GT"] == by_label["tau=0.02_GT"]
+    assert by_label["LiLMaps_ENC"] == by_label["tau=0.02_ENC"]
+    # 15 quality + 4 decoders + 2 vocabulary decoders + 10 sweep - 2 shared
+    assert len(grid.cells) == 29
+    methods = [c.method for c in grid.cells.values()]
+    assert methods[:2] == ["vocab-decoder", "vocab-decoder"]  # prerequisites first
+    assert methods.count("fusion3d") == 3 and methods.count("vlmaps2d") == 3
+    # the dependent cells require their vocabulary decoders
+    vocab_ids = [cid for cid, c in grid.cells.items() if c.method == "vocab-decoder"]
+    deps = [c.requires["decoder_init"] for c in grid.cells.values() if c.requires]
+    assert deps == vocab_ids
+    stages = grid.stages()
+    assert len(stages) == 2 and set(stages[1]) == {by_label[
+        "LiLMaps^simple_Pretrained[scannet20]"], by_label["LiLMaps^simple_Pretrained[nuscenes16]"]}
+    # configs carry the row's settings
+    spec = grid.cells[by_label["LiLMaps*_SEM"]]
+    assert spec.config["update"] == "none" and spec.config["inputs"]["variant"] == "sem"
+    simple = grid.cells[by_label["LiLMaps^simple_Pretrained"]]
+    assert simple.config["decoder"]["kind"] == "simple"
+    assert simple.config["decoder_init"] == "pretrained"
+    assert grid.cells[by_label["tau=0.1_ENC"]].config["tau"] == 0.1
+    assert grid.n_classes == {"tiny": 3}
+    assert grid.notes == []
+
+
+def test_cell_ids_are_stable_and_follow_the_spec(scene: Path) -> None:
+    a = build_grid([scene], GridOptions())
+    b = build_grid([scene], GridOptions())
+    assert list(a.cells) == list(b.cells)
+    assert all(cid.startswith(("lilmaps-", "fusion3d-", "vlmaps2d-", "vocab-"))
+               for cid in a.cells)
+    assert "lilmaps-sem-none-full-adaptive-tau0.02-" in " ".join(a.cells)
+    # another seed or another dataset state gives other ids
+    c = build_grid([scene], GridOptions(seed=1))
+    assert not set(a.cells) & set(c.cells)
+    st = scene.stat()
+    os.utime(scene, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    d = build_grid([scene], GridOptions())
+    assert not set(a.cells) & set(d.cells)
+    # the hash covers the spec exactly
+    spec = next(iter(a.cells.values()))
+    assert cell_id(CellSpec.from_dict(spec.to_dict())) == cell_id(spec)
+
+
+def test_quick_options_shrink_the_run(scene: Path) -> None:
+    grid = build_grid([scene], GridOptions.quick())
+    cfg = next(c.config for c in grid.cells.values() if c.method == "lilmaps")
+    assert (cfg["max_frames"], cfg["map_iters"], cfg["decoder_iters"]) == (20, 20, 30)
+    assert sorted({r.tau for r in grid.rows_of("tau")}) == [0.01, 0.02, 0.05]
+    base = next(c.config for c in grid.cells.values() if c.method == "fusion3d")
+    assert base["max_frames"] == 20
+    # off the default tau the sweep only counts features: no iterations, no evaluation
+    tau_cells = {r.tau: grid.cells[r.cell_id] for r in grid.rows_of("tau") if r.input == "GT"}
+    assert [(c.config["map_iters"], c.config["decoder_iters"], c.evaluate)
+            for _, c in sorted(tau_cells.items())] == [(0, 0, False), (20, 30, True),
+                                                        (0, 0, False)]
+    by_label = {r.label: r.cell_id for r in grid.rows}
+    assert by_label["tau=0.02_GT"] == by_label["LiLMaps_GT"]
+
+
+def test_grid_notes_for_missing_inputs(tmp_path: Path, clip_dir: Path) -> None:
+    no_sem = tiny_scene(tmp_path / "nosem.h5", semantic=False)
+    grid = build_grid([no_sem], GridOptions())
+    assert not [r for r in grid.rows if r.input == "SEM"]
+    assert grid.notes == ["nosem: SEM rows skipped: the dataset has no semantic images"]
+    table = tiny_scene(tmp_path / "table.h5", text_encoder="table:/x/matterport21.npz")
+    grid = build_grid([table], GridOptions(other_vocabularies=("scannet20",)))
+    assert [r.label for r in grid.rows_of("decoders")] == [
+        "LiLMaps^simple_Adaptive", "LiLMaps^simple_Pretrained"]
+    assert "give the other vocabulary's table with --other-labels" in grid.notes[0]
+    other = clip_dir / "scannet20_vitb32.npz"
+    grid = build_grid([table], GridOptions(other_vocabularies=(str(other),)))
+    vocab = next(c.vocab for c in grid.cells.values() if c.method == "vocab-decoder")
+    assert vocab is not None and vocab["name"] == "scannet20_vitb32"
+    assert vocab["path"] == str(other.resolve()) and len(vocab["sha256"]) == 64
+    with pytest.raises(LilmapsError, match="neither a built-in vocabulary"):
+        build_grid([table], GridOptions(other_vocabularies=("nope",)))
+    # two scenes with the same stem get distinct names
+    (tmp_path / "b").mkdir()
+    twin = tiny_scene(tmp_path / "b" / "nosem.h5", semantic=False)
+    grid = build_grid([no_sem, twin], GridOptions(decoders=False, taus=(0.02,)))
+    assert list(grid.scenes) == ["nosem", "nosem_2"]
+
+
+# -- running and resuming -----------------------------------------------------------------
+
+def fake_result(cell: CellSpec, workdir: str | Path) -> CellResult:
+    """A deterministic stand-in for a real cell (no mapping)."""
+    cid = cell_id(cell)
+    path = runs.map_path(workdir, cid)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"map")
+    tau = float(cell.config.get("tau", 0.02))
+    metrics = {"accuracy": 0.9, "mean_recall": 0.8, "mean_precision": 0.7, "miou": 0.6,
+               "coverage": 1.0, "per_class": {"wall": {"f1": 0.95, "support": 5}}}
+    return CellResult(cell_id=cid, spec=cell.to_dict(), map_file=f"cells/{cid}.h5",
+                      metrics=None if cell.method == "vocab-decoder" else metrics,
+                      summary={}, seconds=1.0, eval_seconds=0.1, frames=2, fps=2.0,
+                      peak_rss_mb=100.0, rss_method="vmhwm-reset", map_bytes=1000,
+                      file_bytes=3, known_features=int(round(0.1 / tau)))
+
+
+def test_run_grid_resumes_without_recomputing(scene: Path, tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[str] = []
+
+    def counting(cell: CellSpec, workdir: str | Path, **kw: object) -> CellResult:
+        calls.append(cell_id(cell))
+        if cell.requires:  # the prerequisite's map exists when a dependant runs
+            assert runs.map_path(workdir, cell.requires["decoder_init"]).exists()
+        return fake_result(cell, workdir)
+
+    monkeypatch.setattr(runs, "run_cell", counting)
+    grid = build_grid([scene], GridOptions())
+    out = tmp_path / "out"
+    first = run_grid(grid, out, SequentialExecutor())
+    assert sorted(calls) == sorted(grid.cells) and len(calls) == 29
+    assert first.failed == {} and first.skipped == [] and len(first.results) == 29
+    stored = json.loads((out / "cells" / f"{calls[0]}.json").read_text())
+    assert stored["cell_id"] == calls[0] and stored["spec"] == grid.cells[calls[0]].to_dict()
+    calls.clear()
+    second = run_grid(build_grid([scene], GridOptions()), out, SequentialExecutor())
+    assert calls == [] and second.computed == [] and len(second.skipped) == 29
+    assert {k: v.to_dict() for k, v in second.results.items()} == {
+        k: v.to_dict() for k, v in first.results.items()}
+
+
+def test_failed_cells_are_reported_and_retried(scene: Path, tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    grid = build_grid([scene], GridOptions(taus=(0.02,), other_vocabularies=("scannet20",)))
+    vocab_id = next(c for c, s in grid.cells.items() if s.method == "vocab-decoder")
+    dependant = next(c for c, s in grid.cells.items() if s.requires)
+    calls: list[str] = []
+
+    def flaky(cell: CellSpec, workdir: str | Path, **kw: object) -> CellResult:
+        calls.append(cell_id(cell))
+        if cell.method == "vocab-decoder":
+            raise LilmapsError("no decoder today", path="x.h5")
+        return fake_result(cell, workdir)
+
+    monkeypatch.setattr(runs, "run_cell", flaky)
+    out = tmp_path / "out"
+    res = run_grid(grid, out, SequentialExecutor())
+    assert res.failed == {vocab_id: "x.h5: no decoder today",
+                          dependant: f"required cell {vocab_id} did not finish"}
+    assert dependant not in calls and not (out / "cells" / f"{vocab_id}.json").exists()
+    monkeypatch.setattr(runs, "run_cell", lambda cell, workdir, **kw: (
+        calls.append(cell_id(cell)), fake_result(cell, workdir))[1])
+    calls.clear()
+    again = run_grid(grid, out, SequentialExecutor())
+    assert calls == [vocab_id, dependant] and again.failed == {}
+
+
+# -- tables -------------------------------------------------------------------------------
+
+def _res(cid: str, acc: float, miou: float, *, seconds: float = 10.0, frames: int = 20,
+         map_bytes: int = 1000, known: int | None = None,
+         per_class: dict | None = None) -> CellResult:
+    metrics = {"accuracy": acc, "mean_recall": acc - 0.05, "mean_precision": acc - 0.1,
+               "miou": miou, "coverage": 0.99, "per_class": per_class or {},
+               "n_points": 1000, "n_unmapped": 10}
+    return CellResult(cell_id=cid, spec={}, map_file="", metrics=metrics, summary={},
+                      seconds=seconds, eval_seconds=1.0, frames=frames, fps=frames / seconds,
+                      peak_rss_mb=512.4, rss_method="vmhwm-reset", map_bytes=map_bytes,
+                      file_bytes=map_bytes, known_features=known)
+
+
+def hand_made() -> tuple[list[RowRef], dict[str, CellResult]]:
+    rows = [
+        RowRef("quality", "apt", "LiLMaps*_GT", "LiLMaps*$_\\textrm{GT}$", "a", "LiLMaps", "GT",
+               update="none", tau=0.02),
+        RowRef("quality", "apt", "LiLMaps_GT", "LiLMaps$_\\textrm{GT}$", "b", "LiLMaps", "GT",
+               update="ema", tau=0.02),
+        RowRef("quality", "apt", "Fusion3D_GT", "Fusion3D$_\\textrm{GT}$", "c", "Fusion3D",
+               "GT"),
+        RowRef("quality", "apt", "LiLMaps_SEM", "LiLMaps$_\\textrm{SEM}$", "d", "LiLMaps",
+               "SEM", update="ema", tau=0.02),
+        RowRef("tau", "apt", "tau=0.02_GT", "", "b", "LiLMaps", "GT", update="ema", tau=0.02),
+        RowRef("tau", "apt", "tau=0.05_GT", "", "e", "LiLMaps", "GT", update="ema", tau=0.05),
+    ]
+    results = {
+        "a": _res("a", 0.97, 0.93, known=12),
+        "b": _res("b", 0.955, 0.9012, known=12, map_bytes=2048),
+        "c": _res("c", 0.96, 0.91, seconds=4.0, map_bytes=3 * 2**20),
+        # "d" failed: shows as missing
+        "e": _res("e", 0.5, 0.4, known=7),
+    }
+    return rows, results
+
+
+def test_quality_table_renderings_exact() -> None:
+    rows, results = hand_made()
+    t = quality_table(rows, results)
+    assert to_markdown(t) == (
+        "### Map quality (A / mR / mP / mIoU / coverage in %)\n\n"
+        "| Method | apt A | apt mR | apt mP | apt mIoU | apt Cov |\n"
+        "|---|---:|---:|---:|---:|---:|\n"
+        "| LiLMaps\\*\\_GT | 97.0 | 92.0 | 87.0 | 93.0 | 99.0 |\n"
+        "| LiLMaps\\_GT | 95.5 | 90.5 | 85.5 | 90.1 | 99.0 |\n"
+        "| Fusion3D\\_GT | 96.0 | 91.0 | 86.0 | 91.0 | 99.0 |\n"
+        "| LiLMaps\\_SEM | - | - | - | - | - |\n")
+    assert to_csv(t) == (
+        "Method,apt A,apt mR,apt mP,apt mIoU,apt Cov\n"
+        "LiLMaps*_GT,97.00,92.00,87.00,93.00,99.00\n"
+        "LiLMaps_GT,95.50,90.50,85.50,90.12,99.00\n"
+        "Fusion3D_GT,96.00,91.00,86.00,91.00,99.00\n"
+        "LiLMaps_SEM,,,,,\n")
+    assert to_latex(t) == (
+        "% Map quality (A / mR / mP / mIoU / coverage in %)\n"
+        "\\begin{table}[t]\n\\centering\n"
+        "\\caption{Map quality (A / mR / mP / mIoU / coverage in \\%)}\n"
+        "\\label{tab:map_quality}\n"
+        "\\begin{tabular}{lrrrrr}\n\\toprule\n"
+        " & \\multicolumn{5}{c}{apt} \\\\\n"
+        "\\cmidrule(lr){2-6}\n"
+        "Method & A & mR & mP & mIoU & Cov \\\\\n\\midrule\n"
+        "LiLMaps*$_\\textrm{GT}$ & 97.0 & 92.0 & 87.0 & 93.0 & 99.0 \\\\\n"
+        "LiLMaps$_\\textrm{GT}$ & 95.5 & 90.5 & 85.5 & 90.1 & 99.0 \\\\\n"
+        "Fusion3D$_\\textrm{GT}$ & 96.0 & 91.0 & 86.0 & 91.0 & 99.0 \\\\\n"
+        "\\midrule\n"
+        "LiLMaps$_\\textrm{SEM}$ & -- & -- & -- & -- & -- \\\\\n"
+        "\\bottomrule\n\\end{tabular}\n\\end{table}\n")
+
+
+def test_tau_and_cost_tables_and_results_csv() -> None:
+    rows, results = hand_made()
+    tau = tau_table(rows, results, {"apt": 9})
+    assert to_csv(tau) == ("Scene,tau,GT features,GT classes\n"
+                           "apt,0.020,12,9\napt,0.050,7,9\n")
+    cost = cost_table(rows, results)
+    assert to_markdown(cost).splitlines()[2:8] == [
+        "| Scene | Variant | Frames | Seconds | Frames/s | Peak RSS (MB) | Map bytes "
+        "| Fusion3D / map |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| apt | LiLMaps\\*\\_GT | 20 | 10.0 | 2.00 | 512 | 1000 B | 3145.7x |",
+        "| apt | LiLMaps\\_GT | 20 | 10.0 | 2.00 | 512 | 2.0 KiB | 1536.0x |",
+        "| apt | Fusion3D\\_GT | 20 | 4.0 | 5.00 | 512 | 3.0 MiB | 1.0x |",
+        "| apt | LiLMaps\\_SEM | - | - | - | - | - | - |"]
+    assert "LiLMaps_GT (tau=0.05) | 20 | 10.0" in to_markdown(cost).replace("\\", "")
+    assert "3145.7$\\times$" in to_latex(cost)
+    lines = results_csv(rows, results).splitlines()
+    assert lines[0] == ("scene,method,input,update,accuracy,mean_recall,mean_precision,miou,"
+                        "coverage,seconds,map_bytes,label,accuracy_mapped,tables,decoder,"
+                        "decoder_init,tau,known_features,frames,fps,peak_rss_mb,eval_seconds,"
+                        "cell_id")
+    assert lines[2] == ("apt,LiLMaps,GT,ema,0.955000,0.905000,0.855000,0.901200,0.990000,"
+                        "10.000,2048,LiLMaps_GT,0.964646,quality;tau,,,0.02,12,20,2.000,512.4,"
+                        "1.000,b")
+    assert len(lines) == 1 + 4  # a, b, c, e: one line per finished cell
+    assert human_bytes(1023) == "1023 B" and human_bytes(1536) == "1.5 KiB"
+
+
+def test_decoders_table_names_low_f1_classes() -> None:
+    per = {"wall": {"f1": 0.99, "support": 10}, "floor": {"f1": 0.9, "support": 10},
+           "sofa": {"f1": 0.85, "support": 10}, "picture": {"f1": 0.75, "support": 10},
+           "towel": {"f1": 0.6, "support": 3}, "shelf": {"f1": 0.1, "support": 2},
+           "lamp": {"f1": 0.3, "support": 2}, "bus": {"f1": 0.0, "support": 0}}
+    assert f1_ranges(per) == ["2", "1", "1 (picture)", "1 (towel)", "2 (lamp, shelf)"]
+    rows = [RowRef("decoders", "apt", "LiLMaps^simple_Adaptive",
+                   "LiLMaps$^\\textrm{simple}_\\textrm{Adaptive}$", "x", "LiLMaps", "GT"),
+            RowRef("decoders", "apt", "LiLMaps^simple_Pretrained[nuscenes16]",
+                   "LiLMaps$^\\textrm{simple}_\\textrm{Pretrained[nuscenes16]}$", "y",
+                   "LiLMaps", "GT")]
+    t = decoders_table(rows, {"x": _res("x", 0.9, 0.8, per_class=per)})
+    assert to_csv(t) == ("Scene,Decoder,100-90,90-80,80-70,70-50,50-0\n"
+                         "apt,LiLMaps^simple_Adaptive,2,1,1 (picture),1 (towel),"
+                         "\"2 (lamp, shelf)\"\n"
+                         "apt,LiLMaps^simple_Pretrained[nuscenes16],,,,,\n")
+    latex = to_latex(t)
+    assert "Scene & Decoder & 100--90 & 90--80 & 80--70 & 70--50 & 50--0 \\\\" in latex
+    assert ("apt & LiLMaps$^\\textrm{simple}_\\textrm{Adaptive}$ & 2 & 1 & 1 (picture) & "
+            "1 (towel) & 2 (lamp, shelf) \\\\") in latex
+
+
+# -- plots --------------------------------------------------------------------------------
+
+def test_tau_sweep_plot_writes_png(tmp_path: Path) -> None:
+    counts = {"apt": {"GT": {0.005: 30, 0.02: 12, 0.1: 8}, "ENC": {0.005: 900, 0.02: None,
+                                                                  0.1: 40}}}
+    out = tau_sweep_plot(counts, {"apt": 9}, tmp_path / "tau.png")
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    assert [p.name for p in tmp_path.iterdir()] == ["tau.png"]  # no temp files left
+    f1 = f1_per_class_plot({"a": {"wall": {"f1": 0.9, "support": 3},
+                                  "bus": {"f1": 0.0, "support": 0}},
+                            "b": {"wall": {"f1": 0.5, "support": 3}}}, tmp_path / "f1.png")
+    assert f1.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_files(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from lilmaps_cli.evaluation.report import make_manifest, write_report
+
+    monkeypatch.setattr(runs, "run_cell", lambda cell, workdir, **kw: fake_result(cell, workdir))
+    opts = GridOptions(taus=(0.01, 0.02), other_vocabularies=("scannet20",))
+    grid = build_grid([scene], opts)
+    out = tmp_path / "out"
+    res = run_grid(grid, out, SequentialExecutor())
+    manifest = make_manifest(grid, opts, executor="local", argv=["lilmaps", "eval"])
+    report = write_report(out, grid, res.results, manifest=manifest)
+    names = sorted(p.name for p in report.files.values())
+    assert names == ["cost.csv", "decoders.csv", "f1_per_class.png", "manifest.json",
+                     "map_quality.csv", "report.md", "results.csv", "tables.tex",
+                     "tau_sweep.csv", "tau_sweep.png"]
+    md = (out / "report.md").read_text()
+    for title in ("### Map quality", "### Decoders", "### Stored features", "### Cost"):
+        assert title in md
+    m = json.loads((out / "manifest.json").read_text())
+    assert set(m["versions"]) >= {"python", "torch", "numpy", "lilmaps-cli"}
+    assert m["seed"] == 0 and m["command"] == ["lilmaps", "eval"]
+    assert set(m["cells"]) == set(grid.cells)
+    assert len((out / "results.csv").read_text().splitlines()) == 1 + len(grid.cells)
+    assert not list(out.glob(".*.tmp"))
+
+
+# -- the eval command -----------------------------------------------------------------------
+
+@pytest.fixture()
+def eval_app():
+    import typer
+
+    from lilmaps_cli.commands.evaluate import eval_command
+
+    app = typer.Typer()
+    app.command()(eval_command)
+    return app
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["m.h5"], "--dataset SCENE.h5 is required"),
+    ([], "missing MAP.h5"),
+    (["a.h5", "b.h5", "--dataset", "s.h5"], "exactly one MAP.h5"),
+    (["m.h5", "--dataset", "s.h5", "--jobs", "2", "--quick"], "--quick, --jobs only apply"),
+    (["--ablation", "s.h5"], "needs an output directory"),
+    (["--ablation", "-o", "out"], "at least one prepared scene"),
+    (["--ablation", "s.h5", "-o", "out", "--json", "x.json"], "--json does not apply"),
+    (["--ablation", "s.h5", "-o", "out", "--executor", "slurm"], "unknown --executor"),
+    (["--ablation", "s.h5", "-o", "out", "--ray-address", "auto"], "need --executor ray"),
+    (["--ablation", "s.h5", "-o", "out", "--executor", "ray", "--jobs", "2"],
+     "--jobs is for the local executor"),
+    (["--ablation", "s.h5", "-o", "out", "--taus", "0.1,x"], "comma-separated numbers"),
+])
+def test_eval_rejects_wrong_combinations(eval_app, args: list[str], message: str) -> None:
+    from typer.testing import CliRunner
+
+    res = CliRunner().invoke(eval_app, args)
+    assert res.exit_code == 2, res.output
+    assert message in " ".join(res.output.split())
+
+
+def test_eval_one_map_prints_and_writes_json(eval_app, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.baselines import build_baseline
+    from lilmaps_cli.config import BaselineConfig, InputConfig
+
+    scene = tiny_scene(tmp_path / "tiny.h5")
+    m = tmp_path / "fusion.h5"
+    build_baseline("fusion3d", scene, m, BaselineConfig(inputs=InputConfig(
+        variant="sem", pixel_stride=1)))
+    out = tmp_path / "metrics.json"
+    res = CliRunner().invoke(eval_app, [str(m), "--dataset", str(scene), "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    for key in ("accuracy", "mean_recall", "mean_precision", "miou", "coverage", "per_class",
+                "map_config", "dataset_source"):
+        assert key in data
+    assert data["dataset_source"] == "test:tiny"
+    assert "per class" in res.output and "mIoU" in res.output
+    res = CliRunner().invoke(eval_app, [str(m), "--dataset", str(scene), "--labels",
+                                        "wall,floor"])
+    assert res.exit_code == 0 and "sofa" not in res.output.split("per class")[1]
+
+
+# -- GT restricted to what the frames observe ---------------------------------------------
+
+def test_observed_mask_and_restricted_copy(tmp_path: Path) -> None:
+    from lilmaps_cli.datasets.store import open_dataset
+    from lilmaps_cli.evaluation.observed import observed_mask, restrict_gt_to_observed
+
+    # camera at the origin looking along +z at a wall 1 m away (8x6 px, fx = 4)
+    pts = np.array([[0.0, 0.0, 1.0],     # on the wall, in view: seen
+                    [0.1, 0.1, 1.04],    # 4 cm behind the wall surface: within tol, seen
+                    [0.0, 0.0, 2.0],     # behind the wall: hidden
+                    [5.0, 0.0, 1.0],     # outside the image: unseen
+                    [0.0, 0.0, -1.0]],   # behind the camera: unseen
+                   np.float32)
+    header = DatasetHeader(source="test:wall", label_names=["wall", "sofa"],
+                           label_embeddings=np.eye(2, 4, dtype=np.float32), gt_points=pts,
+                           gt_labels=np.array([0, 0, 1, 1, 0], np.int32),
+                           intrinsics=np.array([[4.0, 0, 4], [0, 4, 3], [0, 0, 1]]), width=8,
+                           height=6, extra={"k": 1})
+    frames = [Frame(index=0, pose=np.eye(4), depth=np.ones((6, 8), np.float32),
+                    semantic=np.zeros((6, 8), np.int32))]
+    src, dst = tmp_path / "wall.h5", tmp_path / "wall_obs.h5"
+    write_dataset(src, header, frames)
+    with open_dataset(src) as ds:
+        assert observed_mask(ds).tolist() == [True, True, False, False, False]
+        assert observed_mask(ds, tol=0.02).tolist() == [True, False, False, False, False]
+        assert observed_mask(ds, max_depth=0.5).tolist() == [False] * 5
+    assert restrict_gt_to_observed(src, dst) == (2, 5)
+    with open_dataset(dst) as ds:
+        np.testing.assert_array_equal(ds.gt_points, pts[:2])
+        assert ds.gt_labels.tolist() == [0, 0] and ds.n_frames == 1 and ds.has_semantic
+        assert ds.extra["k"] == 1 and ds.extra["gt_observed"]["kept"] == 2
+        np.testing.assert_array_equal(ds.frame(0).depth, frames[0].depth)
+
+
+def test_eval_ablation_cli_runs_grid_and_resumes(eval_app, scene: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    calls: list[str] = []
+
+    def fake(cell: CellSpec, workdir: str | Path, *, on_progress=None, **kw: object
+             ) -> CellResult:
+        calls.append(cell_id(cell))
+        if on_progress is not None:
+            on_progress(1, 2, {"loss": -0.5})
+            on_progress(2, 2, {"loss": -0.9})
+        return fake_result(cell, workdir)
+
+    monkeypatch.setattr(runs, "run_cell", fake)
+    out = tmp_path / "abl"
+    args = ["--ablation", str(scene), "-o", str(out), "--quick", "--taus", "0.02,0.1",
+            "--other-labels", "scannet20", "--seed", "3"]
+    res = CliRunner().invoke(eval_app, args)
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert "ablation: 21 cells (0 already done)" in text
+    assert "Map quality" in text and "Cost per variant" in text
+    assert len(calls) == 21
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["seed"] == 3 and manifest["options"]["taus"] == [0.02, 0.1]
+    assert manifest["options"]["sweep_counts_only"] is True
+    calls.clear()
+    res = CliRunner().invoke(eval_app, args)
+    assert res.exit_code == 0 and calls == []
+    assert "ablation: 21 cells (21 already done)" in " ".join(res.output.split())

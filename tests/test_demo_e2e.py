@@ -1,0 +1,111 @@
+"""End to end: ``lilmaps demo --quick`` (prepare the apartment, the reduced ablation, the
+report, the query example) and the issue's expected results at that size.
+
+The expected results (issue 4) on the built-in apartment:
+LiLMaps_GT accuracy >= 90 %; LiLMaps_SEM beats LiLMaps*_SEM in mIoU; LiLMaps beats VLMaps2D
+on every metric; the LiLMaps map needs at least 10x fewer bytes than Fusion3D at comparable
+accuracy. Each is its own test so that a miss names itself with its numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from typing import Any
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+METRICS = ("accuracy", "mean_recall", "mean_precision", "miou")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+
+    out = tmp_path_factory.mktemp("demo")
+    res = CliRunner().invoke(app, ["demo", "--quick", "-o", str(out), "--jobs", "2"])
+    assert res.exit_code == 0, res.output
+    ablation = out / "ablation_quick_s0"
+    rows = list(csv.DictReader((ablation / "results.csv").open()))
+    by_label = {r["label"]: r for r in rows}
+    return {"out": out, "ablation": ablation, "output": res.output, "rows": by_label}
+
+
+def metric(row: dict[str, str], key: str) -> float:
+    return float(row[key])
+
+
+def test_demo_writes_everything(demo: dict[str, Any]) -> None:
+    out, ablation = demo["out"], demo["ablation"]
+    for name in ("report.md", "results.csv", "map_quality.csv", "decoders.csv",
+                 "tau_sweep.csv", "cost.csv", "tables.tex", "tau_sweep.png",
+                 "f1_per_class.png", "manifest.json"):
+        assert (ablation / name).is_file(), name
+    assert (ablation / "tau_sweep.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "query_sofa.ply").read_bytes().startswith(b"ply")
+    assert (out / "query_sofa.png").read_bytes()[:4] == b"\x89PNG"
+    for title in ("Map quality", "Decoders", "Stored features", "Cost per variant",
+                  "Expected results", "demo finished in"):
+        assert title in demo["output"]
+    rows = demo["rows"]
+    for label in ("LiLMaps*_GT", "LiLMaps_GT", "LiLMaps^mean_GT", "LiLMaps*_SEM",
+                  "LiLMaps_SEM", "LiLMaps^mean_SEM", "LiLMaps*_ENC", "LiLMaps_ENC",
+                  "LiLMaps^mean_ENC", "Fusion3D_GT", "Fusion3D_SEM", "Fusion3D_ENC",
+                  "VLMaps2D_GT", "VLMaps2D_SEM", "VLMaps2D_ENC", "LiLMaps^simple_Adaptive",
+                  "LiLMaps^simple_Pretrained", "LiLMaps^simple_Pretrained[nuscenes16]"):
+        assert label in rows, label
+    tau = list(csv.DictReader((ablation / "tau_sweep.csv").open()))
+    assert [float(r["tau"]) for r in tau] == [0.01, 0.02, 0.05]
+    gt_counts = [int(r["GT features"]) for r in tau]
+    assert gt_counts == sorted(gt_counts, reverse=True)  # a larger tau merges more
+    n_classes = int(tau[0]["GT classes"])
+    assert 0 < gt_counts[-1] <= n_classes + 2
+    manifest = json.loads((ablation / "manifest.json").read_text())
+    assert manifest["seed"] == 0 and manifest["failed"] == {}
+    # a rerun computes nothing and reproduces the tables
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+
+    before = (ablation / "map_quality.csv").read_text()
+    res = CliRunner().invoke(app, ["demo", "--quick", "-o", str(out), "--jobs", "2"])
+    assert res.exit_code == 0, res.output
+    n = len(manifest["cells"])
+    assert f"ablation: {n} cells ({n} already done)" in " ".join(res.output.split())
+    assert (ablation / "map_quality.csv").read_text() == before
+
+
+def test_lilmaps_gt_accuracy_at_least_90(demo: dict[str, Any]) -> None:
+    row = demo["rows"]["LiLMaps_GT"]
+    assert metric(row, "accuracy") >= 0.9, (
+        f"LiLMaps_GT A {metric(row, 'accuracy'):.3f} (coverage {metric(row, 'coverage'):.3f}, "
+        f"A on the mapped points {metric(row, 'accuracy_mapped'):.3f})")
+
+
+def test_measurement_update_improves_sem_miou(demo: dict[str, Any]) -> None:
+    ema, none = demo["rows"]["LiLMaps_SEM"], demo["rows"]["LiLMaps*_SEM"]
+    assert metric(ema, "miou") > metric(none, "miou"), (
+        f"mIoU LiLMaps_SEM {metric(ema, 'miou'):.4f} vs LiLMaps*_SEM {metric(none, 'miou'):.4f}")
+
+
+@pytest.mark.parametrize("inp", ["GT", "SEM", "ENC"])
+def test_lilmaps_beats_vlmaps2d_on_every_metric(demo: dict[str, Any], inp: str) -> None:
+    ours, vl = demo["rows"][f"LiLMaps_{inp}"], demo["rows"][f"VLMaps2D_{inp}"]
+    worse = {k: (metric(ours, k), metric(vl, k)) for k in METRICS
+             if metric(ours, k) <= metric(vl, k)}
+    assert not worse, f"LiLMaps_{inp} not better than VLMaps2D_{inp} on {worse}"
+
+
+@pytest.mark.parametrize("inp", ["GT", "SEM", "ENC"])
+def test_lilmaps_map_10x_smaller_than_fusion3d(demo: dict[str, Any], inp: str) -> None:
+    ours, fu = demo["rows"][f"LiLMaps_{inp}"], demo["rows"][f"Fusion3D_{inp}"]
+    ratio = int(fu["map_bytes"]) / int(ours["map_bytes"])
+    gap = metric(fu, "accuracy") - metric(ours, "accuracy")
+    assert gap <= 0.05, f"accuracy not comparable: Fusion3D {metric(fu, 'accuracy'):.3f}, " \
+                        f"LiLMaps {metric(ours, 'accuracy'):.3f}"
+    assert ratio >= 10, (f"Fusion3D_{inp} {int(fu['map_bytes'])} B / LiLMaps_{inp} "
+                         f"{int(ours['map_bytes'])} B = {ratio:.1f}x")
