@@ -62,7 +62,7 @@ class MappingConfig:
     tau: float = 0.02  # cosine DISTANCE threshold of Algorithm 1
     decoder_iters: int = 100  # N_opt
     map_iters: int = 100  # iterations of eq. (1) per frame
-    batch_size: int = 1024  # points per mapping iteration
+    batch_size: int = 384  # points per mapping iteration (>= 1 frame/s on 2 CPU cores)
     lr_features: float = 1e-2  # corner features and F vectors (eq. 1)
     lr_decoder: float = 1e-3  # decoder, new encodings and new F (Algorithm 1)
     update: UpdateRule = "ema"
@@ -73,6 +73,8 @@ class MappingConfig:
     max_frames: int | None = None
     frame_step: int = 1
     checkpoint_every: int = 0  # frames; 0 = only at the end
+    threads: int = 0  # torch CPU threads while mapping; 0 = torch's default (all cores)
+    precision: str = "fp32"  # decoder arithmetic in the eq. (1) loop: "fp32" | "bf16" (autocast)
 
 
 @dataclass

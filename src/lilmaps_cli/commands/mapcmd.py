@@ -1,0 +1,182 @@
+"""``lilmaps map DATASET.h5 -o MAP.h5``: incremental LiLMaps mapping of a prepared dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from ..errors import LilmapsError
+from .common import guarded, out, progress_task
+
+INPUTS = ("gt", "sem", "encoder")
+UPDATES = ("ema", "ema-printed", "mean", "none")
+DECODERS = ("full", "simple")
+
+
+def _choice(name: str, value: str | None, choices: tuple[str, ...]) -> None:
+    if value is not None and value not in choices:
+        raise LilmapsError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+
+
+def _parse_levels(text: str) -> tuple[int, ...]:
+    try:
+        levels = tuple(int(v) for v in text.replace(" ", "").split(",") if v)
+    except ValueError:
+        raise LilmapsError(f"--levels must be comma-separated integers like 8,9,10, got {text!r}"
+                           ) from None
+    if not levels:
+        raise LilmapsError("--levels needs at least one level")
+    return levels
+
+
+def build_config(options: dict[str, Any], *, config_path: Path | None = None,
+                 base: Any = None) -> Any:
+    """A MappingConfig from ``base`` (or the TOML file, or the defaults) with every option
+    that was given (not None) applied on top."""
+    from ..config import MappingConfig, load_toml
+
+    if base is not None:
+        cfg = base
+    elif config_path is not None:
+        if not config_path.exists():
+            raise LilmapsError("no such config file", path=config_path)
+        try:
+            cfg = load_toml(MappingConfig, config_path)
+        except (ValueError, TypeError) as e:
+            raise LilmapsError(f"bad mapping config ({e})", path=config_path) from e
+    else:
+        cfg = MappingConfig()
+    o = {k: v for k, v in options.items() if v is not None}
+    _choice("--input", o.get("input"), INPUTS)
+    _choice("--update", o.get("update"), UPDATES)
+    _choice("--decoder", o.get("decoder"), DECODERS)
+    _choice("--precision", o.get("precision"), ("fp32", "bf16"))
+    if "decoder" in o:
+        cfg.decoder.kind = o["decoder"]
+    simple_fields = {"tau": "tau", "decoder_iters": "decoder_iters", "map_iters": "map_iters",
+                     "batch_size": "batch_size", "lr_features": "lr_features",
+                     "lr_decoder": "lr_decoder", "update": "update",
+                     "decoder_init": "decoder_init", "device": "device", "seed": "seed",
+                     "max_frames": "max_frames", "frame_step": "frame_step",
+                     "checkpoint_every": "checkpoint_every", "threads": "threads",
+                     "precision": "precision"}
+    for opt, fld in simple_fields.items():
+        if opt in o:
+            setattr(cfg, fld, o[opt])
+    if "levels" in o:
+        cfg.octree.levels = _parse_levels(o["levels"])
+    if "leaf_size" in o:
+        cfg.octree.leaf_size = o["leaf_size"]
+    if "feature_size" in o:  # m of whichever decoder is used
+        if cfg.decoder.kind == "simple":
+            cfg.decoder.simple_feature_size = o["feature_size"]
+        else:
+            cfg.octree.feature_size = o["feature_size"]
+    if "f_size" in o:
+        cfg.decoder.f_size = o["f_size"]
+    if "input" in o:
+        cfg.inputs.variant = o["input"]
+    if "encoder" in o:
+        cfg.inputs.encoder = o["encoder"]
+    if "pixel_stride" in o:
+        cfg.inputs.pixel_stride = o["pixel_stride"]
+    return cfg
+
+
+def _stored_config(path: Path) -> Any:
+    """The MappingConfig stored in an existing map file (for --resume)."""
+    import h5py
+
+    from ..config import MappingConfig, from_dict
+    from ..maps import read_map_header
+
+    try:
+        with h5py.File(path, "r") as f:
+            return from_dict(MappingConfig, read_map_header(f, path).config)
+    except OSError as e:
+        raise LilmapsError(f"cannot read the map to resume ({e})", path=path) from e
+    except (ValueError, TypeError) as e:
+        raise LilmapsError(f"the map's stored config is unusable ({e})", path=path) from e
+
+
+def _summary_table(summary: Any) -> Any:
+    from rich.table import Table
+
+    t = Table(title="LiLMaps mapping", show_header=False, title_justify="left")
+    t.add_column("what", style="bold")
+    t.add_column("value")
+    resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
+    t.add_row("frames", f"{summary.frames}{resumed}")
+    t.add_row("wall time", f"{summary.seconds:.1f} s")
+    t.add_row("frames/s", f"{summary.fps:.2f}")
+    t.add_row("decoder steps", f"{summary.decoder_steps} ({summary.decoder_seconds:.1f} s)")
+    t.add_row("known features", str(summary.known_features))
+    t.add_row("voxels per level", " / ".join(str(v) for v in summary.voxels_per_level))
+    t.add_row("map size", f"{summary.map_bytes / 1e6:.2f} MB")
+    t.add_row("final loss", f"{summary.final_loss:.4f}")
+    t.add_row("peak memory", f"{summary.peak_rss_mb:.0f} MB")
+    t.add_row("map file", summary.path)
+    return t
+
+
+@guarded
+def map_command(
+    dataset: Path = typer.Argument(..., help="Prepared dataset (.h5) from `lilmaps prepare`."),
+    output: Path = typer.Option(..., "-o", "--out", help="Map file (.h5) to write."),
+    config: Path | None = typer.Option(None, "--config",
+                                       help="TOML file of MappingConfig fields (options win)."),
+    tau: float | None = typer.Option(None, help="Cosine-distance threshold of Algorithm 1 "
+                                     "(default 0.02)."),
+    levels: str | None = typer.Option(None, help="Octree levels, finest last (default 8,9,10)."),
+    leaf_size: float | None = typer.Option(None, help="Finest voxel edge in m (default 0.05)."),
+    feature_size: int | None = typer.Option(None, help="Corner feature size m (default 16; "
+                                            "the simple decoder's: 96)."),
+    f_size: int | None = typer.Option(None, help="F vector size L (default 512)."),
+    decoder_iters: int | None = typer.Option(None, help="N_opt of Algorithm 1 (default 100)."),
+    map_iters: int | None = typer.Option(None, help="Eq. (1) iterations per frame (default 100)."),
+    batch_size: int | None = typer.Option(None, help="Points per mapping iteration (default 384)."),
+    lr_features: float | None = typer.Option(None, help="Adam lr of corner features and F."),
+    lr_decoder: float | None = typer.Option(None, help="Adam lr of Algorithm 1."),
+    input: str | None = typer.Option(None, "--input", help="gt | sem | encoder (default gt)."),
+    encoder: str | None = typer.Option(None, help="Per-pixel encoder spec for --input encoder."),
+    pixel_stride: int | None = typer.Option(None, help="Use every n-th pixel (default 2)."),
+    update: str | None = typer.Option(None, help="ema | ema-printed | mean | none "
+                                      "(default ema)."),
+    decoder: str | None = typer.Option(None, help="full | simple (default full)."),
+    decoder_init: str | None = typer.Option(None, help="adaptive | pretrained | MAP.h5 "
+                                            "(default adaptive)."),
+    device: str | None = typer.Option(None, help="auto | cpu | cuda (default auto)."),
+    seed: int | None = typer.Option(None, help="Random seed (default 0)."),
+    max_frames: int | None = typer.Option(None, help="Map at most this many frames."),
+    frame_step: int | None = typer.Option(None, help="Use every n-th frame (default 1)."),
+    checkpoint_every: int | None = typer.Option(None, help="Checkpoint every N frames "
+                                                "(default 0: at the end only)."),
+    threads: int | None = typer.Option(None, help="Torch CPU threads (default 0: all cores; "
+                                       "1 is much faster when other jobs share the CPUs)."),
+    precision: str | None = typer.Option(None, help="fp32 | bf16: the decoder's arithmetic "
+                                         "while mapping (default fp32; bf16 is faster on "
+                                         "CPUs with AMX/AVX512-BF16)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the map file's last "
+                                "checkpoint (its settings are kept; given options must agree)."),
+) -> None:
+    """Build a LiLMaps map frame by frame (Algorithm 1 + octree optimisation)."""
+    from ..mapping.mapper import check_resume, run_mapping, validate_config
+
+    options = dict(tau=tau, levels=levels, leaf_size=leaf_size, feature_size=feature_size,
+                   f_size=f_size, decoder_iters=decoder_iters, map_iters=map_iters,
+                   batch_size=batch_size, lr_features=lr_features, lr_decoder=lr_decoder,
+                   input=input, encoder=encoder, pixel_stride=pixel_stride, update=update,
+                   decoder=decoder, decoder_init=decoder_init, device=device, seed=seed,
+                   max_frames=max_frames, frame_step=frame_step,
+                   checkpoint_every=checkpoint_every, threads=threads,
+                   precision=precision)
+    base = _stored_config(output) if resume and output.exists() else None
+    cfg = build_config(options, config_path=config, base=base)
+    validate_config(cfg)  # fail before the progress bar appears
+    if resume:
+        check_resume(output, cfg)
+    with progress_task("mapping", unit="frames") as on_progress:
+        summary = run_mapping(dataset, output, cfg, on_progress=on_progress, resume=resume)
+    out.print(_summary_table(summary))

@@ -1,0 +1,186 @@
+"""Adaptive language decoder optimisation: the paper's Algorithm 1 (Section 3.2).
+
+The decoder is only ever trained on a small *memory*: the distinct language features seen
+so far (``kFeatures``), one learnable encoding per feature (``Encodings``) and the F vectors
+(``FVectors``; the features of one step share one F). When a frame brings features that are
+not yet known, new encodings and one new F are initialised and optimised together with the
+decoder on *all* known + new features (old encodings and F vectors are replayed, not
+optimised), which adds the new features without forgetting the old ones.
+
+``tau`` is a cosine DISTANCE: two features are the same when ``1 - cos < tau``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+# Initial scale of the random encodings of new features (Algorithm 1 line "Random(n, m)").
+ENCODING_INIT_STD = 1.0
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float64)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def unique_features(features: np.ndarray, tau: float) -> np.ndarray:
+    """Algorithm 1 ``Unique``: indices of a greedy subset in which every pair is at cosine
+    distance >= ``tau``, scanning the features in order (a feature is kept unless an
+    already-kept one lies closer than ``tau``).
+
+    Exact duplicates are removed first (one vectorised pass); the greedy scan then loops
+    over the *kept* features only, each pass discarding all remaining candidates within
+    ``tau`` of the kept one at once.
+    """
+    x = _unit_rows(features)
+    if len(x) == 0:
+        return np.zeros(0, np.int64)
+    _, first = np.unique(x, axis=0, return_index=True)
+    cand = np.sort(first)
+    kept: list[int] = []
+    while len(cand):
+        i = int(cand[0])
+        kept.append(i)
+        rest = cand[1:]
+        dist = np.maximum(1.0 - x[rest] @ x[i], 0.0)  # rounding: never below 0
+        cand = rest[dist >= tau]
+    return np.asarray(kept, np.int64)
+
+
+def unknown_mask(features: np.ndarray, known: np.ndarray, tau: float) -> np.ndarray:
+    """Algorithm 1 ``Unknown``: (n,) bool, True for features at cosine distance >= ``tau``
+    from every known feature."""
+    x = _unit_rows(features)
+    if len(known) == 0 or len(x) == 0:
+        return np.ones(len(x), bool)
+    dist = np.maximum(1.0 - x @ _unit_rows(known).T, 0.0)
+    return dist.min(axis=1) >= tau
+
+
+@dataclass
+class AdaptiveMemory:
+    """The replay memory of Algorithm 1 (part of the map).
+
+    ``fvectors`` is (J, L) and ``f_index`` (K,) says which F each known feature was learned
+    with; both are empty (L = 0) for the simple decoder, which has no F.
+    """
+
+    features: torch.Tensor  # (K, D) known language features
+    encodings: torch.Tensor  # (K, m)
+    fvectors: torch.Tensor  # (J, L)
+    f_index: torch.Tensor  # (K,) int64 into fvectors
+
+    @classmethod
+    def empty(cls, dim: int, feature_size: int, f_size: int,
+              device: torch.device | str = "cpu") -> AdaptiveMemory:
+        return cls(torch.zeros((0, dim), device=device),
+                   torch.zeros((0, feature_size), device=device),
+                   torch.zeros((0, f_size), device=device),
+                   torch.zeros(0, dtype=torch.int64, device=device))
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+    def mean_f(self) -> torch.Tensor | None:
+        """Mean of the stored F vectors, (L,), or None when there are none."""
+        if self.fvectors.shape[0] == 0:
+            return None
+        return self.fvectors.mean(dim=0)
+
+
+@dataclass
+class StepResult:
+    new_features: int  # features added to the memory (0: no optimisation ran)
+    loss: float | None  # final reconstruction loss (negative mean cosine), None if no step
+    loss_f: float | None = None  # final F regulariser
+
+
+def new_features(memory: AdaptiveMemory, in_features: np.ndarray, tau: float) -> np.ndarray:
+    """Algorithm 1 lines 1-2: the unique, unknown rows of ``in_features``."""
+    feats = np.asarray(in_features, np.float32)
+    uniq = feats[unique_features(feats, tau)]
+    known = memory.features.detach().cpu().numpy()
+    return uniq[unknown_mask(uniq, known, tau)]
+
+
+def make_adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+    """Adam, fused where the build supports it (several times faster on CPU for the
+    decoder's ~300k weights; numerically the same algorithm)."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr)
+
+
+def cosine_loss(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+    """Negative mean cosine similarity (the paper's Loss)."""
+    return -F.cosine_similarity(pred, target, dim=-1, eps=1e-8).mean()
+
+
+def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.ndarray, *,
+             tau: float, iters: int, lr: float, generator: torch.Generator) -> StepResult:
+    """Algorithm 1 ``Optimize(inFeatures)``: updates ``decoder`` and ``memory`` in place.
+
+    Random numbers (new encodings, first F, the shuffles) come from ``generator`` (CPU), so
+    the step is reproducible and resumable.
+    """
+    new = new_features(memory, in_features, tau)
+    if len(new) == 0:
+        return StepResult(0, None)  # no optimisation if no new features
+    device = memory.features.device
+    uses_f = bool(getattr(decoder, "uses_f", True))
+    m = memory.encodings.shape[1]
+    n_new = len(new)
+
+    encodings = (torch.randn((n_new, m), generator=generator) * ENCODING_INIT_STD).to(device)
+    encodings.requires_grad_(True)
+    params: list[torch.Tensor] = [encodings]
+    if uses_f:
+        mean_f = memory.mean_f()
+        if mean_f is None:
+            fvec = torch.randn((1, memory.fvectors.shape[1]), generator=generator).to(device)
+        else:
+            fvec = mean_f.reshape(1, -1).clone()
+        fvec.requires_grad_(True)
+        params.append(fvec)
+    dec_params = list(decoder.parameters())
+    trainable = [p.requires_grad for p in dec_params]
+    for p in dec_params:
+        p.requires_grad_(True)
+    optimizer = make_adam(params + dec_params, lr)
+
+    all_features = torch.cat([memory.features, torch.from_numpy(new).to(device)])
+    old_enc = memory.encodings.detach()
+    j_old = memory.fvectors.shape[0]
+    f_index = torch.cat([memory.f_index, torch.full((n_new,), j_old if uses_f else -1,
+                                                    dtype=torch.int64, device=device)])
+    loss_v = loss_f_v = torch.zeros(())
+    for _ in range(iters):
+        all_enc = torch.cat([old_enc, encodings])
+        if uses_f:
+            all_f = torch.cat([memory.fvectors.detach(), fvec])
+            # index_select: deterministic backward on CPU (advanced indexing's is not)
+            pred = decoder(all_enc, all_f.index_select(0, f_index))
+            perm = torch.randperm(all_f.shape[0], generator=generator).to(device)
+            loss_f_v = cosine_loss(all_f, all_f.index_select(0, perm))
+        else:
+            pred = decoder(all_enc)
+            loss_f_v = torch.zeros((), device=device)
+        loss_v = cosine_loss(all_features, pred)
+        optimizer.zero_grad(set_to_none=True)
+        (loss_v + loss_f_v).backward()
+        optimizer.step()
+    for p, t in zip(dec_params, trainable, strict=True):
+        p.requires_grad_(t)
+        p.grad = None
+
+    memory.features = all_features.detach()
+    memory.encodings = torch.cat([old_enc, encodings.detach()])
+    if uses_f:
+        memory.fvectors = torch.cat([memory.fvectors.detach(), fvec.detach()])
+    memory.f_index = f_index
+    return StepResult(n_new, float(loss_v.detach()), float(loss_f_v.detach()))

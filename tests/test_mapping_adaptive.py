@@ -1,0 +1,149 @@
+"""Algorithm 1 (adaptive decoder optimisation): Unique / Unknown with tau, no-op without new
+features, replay keeps stored features, reconstruction of real CLIP label embeddings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lilmaps_cli.config import DecoderConfig
+from lilmaps_cli.mapping.adaptive import (
+    AdaptiveMemory,
+    new_features,
+    optimize,
+    unique_features,
+    unknown_mask,
+)
+from lilmaps_cli.mapping.decoder import make_decoder
+
+TAU = 0.02
+
+
+def _at_distance(base: np.ndarray, other: np.ndarray, dist: float) -> np.ndarray:
+    """A unit vector at cosine distance ``dist`` from unit ``base`` (in the base-other plane)."""
+    o = other - (other @ base) * base
+    o /= np.linalg.norm(o)
+    c = 1.0 - dist
+    return c * base + np.sqrt(1.0 - c * c) * o
+
+
+@pytest.fixture
+def basis() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(32, 32)))
+    return q.T  # orthonormal rows
+
+
+def test_unique_tau_boundaries(basis):
+    a = basis[0]
+    just_inside = _at_distance(a, basis[1], TAU * (1 - 1e-4))  # 1 - cos < tau: same
+    just_outside = _at_distance(a, basis[2], TAU * (1 + 1e-4))  # 1 - cos >= tau: different
+    feats = np.stack([a, just_inside, just_outside, a.copy()])
+    np.testing.assert_array_equal(unique_features(feats, TAU), [0, 2])
+    # scaling does not matter: cosine only
+    np.testing.assert_array_equal(unique_features(feats * 3.0, TAU), [0, 2])
+    assert unique_features(np.zeros((0, 32)), TAU).size == 0
+
+
+def test_unique_is_greedy_in_order(basis):
+    a = basis[0]
+    b = _at_distance(a, basis[1], 0.6 * TAU)  # close to a
+    c = _at_distance(b, basis[2], 0.6 * TAU)  # close to b, but 1 - cos(a, c) >= tau
+    assert 1 - a @ c >= TAU
+    np.testing.assert_array_equal(unique_features(np.stack([a, b, c]), TAU), [0, 2])
+    np.testing.assert_array_equal(unique_features(np.stack([b, a, c]), TAU), [0])
+
+
+def test_unknown_tau_boundaries(basis):
+    known = basis[:2]
+    cands = np.stack([_at_distance(basis[0], basis[5], TAU * (1 - 1e-4)),
+                      _at_distance(basis[1], basis[6], TAU * (1 + 1e-4)),
+                      basis[3]])
+    np.testing.assert_array_equal(unknown_mask(cands, known, TAU), [False, True, True])
+    np.testing.assert_array_equal(unknown_mask(cands, known[:0], TAU), [True, True, True])
+    # tau = 0: nothing is the same as anything (1 - cos < 0 never holds)
+    assert unknown_mask(known, known, 0.0).all()
+    assert not unknown_mask(known, known, 1e-6).any()
+
+
+def _setup(kind: str, dim: int, seed: int = 0, m: int = 16, f_size: int = 512):
+    gen = torch.Generator().manual_seed(seed)
+    dcfg = DecoderConfig(kind=kind, f_size=f_size)
+    dec = make_decoder(dcfg, m, dim, gen)
+    mem = AdaptiveMemory.empty(dim, m, f_size if kind == "full" else 0)
+    return dec, mem, gen
+
+
+def _weights(dec):
+    return {k: v.clone() for k, v in dec.state_dict().items()}
+
+
+def test_no_op_without_new_features(matterport_clip):
+    _, emb = matterport_clip
+    dec, mem, gen = _setup("full", emb.shape[1])
+    first = optimize(dec, mem, emb[:5], tau=TAU, iters=5, lr=1e-3, generator=gen)
+    assert first.new_features == 5 and first.loss is not None
+    w, state = _weights(dec), gen.get_state().clone()
+    snapshot = (mem.features.clone(), mem.encodings.clone(), mem.fvectors.clone(),
+                mem.f_index.clone())
+    # the same features again, near-duplicates of them, and an empty input: nothing new
+    near = emb[:5] + 1e-4 * np.random.default_rng(0).normal(size=emb[:5].shape)
+    for feats in (emb[:5], near.astype(np.float32), emb[:0]):
+        res = optimize(dec, mem, feats, tau=TAU, iters=5, lr=1e-3, generator=gen)
+        assert res.new_features == 0 and res.loss is None
+    assert all(torch.equal(w[k], v) for k, v in dec.state_dict().items())
+    assert torch.equal(gen.get_state(), state)  # no random numbers drawn
+    for a, b in zip(snapshot, (mem.features, mem.encodings, mem.fvectors, mem.f_index),
+                    strict=True):
+        assert torch.equal(a, b)
+
+
+def test_new_features_and_shared_f_initialisation(matterport_clip):
+    _, emb = matterport_clip
+    dec, mem, gen = _setup("full", emb.shape[1])
+    optimize(dec, mem, emb[:4], tau=TAU, iters=0, lr=1e-3, generator=gen)
+    assert mem.fvectors.shape == (1, 512) and mem.f_index.tolist() == [0, 0, 0, 0]
+    fresh = torch.Generator().manual_seed(0)
+    make_decoder(DecoderConfig(), 16, emb.shape[1], fresh)  # replay the draws of _setup
+    torch.randn((4, 16), generator=fresh)
+    assert torch.equal(mem.fvectors[0], torch.randn((1, 512), generator=fresh)[0])  # random
+    optimize(dec, mem, emb[2:9], tau=TAU, iters=0, lr=1e-3, generator=gen)
+    assert len(mem) == 9 and mem.f_index.tolist() == [0] * 4 + [1] * 5  # ONE new F
+    assert torch.equal(mem.fvectors[1], mem.fvectors[:1].mean(0))  # mean of the stored
+    assert new_features(mem, emb, TAU).shape == (len(emb) - 9, emb.shape[1])
+
+
+@pytest.mark.parametrize("kind,m", [("full", 16), ("simple", 96)])
+def test_reconstructs_every_known_clip_feature(matterport_clip, kind, m):
+    labels, emb = matterport_clip
+    dec, mem, gen = _setup(kind, emb.shape[1], m=m)
+    chunks = [emb[:7], emb[5:14], emb[14:]]  # incremental, with overlap
+    stored = None
+    for chunk in chunks:
+        res = optimize(dec, mem, chunk, tau=TAU, iters=100, lr=1e-3, generator=gen)
+        assert res.new_features > 0
+        if stored is not None:  # replayed memory is not optimised
+            n = len(stored[0])
+            assert torch.equal(mem.features[:n], stored[0])
+            assert torch.equal(mem.encodings[:n], stored[1])
+            assert torch.equal(mem.fvectors[: len(stored[2])], stored[2])
+        stored = (mem.features.clone(), mem.encodings.clone(), mem.fvectors.clone())
+    assert len(mem) == len(labels)
+    with torch.no_grad():
+        f = mem.fvectors[mem.f_index] if kind == "full" else None
+        pred = torch.nn.functional.normalize(dec(mem.encodings, f), dim=1).numpy()
+    known = mem.features.numpy()
+    cos = (pred * known).sum(1)
+    assert cos.min() > 0.99, dict(zip(labels, cos.round(4), strict=True))
+    np.testing.assert_array_equal((pred @ known.T).argmax(1), np.arange(len(known)))
+
+
+def test_optimize_is_reproducible(matterport_clip):
+    _, emb = matterport_clip
+    outs = []
+    for _ in range(2):
+        dec, mem, gen = _setup("full", emb.shape[1], seed=3)
+        optimize(dec, mem, emb[:6], tau=TAU, iters=10, lr=1e-3, generator=gen)
+        outs.append((mem.encodings, dec.fc3.weight.detach()))
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
