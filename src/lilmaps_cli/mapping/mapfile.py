@@ -101,9 +101,7 @@ class MapState:
         """Decoded features (N, D) (L2-normalised, zero outside) and the inside mask."""
         tree = self.octree
         vidx = tree.lookup(points)
-        inside = vidx[:, tree.fine] >= 0
-        if tree.f_size:
-            inside &= vidx[:, tree.coarse] >= 0
+        inside = vidx[:, tree.coarse] >= 0  # the map's support: see SparseOctree.in_support
         out = torch.zeros((len(points), self.embedding_dim), device=self.device)
         if inside.any():
             pts, vin = points[inside], vidx[inside]
@@ -324,8 +322,10 @@ class LiLMap:
         return self.state.decode(points, batch_size)
 
     def inside(self, points: np.ndarray) -> np.ndarray:
-        """(N,) bool: the point's finest-level (leaf) voxel was observed."""
-        return self.state.octree.inside(_as_points(points))
+        """(N,) bool: the point lies in the map's support, a coarse-level voxel (every
+        observation allocates one voxel per level; the implicit map decodes the whole coarse
+        voxel, its finer levels adding detail where they were observed)."""
+        return self.state.octree.in_support(_as_points(points))
 
     def occupied_points(self) -> np.ndarray:
         """(M, 3) float32 centres of the observed finest-level voxels."""

@@ -242,6 +242,13 @@ class SparseOctree:
         """(N,) bool: the point's finest-level voxel exists (was observed)."""
         return self.levels[self.fine].lookup(points) >= 0
 
+    def in_support(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: the point's coarse-level voxel exists. Every observed point allocates a
+        voxel on every level, so this is the region where the map decodes: the coarse and
+        middle levels (and the F vector) answer there even where the finest voxel holds no
+        observation of its own."""
+        return self.levels[self.coarse].lookup(points) >= 0
+
     def interpolation(self, points: np.ndarray, voxel_idx: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
         """Corner rows and trilinear weights of every point on every level.
