@@ -448,8 +448,8 @@ def test_eval_one_map_prints_and_writes_json(eval_app, tmp_path: Path) -> None:
 # -- GT restricted to what the frames observe ---------------------------------------------
 
 def test_observed_mask_and_restricted_copy(tmp_path: Path) -> None:
+    from lilmaps_cli.datasets.observed import observed_mask, restrict_gt_to_observed
     from lilmaps_cli.datasets.store import open_dataset
-    from lilmaps_cli.evaluation.observed import observed_mask, restrict_gt_to_observed
 
     # camera at the origin looking along +z at a wall 1 m away (8x6 px, fx = 4)
     pts = np.array([[0.0, 0.0, 1.0],     # on the wall, in view: seen

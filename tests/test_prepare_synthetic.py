@@ -224,3 +224,25 @@ def test_cli_passes_reader_options(tmp_path, monkeypatch):
                           "label_names": "/m/n.txt", "scannet20": True}
     assert opts.render and opts.hfov_deg == 70.0 and opts.prompt == "a {}"
     assert (opts.width, opts.height) == (640, 480) and opts.with_rgb
+
+
+def test_gt_region_observed_keeps_exactly_the_points_some_frame_sees(tmp_path, hash_encoder):
+    from lilmaps_cli.datasets.observed import observed_mask
+
+    full, observed = tmp_path / "full.h5", tmp_path / "observed.h5"
+    prep.prepare_dataset("synthetic:studio", full, TINY)
+    summary = prep.prepare_dataset("synthetic:studio", observed,
+                                   replace(TINY, gt_region="observed"))
+    with open_dataset(full) as a, open_dataset(observed) as b:
+        keep = observed_mask(a)  # the same rule, applied afterwards to the full GT
+        assert 0 < keep.sum() < len(keep)  # five frames see part of the studio
+        np.testing.assert_array_equal(b.gt_points, a.gt_points[keep])
+        np.testing.assert_array_equal(b.gt_labels, a.gt_labels[keep])
+        assert b.extra["gt_observed"] == {"kept": int(keep.sum()), "total": len(keep),
+                                          "tol": 0.05}
+        assert summary.n_gt_points == int(keep.sum())
+        np.testing.assert_array_equal(b.poses, a.poses)  # frames untouched
+    with pytest.raises(LilmapsError, match="gt-region"):
+        prep.prepare_dataset("synthetic:studio", tmp_path / "x.h5",
+                             replace(TINY, gt_region="some"))
+    assert not (tmp_path / "x.h5").exists()

@@ -145,4 +145,7 @@ class PrepareOptions:
     sem_noise: float = 0.1  # synthetic only: fraction of edge/discontinuity pixels mislabelled
     render: bool = False  # scannet without frames: render a trajectory from the mesh
     with_rgb: bool = True
+    # "all": GT from the whole mesh; "observed": only GT points some frame sees (scanned
+    # datasets hold only observed surfaces; also crops a multi-floor house to the visited floor)
+    gt_region: str = "all"
     extra: dict[str, Any] = field(default_factory=dict)  # source-specific options

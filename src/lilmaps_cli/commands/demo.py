@@ -1,7 +1,7 @@
 """``lilmaps demo``: the whole story on a built-in apartment, in minutes.
 
 Prepares the synthetic apartment (fewer, smaller frames than the paper's) and keeps the GT
-points its frames observe (:mod:`lilmaps_cli.evaluation.observed`: a synthetic mesh has
+points its frames observe (:mod:`lilmaps_cli.datasets.observed`: a synthetic mesh has
 surfaces no camera sees, a scanned dataset like the paper's Matterport3D has not), runs a
 reduced ablation (every row of the paper's tables, the tau sweep and the cost table, with fewer
 frames and iterations), prints the tables, checks the expected results, writes the plots
@@ -70,8 +70,8 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
     """The apartment under ``outdir`` with its GT restricted to what the frames observe
     (named by its size; reused when it is there)."""
     from ..config import PrepareOptions
+    from ..datasets.observed import restrict_gt_to_observed
     from ..datasets.prepare import prepare_dataset
-    from ..evaluation.observed import restrict_gt_to_observed
     from .common import progress_task
 
     folder = outdir / f"scene_{size.name}_s{seed}"

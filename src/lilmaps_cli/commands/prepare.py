@@ -74,6 +74,10 @@ def prepare_command(
     render: bool = typer.Option(False, "--render", help="scannet without exported frames: "
                                 "render a trajectory from the mesh."),
     no_rgb: bool = typer.Option(False, "--no-rgb", help="Do not store RGB images."),
+    gt_region: str = typer.Option(
+        "all", "--gt-region", metavar="all|observed",
+        help="GT from the whole mesh, or only the points some frame observes (depth test "
+             "within 5 cm; crops a multi-floor house to the visited floor)."),
     mesh: Path | None = typer.Option(None, "--mesh", help="vlmaps: the Matterport3D "
                                      "house_segmentations/<scene>.ply."),
     category_mapping: Path | None = typer.Option(None, "--category-mapping",
@@ -105,6 +109,7 @@ def prepare_command(
     opts = PrepareOptions(seed=seed, frames=frames, width=width, height=height, hfov_deg=hfov,
                           text_encoder=text_encoder, prompt=prompt, density=density,
                           sem_noise=sem_noise, render=render, with_rgb=not no_rgb,
+                          gt_region=gt_region,
                           extra=extra)
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)

@@ -24,6 +24,7 @@ from ..config import PrepareOptions
 from ..errors import InputFormatError, LilmapsError
 from ..labels import natural_name
 from ..progress import ProgressCallback, report
+from .observed import frame_observes
 from .source import SceneSource
 from .store import DatasetHeader, DatasetWriter
 
@@ -134,6 +135,10 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         width=int(src.width), height=int(src.height), text_encoder=encoder.spec,
         prompt=encoder.prompt, extra=extra)
     with_rgb = bool(src.has_rgb and opts.with_rgb)
+    if opts.gt_region not in ("all", "observed"):
+        raise LilmapsError(f"--gt-region must be 'all' or 'observed', got {opts.gt_region!r}",
+                           field="gt_region")
+    seen = np.zeros(len(src.gt_points), bool) if opts.gt_region == "observed" else None
     count = 0
     t_frames = time.perf_counter()
     with DatasetWriter(out_path, header, src.n_frames, with_semantic=src.has_semantic,
@@ -141,16 +146,24 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         for frame in src.frames():
             _check_frame(frame, src, count)
             writer.add_frame(frame)
+            if seen is not None:
+                seen |= frame_observes(src.gt_points, frame, header.intrinsics, header.width,
+                                       header.height)
             count += 1
             elapsed = time.perf_counter() - t_frames
             report(on_progress, count, src.n_frames, fps=count / max(elapsed, 1e-9))
         if count != src.n_frames:
             raise InputFormatError(f"the source yielded {count} frames, announced "
                                    f"{src.n_frames}", path=src.spec, field="frames")
+        if seen is not None:
+            extra["gt_observed"] = {"kept": int(seen.sum()), "total": int(len(seen)),
+                                    "tol": 0.05}
+            writer.replace_gt(src.gt_points[seen], src.gt_labels[seen], extra)
     seconds = time.perf_counter() - t0
     return PrepareSummary(
         path=out_path, source=src.spec, frames=count, width=int(src.width),
-        height=int(src.height), n_gt_points=int(len(src.gt_points)), labels=names,
+        height=int(src.height),
+        n_gt_points=int(len(src.gt_points) if seen is None else seen.sum()), labels=names,
         seconds=seconds, text_encoder=encoder.spec, embedding_dim=int(encoder.dim),
         fps=count / max(time.perf_counter() - t_frames, 1e-9))
 

@@ -144,6 +144,20 @@ class DatasetWriter:
             f["frames/rgb"][i] = frame.rgb
         self._count += 1
 
+    def replace_gt(self, points: np.ndarray, labels: np.ndarray,
+                   extra: dict[str, Any] | None = None) -> None:
+        """Replace the GT point cloud (and optionally ``extra``) before the file is closed,
+        e.g. to keep only the GT points the frames observed."""
+        f = self._file
+        assert f is not None, "use DatasetWriter as a context manager"
+        del f["gt/points"], f["gt/labels"]
+        f.create_dataset("gt/points", data=np.asarray(points, np.float32),
+                         compression="gzip", compression_opts=1)
+        f.create_dataset("gt/labels", data=np.asarray(labels, np.int32),
+                         compression="gzip", compression_opts=1)
+        if extra is not None:
+            f.attrs["extra"] = json.dumps(extra)
+
     def __exit__(self, exc_type, exc, tb) -> None:
         assert self._file is not None and self._atomic is not None
         if exc_type is None and self._count != self.n_frames:

@@ -9,7 +9,8 @@ within ``tol`` metres (it is not hidden behind something else).
 
 :func:`restrict_gt_to_observed` writes a copy of a prepared dataset whose GT holds only the
 observed points (frames, labels and everything else unchanged), and records what it did in
-``extra["gt_observed"]``.
+``extra["gt_observed"]``; ``lilmaps prepare --gt-region observed`` applies the same rule
+while the frames are written.
 """
 
 from __future__ import annotations
@@ -19,29 +20,38 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets.store import Dataset, DatasetWriter
 from ..geometry import project
 from ..progress import ProgressCallback, report
+from .store import Dataset, DatasetWriter, Frame
+
+
+def frame_observes(points: np.ndarray, frame: Frame, intrinsics: np.ndarray, width: int,
+                   height: int, *, tol: float = 0.05, max_depth: float = 10.0,
+                   chunk: int = 1 << 20) -> np.ndarray:
+    """(N,) bool: which ``points`` the frame sees (in the image, in front of the camera within
+    ``max_depth``, and not hidden: the depth at the pixel agrees within ``tol`` metres)."""
+    seen = np.zeros(len(points), dtype=bool)
+    for s in range(0, len(points), chunk):
+        uv, z = project(points[s:s + chunk], intrinsics, frame.pose)
+        with np.errstate(invalid="ignore"):
+            u = np.floor(uv[:, 0])
+            v = np.floor(uv[:, 1])
+            ok = (z > 0) & (z <= max_depth) & (u >= 0) & (v >= 0) & (u < width) & (v < height)
+        idx = np.flatnonzero(ok)
+        d = frame.depth[v[idx].astype(np.int64), u[idx].astype(np.int64)]
+        vis = (d > 0) & (np.abs(d - z[idx]) < tol)
+        seen[s + idx[vis]] = True
+    return seen
 
 
 def observed_mask(ds: Dataset, frames: Sequence[int] | None = None, *, tol: float = 0.05,
-                  max_depth: float = 10.0, chunk: int = 1 << 20) -> np.ndarray:
+                  max_depth: float = 10.0) -> np.ndarray:
     """(N,) bool over ``ds.gt_points``: seen by at least one of ``frames`` (default all)."""
     pts = ds.gt_points
     seen = np.zeros(len(pts), dtype=bool)
-    w, h = ds.width, ds.height
     for i in (range(ds.n_frames) if frames is None else frames):
-        fr = ds.frame(int(i))
-        for s in range(0, len(pts), chunk):
-            uv, z = project(pts[s:s + chunk], ds.intrinsics, fr.pose)
-            with np.errstate(invalid="ignore"):
-                u = np.floor(uv[:, 0])
-                v = np.floor(uv[:, 1])
-                ok = (z > 0) & (z <= max_depth) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
-            idx = np.flatnonzero(ok)
-            d = fr.depth[v[idx].astype(np.int64), u[idx].astype(np.int64)]
-            vis = (d > 0) & (np.abs(d - z[idx]) < tol)
-            seen[s + idx[vis]] = True
+        seen |= frame_observes(pts, ds.frame(int(i)), ds.intrinsics, ds.width, ds.height,
+                               tol=tol, max_depth=max_depth)
     return seen
 
 
