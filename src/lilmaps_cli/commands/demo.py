@@ -68,30 +68,24 @@ def demo_grid_options(size: DemoSize, *, device: str = "auto", seed: int = 0) ->
 
 def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
     """The apartment under ``outdir`` with its GT restricted to what the frames observe
-    (named by its size; reused when it is there)."""
+    (``--gt-region observed``; named by its size; reused when it is there)."""
     from ..config import PrepareOptions
-    from ..datasets.observed import restrict_gt_to_observed
     from ..datasets.prepare import prepare_dataset
     from .common import progress_task
 
-    folder = outdir / f"scene_{size.name}_s{seed}"
-    raw, observed = folder / "apartment_raw.h5", folder / "apartment.h5"
-    if observed.exists():
-        console.print(f"scene: reusing {observed}", highlight=False)
-        return observed
-    if not raw.exists():
-        opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width,
-                              height=size.height, density=size.density)
-        with progress_task("preparing the apartment", unit="frames") as on_progress:
-            summary = prepare_dataset("synthetic:apartment", raw, opts, on_progress=on_progress)
-        console.print(f"scene: {summary.frames} frames {summary.width}x{summary.height}, "
-                      f"{summary.n_gt_points} GT points, {len(summary.labels)} labels, "
-                      f"{summary.seconds:.1f} s", highlight=False)
-    with progress_task("keeping the GT the frames observe", unit="frames") as on_progress:
-        kept, total = restrict_gt_to_observed(raw, observed, on_progress=on_progress)
-    console.print(f"scene: {kept} of {total} GT points ({100 * kept / max(1, total):.0f} %) "
-                  f"are observed by the frames -> {observed}", highlight=False)
-    return observed
+    path = outdir / f"scene_{size.name}_s{seed}" / "apartment.h5"
+    if path.exists():
+        console.print(f"scene: reusing {path}", highlight=False)
+        return path
+    opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width, height=size.height,
+                          density=size.density, gt_region="observed")
+    with progress_task("preparing the apartment", unit="frames") as on_progress:
+        summary = prepare_dataset("synthetic:apartment", path, opts, on_progress=on_progress)
+    console.print(f"scene: {summary.frames} frames {summary.width}x{summary.height}, "
+                  f"{summary.n_gt_points} GT points observed by the frames, "
+                  f"{len(summary.labels)} labels, {summary.seconds:.1f} s -> {path}",
+                  highlight=False)
+    return path
 
 
 def _query_map(grid: Any, results: dict[str, Any]) -> tuple[str, Path] | None:
