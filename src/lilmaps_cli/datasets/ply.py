@@ -359,11 +359,12 @@ def _triangulate(polys: np.ndarray, path: Path) -> tuple[np.ndarray, np.ndarray]
     return np.concatenate(tris), np.concatenate(owner)
 
 
-def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *,
+def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray | None, *,
               vertex_properties: dict[str, np.ndarray] | None = None,
               face_properties: dict[str, np.ndarray] | None = None,
               binary: bool = True, comments: tuple[str, ...] = ()) -> None:
-    """Write a triangle mesh with extra scalar vertex/face properties (for fixtures, export).
+    """Write a triangle mesh (``faces`` None: a point cloud, no face element) with extra
+    scalar vertex/face properties (for fixtures, export).
 
     Property dtypes are taken from the arrays (e.g. ``np.int32`` -> ``int``). The caller is
     responsible for atomicity (pass a temporary path from :func:`atomic_path`).
@@ -373,7 +374,7 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *,
     vertex_properties = vertex_properties or {}
     face_properties = face_properties or {}
     vertices = np.asarray(vertices)
-    faces = np.asarray(faces)
+    faces = None if faces is None else np.asarray(faces)
     vfields = [(k, "<f4") for k in ("x", "y", "z")]
     vfields += [(k, "<" + np.asarray(v).dtype.str[1:]) for k, v in vertex_properties.items()]
     ffields = [("n", "u1"), ("vertex_indices", "<i4", (3,))]
@@ -382,20 +383,22 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *,
     head += [f"comment {c}" for c in comments]
     head.append(f"element vertex {len(vertices)}")
     head += [f"property {names[np.dtype(t).str[1:]]} {k}" for k, t in vfields]
-    head.append(f"element face {len(faces)}")
-    head.append("property list uchar int vertex_indices")
-    head += [f"property {names[np.dtype(t).str[1:]]} {k}" for k, t, *_ in ffields[2:]]
+    if faces is not None:
+        head.append(f"element face {len(faces)}")
+        head.append("property list uchar int vertex_indices")
+        head += [f"property {names[np.dtype(t).str[1:]]} {k}" for k, t, *_ in ffields[2:]]
     head.append("end_header")
     vrec = np.zeros(len(vertices), np.dtype(vfields))
     for i, k in enumerate(("x", "y", "z")):
         vrec[k] = vertices[:, i]
     for k, v in vertex_properties.items():
         vrec[k] = v
-    frec = np.zeros(len(faces), np.dtype(ffields))
-    frec["n"] = 3
-    frec["vertex_indices"] = faces
-    for k, v in face_properties.items():
-        frec[k] = v
+    frec = np.zeros(0 if faces is None else len(faces), np.dtype(ffields))
+    if faces is not None:
+        frec["n"] = 3
+        frec["vertex_indices"] = faces
+        for k, v in face_properties.items():
+            frec[k] = v
     with open(path, "wb") as fh:
         fh.write(("\n".join(head) + "\n").encode("ascii"))
         if binary:
