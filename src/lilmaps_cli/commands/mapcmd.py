@@ -162,6 +162,7 @@ def map_command(
                                 "checkpoint (its settings are kept; given options must agree)."),
 ) -> None:
     """Build a LiLMaps map frame by frame (Algorithm 1 + octree optimisation)."""
+    from ..datasets.store import open_dataset
     from ..mapping.mapper import check_resume, run_mapping, validate_config
 
     options = dict(tau=tau, levels=levels, leaf_size=leaf_size, feature_size=feature_size,
@@ -175,6 +176,7 @@ def map_command(
     base = _stored_config(output) if resume and output.exists() else None
     cfg = build_config(options, config_path=config, base=base)
     validate_config(cfg)  # fail before the progress bar appears
+    open_dataset(dataset).close()  # likewise for a missing or malformed dataset
     if resume:
         check_resume(output, cfg)
     with progress_task("mapping", unit="frames") as on_progress:

@@ -92,7 +92,7 @@ def prepare_command(
 ) -> None:
     """Prepare a scene: ground-truth points, RGB-D(-S) frames and label embeddings."""
     from ..config import PrepareOptions
-    from ..datasets.prepare import prepare_dataset
+    from ..datasets.prepare import parse_source_spec, prepare_dataset
 
     width, height = parse_resolution(resolution)
     extra: dict[str, Any] = {}
@@ -111,6 +111,7 @@ def prepare_command(
                           sem_noise=sem_noise, render=render, with_rgb=not no_rgb,
                           gt_region=gt_region,
                           extra=extra)
+    parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)
     out.print(_summary_table(summary))
