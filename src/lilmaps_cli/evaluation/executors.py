@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import multiprocessing
 import queue as queue_mod
+import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -126,6 +127,11 @@ def _pool_call(fn: JobFn, key: str, payload: Any) -> Any:
     except LilmapsError as exc:
         # re-raise as a plain error with the one-line message (always picklable)
         raise RuntimeError(_error_text(exc)) from None
+    finally:
+        # the queue's feeder thread may deliver after the result: this marks the job's last
+        # message, so the parent reports done only after all of its progress
+        if q is not None:
+            q.put(("end", key, 0, 0, {}))
 
 
 class ProcessExecutor:
@@ -148,13 +154,15 @@ class ProcessExecutor:
                                  initializer=_init_worker, initargs=(q,)) as pool:
             for key, payload in jobs:
                 pending[pool.submit(_pool_call, fn, key, payload)] = key
+            ended: set[str] = set()
             try:
                 while pending:
-                    self._drain(q, events)
+                    self._drain(q, events, ended)
                     finished, _ = wait(list(pending), timeout=0.2, return_when=FIRST_COMPLETED)
-                    self._drain(q, events)
+                    self._drain(q, events, ended)
                     for fut in finished:
                         key = pending.pop(fut)
+                        self._drain_until_end(q, events, ended, key)
                         exc = fut.exception()
                         if exc is not None:
                             events.error(key, exc.args[0] if isinstance(exc, RuntimeError)
@@ -168,16 +176,37 @@ class ProcessExecutor:
         q.close()
 
     @staticmethod
-    def _drain(q: Any, events: JobEvents) -> None:
+    def _dispatch(msg: tuple[Any, ...], events: JobEvents, ended: set[str]) -> None:
+        kind, key, done, total, stats = msg
+        if kind == "start":
+            events.start(key)
+        elif kind == "end":
+            ended.add(key)
+        else:
+            events.progress(key, done, total, stats)
+
+    @classmethod
+    def _drain(cls, q: Any, events: JobEvents, ended: set[str]) -> None:
         while True:
             try:
-                kind, key, done, total, stats = q.get_nowait()
+                cls._dispatch(q.get_nowait(), events, ended)
             except queue_mod.Empty:
                 return
-            if kind == "start":
-                events.start(key)
-            else:
-                events.progress(key, done, total, stats)
+
+    @classmethod
+    def _drain_until_end(cls, q: Any, events: JobEvents, ended: set[str], key: str,
+                         timeout: float = 30.0) -> None:
+        """Relay messages until job ``key``'s end marker (a worker killed hard never sends
+        one: give up after ``timeout`` seconds)."""
+        deadline = time.monotonic() + timeout
+        while key not in ended:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            try:
+                cls._dispatch(q.get(timeout=left), events, ended)
+            except queue_mod.Empty:
+                return
 
 
 # -- Ray -----------------------------------------------------------------------------------
