@@ -7,6 +7,12 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from .errors import InputFormatError
+
+if TYPE_CHECKING:
+    import h5py
 
 
 @contextlib.contextmanager
@@ -42,3 +48,17 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
 def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def open_h5(path: str | os.PathLike[str], what: str) -> h5py.File:
+    """Open an HDF5 file for reading; a missing file or one that is not HDF5 is an
+    :class:`InputFormatError` naming the file (``what``: "dataset", "map", ...)."""
+    import h5py
+
+    p = Path(path)
+    if not p.exists():
+        raise InputFormatError(f"no such {what} file", path=p)
+    try:
+        return h5py.File(p, "r")
+    except OSError as e:
+        raise InputFormatError(f"not an HDF5 file ({e})", path=p) from e

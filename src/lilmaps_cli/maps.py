@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 
 from .errors import InputFormatError
+from .fileio import open_h5
 
 MAP_FORMAT = "lilmaps-map"
 
@@ -100,14 +101,8 @@ def read_map_header(f: h5py.File, path: str | Path = "") -> MapHeader:
 
 
 def map_kind(path: str | Path) -> str:
-    p = Path(path)
-    if not p.exists():
-        raise InputFormatError("no such map file", path=p)
-    try:
-        with h5py.File(p, "r") as f:
-            return read_map_header(f, p).kind
-    except OSError as e:
-        raise InputFormatError(f"not an HDF5 file ({e})", path=p) from e
+    with open_h5(path, "map") as f:
+        return read_map_header(f, path).kind
 
 
 def load_map(path: str | Path, device: str = "cpu") -> SemanticMap:

@@ -31,7 +31,7 @@ from ..config import BaselineConfig
 from ..datasets.store import Dataset, Frame, normalize_rows
 from ..encoders.inputs import LanguagePointCloud
 from ..errors import InputFormatError, LilmapsError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, open_h5
 from ..maps import MapHeader, read_map_header, write_map_header
 from ..progress import ProgressCallback, report
 
@@ -264,13 +264,7 @@ class SparseGridMap:
 def load_grid_map(path: str | Path, kind: str) -> SparseGridMap:
     """Read a baseline map file of ``kind`` (``fusion3d`` / ``vlmaps2d``)."""
     p = Path(path)
-    if not p.exists():
-        raise InputFormatError("no such map file", path=p)
-    try:
-        f = h5py.File(p, "r")
-    except OSError as e:
-        raise InputFormatError(f"not an HDF5 file ({e})", path=p) from e
-    with f:
+    with open_h5(p, "map") as f:
         header = read_map_header(f, p)
         if header.kind != kind:
             raise InputFormatError(f"map kind is {header.kind!r}, expected {kind!r}",

@@ -30,7 +30,7 @@ import h5py
 import numpy as np
 
 from ..errors import InputFormatError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, open_h5
 
 FORMAT = "lilmaps-dataset"
 VERSION = 1
@@ -183,12 +183,7 @@ class Dataset:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        if not self.path.exists():
-            raise InputFormatError("no such dataset file", path=self.path)
-        try:
-            self._f = h5py.File(self.path, "r")
-        except OSError as e:
-            raise InputFormatError(f"not an HDF5 file ({e})", path=self.path) from e
+        self._f = open_h5(self.path, "dataset")
         f = self._f
         if f.attrs.get("format") != FORMAT:
             fmt = f.attrs.get("format")

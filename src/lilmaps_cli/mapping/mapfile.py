@@ -35,7 +35,7 @@ import torch
 
 from ..config import DecoderConfig, MappingConfig, OctreeConfig, from_dict, to_dict
 from ..errors import InputFormatError, LilmapsError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, open_h5
 from ..maps import MapHeader, read_map_header, write_map_header
 from .adaptive import AdaptiveMemory
 from .decoder import (
@@ -212,12 +212,7 @@ def _as_points(points: np.ndarray) -> np.ndarray:
 
 
 def _open_map(path: Path) -> h5py.File:
-    if not path.exists():
-        raise InputFormatError("no such map file", path=path)
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise InputFormatError(f"not an HDF5 file ({e})", path=path) from e
+    f = open_h5(path, "map")
     if f.attrs.get("kind") != MAP_KIND or "lilmaps" not in f:
         kind = f.attrs.get("kind")
         f.close()
