@@ -22,11 +22,14 @@ from ..geometry import backproject
 from .inputs import InputSource, LanguagePointCloud
 
 
-def _depth_limited(frame: Frame, max_depth: float) -> np.ndarray:
+def _backproject_frame(frame: Frame, dataset: Dataset, cfg: InputConfig
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points, rows and cols of the frame's valid pixels up to ``cfg.max_depth``,
+    sampled with ``cfg.pixel_stride``."""
     depth = frame.depth
-    if max_depth and max_depth > 0:
-        depth = np.where(depth <= max_depth, depth, 0.0).astype(np.float32)
-    return depth
+    if cfg.max_depth and cfg.max_depth > 0:
+        depth = np.where(depth <= cfg.max_depth, depth, 0.0).astype(np.float32)
+    return backproject(depth, dataset.intrinsics, frame.pose, cfg.pixel_stride)
 
 
 @dataclass
@@ -44,8 +47,7 @@ class GTInput:
         self._palette = self.dataset.label_embeddings
 
     def __call__(self, frame: Frame) -> LanguagePointCloud:
-        depth = _depth_limited(frame, self.cfg.max_depth)
-        pts, _, _ = backproject(depth, self.dataset.intrinsics, frame.pose, self.cfg.pixel_stride)
+        pts, _, _ = _backproject_frame(frame, self.dataset, self.cfg)
         dist, nn = self._tree.query(pts, k=1, distance_upper_bound=self.cfg.gt_cutoff, workers=-1)
         ok = np.isfinite(dist)
         return LanguagePointCloud(pts[ok], self._labels[nn[ok]], self._palette)
@@ -66,9 +68,7 @@ class SemanticInput:
 
     def __call__(self, frame: Frame) -> LanguagePointCloud:
         assert frame.semantic is not None
-        depth = _depth_limited(frame, self.cfg.max_depth)
-        pts, rows, cols = backproject(depth, self.dataset.intrinsics, frame.pose,
-                                      self.cfg.pixel_stride)
+        pts, rows, cols = _backproject_frame(frame, self.dataset, self.cfg)
         lab = frame.semantic[rows, cols].astype(np.int64)
         if lab.size and lab.max() >= len(self.dataset.label_names):
             raise InputFormatError(f"semantic label {int(lab.max())} out of range",
@@ -96,9 +96,7 @@ class EncoderInput:
     def __call__(self, frame: Frame) -> LanguagePointCloud:
         feats = self._encoder.encode(frame)  # (h, w, D) at the encoder's resolution
         gh, gw, d = feats.shape
-        depth = _depth_limited(frame, self.cfg.max_depth)
-        pts, rows, cols = backproject(depth, self.dataset.intrinsics, frame.pose,
-                                      self.cfg.pixel_stride)
+        pts, rows, cols = _backproject_frame(frame, self.dataset, self.cfg)
         r = np.minimum((rows * gh) // self.dataset.height, gh - 1)
         c = np.minimum((cols * gw) // self.dataset.width, gw - 1)
         cell = (r * gw + c).astype(np.int64)
