@@ -55,6 +55,31 @@ def test_unique_is_greedy_in_order(basis):
     np.testing.assert_array_equal(unique_features(np.stack([b, a, c]), TAU), [0])
 
 
+def _greedy_reference(feats: np.ndarray, tau: float) -> list[int]:
+    """Algorithm 1's Unique written as plainly as possible (float64, one feature at a time)."""
+    x = feats / np.linalg.norm(feats, axis=1, keepdims=True)
+    kept: list[int] = []
+    for i in range(len(x)):
+        if all(1.0 - x[i] @ x[k] >= tau for k in kept):
+            kept.append(i)
+    return kept
+
+
+@pytest.mark.parametrize("block", [7, 64, 4096])
+def test_unique_blockwise_equals_sequential_greedy(monkeypatch, block):
+    import lilmaps_cli.mapping.adaptive as adaptive
+
+    monkeypatch.setattr(adaptive, "_BLOCK", block)
+    rng = np.random.default_rng(3)
+    centres = rng.normal(size=(12, 24))
+    # clusters of near-duplicates (distances around tau) plus exact repeats, shuffled
+    feats = np.repeat(centres, 15, axis=0) + rng.normal(scale=0.12, size=(180, 24))
+    feats = np.concatenate([feats, feats[:20]])[rng.permutation(200)]
+    ref = _greedy_reference(feats, TAU)
+    assert 12 < len(ref) < 180  # the clusters really collapse, but not to one per cluster
+    np.testing.assert_array_equal(unique_features(feats, TAU), ref)
+
+
 def test_unknown_tau_boundaries(basis):
     known = basis[:2]
     cands = np.stack([_at_distance(basis[0], basis[5], TAU * (1 - 1e-4)),

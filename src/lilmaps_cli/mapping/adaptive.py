@@ -22,9 +22,15 @@ import torch.nn.functional as F
 ENCODING_INIT_STD = 1.0
 
 
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float64)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+def _unit_rows(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """Rows scaled to unit length, float32 (cosines to ~1e-7, far below any useful tau)."""
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x.detach())
+    t = t.to(device="cpu", dtype=torch.float32)
+    return t / t.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+#: rows per block of the cosine matrices (a 4096 x 4096 block is 64 MB)
+_BLOCK = 4096
 
 
 def unique_features(features: np.ndarray, tau: float) -> np.ndarray:
@@ -32,33 +38,44 @@ def unique_features(features: np.ndarray, tau: float) -> np.ndarray:
     distance >= ``tau``, scanning the features in order (a feature is kept unless an
     already-kept one lies closer than ``tau``).
 
-    Exact duplicates are removed first (one vectorised pass); the greedy scan then loops
-    over the *kept* features only, each pass discarding all remaining candidates within
-    ``tau`` of the kept one at once.
+    Exact duplicates are removed first (one vectorised pass). The scan then runs over one
+    block of candidates at a time: their cosine matrix is one matrix product, the greedy
+    pass over it touches booleans only, and the candidates of later blocks are pruned
+    against each block's kept features in one more product.
     """
-    x = _unit_rows(features)
-    if len(x) == 0:
+    if len(features) == 0:
         return np.zeros(0, np.int64)
-    _, first = np.unique(x, axis=0, return_index=True)
+    x = _unit_rows(features)
+    _, first = np.unique(x.numpy(), axis=0, return_index=True)
     cand = np.sort(first)
     kept: list[int] = []
     while len(cand):
-        i = int(cand[0])
-        kept.append(i)
-        rest = cand[1:]
-        dist = np.maximum(1.0 - x[rest] @ x[i], 0.0)  # rounding: never below 0
-        cand = rest[dist >= tau]
+        block, cand = cand[:_BLOCK], cand[_BLOCK:]
+        xb = x[torch.from_numpy(block)]
+        near = ((1.0 - xb @ xb.T).clamp_min(0.0) < tau).numpy()  # near[i, j]: j within tau of i
+        alive = np.ones(len(block), bool)
+        block_kept: list[int] = []
+        for i in range(len(block)):
+            if alive[i]:
+                block_kept.append(i)
+                alive[i + 1:] &= ~near[i, i + 1:]
+        kept.extend(int(block[i]) for i in block_kept)
+        if len(cand):
+            cand = cand[unknown_mask(x[torch.from_numpy(cand)], xb[block_kept], tau)]
     return np.asarray(kept, np.int64)
 
 
-def unknown_mask(features: np.ndarray, known: np.ndarray, tau: float) -> np.ndarray:
+def unknown_mask(features: np.ndarray | torch.Tensor, known: np.ndarray | torch.Tensor,
+                 tau: float) -> np.ndarray:
     """Algorithm 1 ``Unknown``: (n,) bool, True for features at cosine distance >= ``tau``
-    from every known feature."""
-    x = _unit_rows(features)
-    if len(known) == 0 or len(x) == 0:
-        return np.ones(len(x), bool)
-    dist = np.maximum(1.0 - x @ _unit_rows(known).T, 0.0)
-    return dist.min(axis=1) >= tau
+    from every known feature (blockwise: memory stays at one block of cosines)."""
+    if len(known) == 0 or len(features) == 0:
+        return np.ones(len(features), bool)
+    x, k = _unit_rows(features), _unit_rows(known)
+    best = torch.empty(len(x), dtype=torch.float32)
+    for s in range(0, len(x), _BLOCK):
+        best[s:s + _BLOCK] = (x[s:s + _BLOCK] @ k.T).amax(dim=1)
+    return ((1.0 - best).clamp_min(0.0) >= tau).numpy()  # rounding: never below 0
 
 
 @dataclass
@@ -103,8 +120,7 @@ def new_features(memory: AdaptiveMemory, in_features: np.ndarray, tau: float) ->
     """Algorithm 1 lines 1-2: the unique, unknown rows of ``in_features``."""
     feats = np.asarray(in_features, np.float32)
     uniq = feats[unique_features(feats, tau)]
-    known = memory.features.detach().cpu().numpy()
-    return uniq[unknown_mask(uniq, known, tau)]
+    return uniq[unknown_mask(uniq, memory.features, tau)]
 
 
 def make_adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
