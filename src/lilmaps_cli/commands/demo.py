@@ -46,9 +46,11 @@ REDUCED = DemoSize(name="reduced", frames=24, width=160, height=120, density=400
 QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
                  map_iters=16, decoder_iters=40, pixel_stride=1, taus=(0.01, 0.02, 0.05),
                  other_vocabularies=("nuscenes16",))
-#: the paper's settings (300 frames of 640x480, 100 iterations): hours on a CPU
+#: the paper's settings (300 frames of 640x480, 100 iterations): hours on a CPU. The tau
+#: sweep's off-default cells only count features, which gives exactly the counts of full
+#: iterations (see GridOptions.sweep_counts_only)
 FULL = DemoSize(name="full", frames=None, width=640, height=480, density=2500.0,
-                map_iters=None, decoder_iters=None, pixel_stride=None, sweep_counts_only=False)
+                map_iters=None, decoder_iters=None, pixel_stride=None)
 
 QUERY_TEXT = "a sofa"
 
