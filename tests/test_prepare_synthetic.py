@@ -90,10 +90,11 @@ def test_prepare_studio_end_to_end(tmp_path, hash_encoder):
 
 def test_semantic_noise_only_on_edges(tmp_path, hash_encoder):
     clean, noisy = tmp_path / "clean.h5", tmp_path / "noisy.h5"
-    prep.prepare_dataset("synthetic:studio", clean, replace(TINY, sem_noise=0.0, frames=3))
-    prep.prepare_dataset("synthetic:studio", noisy, replace(TINY, sem_noise=0.5, frames=3))
+    edges_only = replace(TINY, sem_segment_noise=0.0, frames=3)
+    prep.prepare_dataset("synthetic:studio", clean, replace(edges_only, sem_noise=0.0))
+    prep.prepare_dataset("synthetic:studio", noisy, replace(edges_only, sem_noise=0.5))
     with open_dataset(clean) as a, open_dataset(noisy) as b:
-        assert b.extra["sem_noise"] == 0.5
+        assert b.extra["sem_noise"] == 0.5 and b.extra["sem_segment_noise"] == 0.0
         changed = 0
         for fa, fb in zip(a.frames(), b.frames(), strict=True):
             np.testing.assert_array_equal(fa.depth, fb.depth)
@@ -171,6 +172,8 @@ def test_source_specs():
         prep.load_source("synthetic:castle", TINY)
     with pytest.raises(LilmapsError, match="sem-noise"):
         prep.load_source("synthetic", replace(TINY, sem_noise=1.5))
+    with pytest.raises(LilmapsError, match="sem-segment-noise"):
+        prep.load_source("synthetic", replace(TINY, sem_segment_noise=-0.1))
     with pytest.raises(LilmapsError, match="frames"):
         prep.load_source("synthetic", replace(TINY, frames=0))
 

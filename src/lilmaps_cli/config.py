@@ -143,6 +143,9 @@ class PrepareOptions:
     prompt: str = "{}"
     density: float = 2500.0  # GT points per m^2 (one per 2 cm x 2 cm)
     sem_noise: float = 0.1  # synthetic only: fraction of edge/discontinuity pixels mislabelled
+    # synthetic only: base probability that a visible segment carries a wrong label in a
+    # view (grows with distance, at the image border and for small segments; semnoise.py)
+    sem_segment_noise: float = 0.3
     render: bool = False  # scannet without frames: render a trajectory from the mesh
     with_rgb: bool = True
     # "all": GT from the whole mesh; "observed": only GT points some frame sees (scanned

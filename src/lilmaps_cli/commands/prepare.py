@@ -71,6 +71,9 @@ def prepare_command(
     density: float = typer.Option(2500.0, help="Ground-truth points per m^2."),
     sem_noise: float = typer.Option(0.1, help="Synthetic: fraction of object-edge pixels "
                                     "with a wrong label (0 disables)."),
+    sem_segment_noise: float = typer.Option(
+        0.3, help="Synthetic: probability that a visible segment is mislabelled in a view "
+                  "(x distance/3 m, more at the border and for small segments; 0 disables)."),
     render: bool = typer.Option(False, "--render", help="scannet without exported frames: "
                                 "render a trajectory from the mesh."),
     no_rgb: bool = typer.Option(False, "--no-rgb", help="Do not store RGB images."),
@@ -108,9 +111,8 @@ def prepare_command(
         extra["scannet20"] = True
     opts = PrepareOptions(seed=seed, frames=frames, width=width, height=height, hfov_deg=hfov,
                           text_encoder=text_encoder, prompt=prompt, density=density,
-                          sem_noise=sem_noise, render=render, with_rgb=not no_rgb,
-                          gt_region=gt_region,
-                          extra=extra)
+                          sem_noise=sem_noise, sem_segment_noise=sem_segment_noise,
+                          render=render, with_rgb=not no_rgb, gt_region=gt_region, extra=extra)
     parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)

@@ -58,6 +58,9 @@ def check_options(opts: PrepareOptions) -> None:
     if not 0.0 <= opts.sem_noise <= 1.0:
         raise LilmapsError(f"--sem-noise must be within 0..1, got {opts.sem_noise}",
                            field="sem_noise")
+    if not 0.0 <= opts.sem_segment_noise <= 1.0:
+        raise LilmapsError("--sem-segment-noise must be within 0..1, got "
+                           f"{opts.sem_segment_noise}", field="sem_segment_noise")
 
 
 def synthetic_scene(name: str | None, seed: int) -> SyntheticScene:
@@ -72,7 +75,7 @@ def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource
     """The synthetic scene ``name`` (None = ``apartment``) rendered with ``opts``."""
     from ..scenes.render import MeshRenderer
     from ..scenes.sampling import sample_surface_points
-    from ..scenes.semnoise import add_semantic_noise
+    from ..scenes.semnoise import simulate_semantic_errors
     from ..scenes.trajectory import generate_trajectory
 
     check_options(opts)
@@ -86,12 +89,14 @@ def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource
     points, labels = sample_surface_points(scene.mesh, opts.density, opts.seed)
     mesh, width, hgt, with_rgb = scene.mesh, opts.width, opts.height, opts.with_rgb
     noise, seed = float(opts.sem_noise), int(opts.seed)
+    segment_noise = float(opts.sem_segment_noise)
 
     def frames() -> Iterator[Frame]:
         renderer = MeshRenderer(mesh)
         for k, pose in enumerate(poses):
             view = renderer.render(pose, intr, width, hgt, with_rgb=with_rgb)
-            sem = add_semantic_noise(view.semantic, view.depth, noise, seed, k)
+            sem = simulate_semantic_errors(view.semantic, view.depth, edge_fraction=noise,
+                                           segment_rate=segment_noise, seed=seed, frame=k)
             yield Frame(index=k, pose=pose, depth=view.depth, semantic=sem,
                         rgb=view.rgb if with_rgb else None)
 
@@ -104,6 +109,7 @@ def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource
         "mpcat40_names": scene.mpcat40_names,
         "mpcat40_ids": scene.mpcat40_ids,
         "sem_noise": noise,
+        "sem_segment_noise": segment_noise,
         "density": float(opts.density),
         "camera_height": height,
         "rooms": [{"name": r.name, "kind": r.kind, "lo": r.lo.round(3).tolist(),
