@@ -166,3 +166,21 @@ def test_simulated_errors_combine_segments_and_edges():
     none = simulate_semantic_errors(sem, depth, edge_fraction=0.0, segment_rate=0.0,
                                     seed=0, frame=0)
     np.testing.assert_array_equal(none, sem)
+
+
+def test_default_model_on_the_apartment_views():
+    """The default model's error level on real rendered views (README reports it): a few
+    percent of the labelled pixels, some views untouched, no view mostly wrong on average."""
+    from lilmaps_cli.config import PrepareOptions
+    from lilmaps_cli.datasets.synthetic import load_synthetic_source
+
+    src = load_synthetic_source("apartment", PrepareOptions(frames=12, width=160, height=120,
+                                                            sem_noise=0.0,
+                                                            sem_segment_noise=0.0))
+    errors = []
+    for k, fr in enumerate(src.frames()):
+        noisy = simulate_semantic_errors(fr.semantic, fr.depth, edge_fraction=0.1,
+                                         segment_rate=SegmentConfusion().rate, seed=0, frame=k)
+        errors.append((noisy != fr.semantic)[fr.semantic >= 0].mean())
+    assert 0.02 < np.mean(errors) < 0.15
+    assert min(errors) < 0.01 < max(errors)

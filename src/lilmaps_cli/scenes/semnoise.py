@@ -111,7 +111,7 @@ class SegmentConfusion:
     small_fraction: float = 0.005  # segments below this fraction of the image are small
     small_factor: float = 1.5
     large_fraction: float = 0.15  # segments above this fraction of the image are large
-    large_factor: float = 0.6
+    large_factor: float = 0.1
     max_probability: float = 0.8
     surround_probability: float = 0.6  # take the surrounding label (else another of the view)
     min_pixels: int = 4  # smaller specks are left to the edge model
