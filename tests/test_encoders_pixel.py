@@ -287,6 +287,26 @@ def test_truth_from_gt_points_without_semantic_images(tmp_path: Path, clip_label
         d.close()
 
 
+def test_truth_prefers_gt_points_to_noisy_semantic_images(tmp_path: Path, clip_labels) -> None:
+    """A dataset's semantic images carry their own errors (the SEM input's): the encoder
+    reads the GT points where they are, the semantic image only where they are not."""
+    names, emb = clip_labels
+    g = np.mgrid[-4:0:0.02, -3:3:0.02].reshape(2, -1).T  # GT covers the left half only
+    pts = np.c_[g, np.full(len(g), 3.0)].astype(np.float32)
+    labs = np.full(len(g), names.index("wall"), np.int32)
+    d = _dataset(tmp_path / "gt.h5", names, emb, semantic=True, gt=(pts, labs))
+    try:
+        enc = SimulatedEncoder(d, SimulatedConfig(confusion=0, miss=0), seed=0)
+        depth = np.full((H, W), 3.0, np.float32)
+        wrong = np.full((H, W), names.index("door"), np.int32)  # the image says door
+        truth = enc.read(Frame(0, np.eye(4), depth, wrong)).truth
+        left, right = truth[:, : W // 4 - 2], truth[:, W // 4 + 2:]
+        assert (left == names.index("wall")).all()
+        assert (right == names.index("door")).all()
+    finally:
+        d.close()
+
+
 # -- building blocks ----------------------------------------------------------------------
 def test_builtin_pairs_match_names_present() -> None:
     target, driver = builtin_pairs(["Wall", "picture", "bed", "couch", "chair"])

@@ -10,9 +10,11 @@ the scene's ground truth and corrupts it. Nothing here learns from images.
 
 Per frame (deterministic for a seed and frame index):
 
-1. **Truth** per pixel, on a grid of every 2nd pixel: the frame's semantic image, or where
-   a dataset has none, the label of the nearest GT point of the back-projected pixel
-   (k-d tree, none beyond ``cutoff`` m). Pixels without valid depth carry nothing.
+1. **Truth** per pixel, on a grid of every 2nd pixel: the label of the nearest GT point of
+   the back-projected pixel (k-d tree, none beyond ``cutoff`` m), else the frame's
+   semantic image where it has one (semantic images carry errors of their own, Habitat's
+   or the synthetic SEM input's, which a real encoder would not share). Pixels without
+   valid depth carry nothing.
 2. **Segments**: connected regions of one true label. An LSeg misreading labels a whole
    object region, so every decision below is made once per segment.
    For each segment: its mean range (m), its mean viewing angle (between the viewing ray
@@ -344,18 +346,19 @@ class SimulatedEncoder:
         x = (cols[None, :] + 0.5 - k[0, 2]) / k[0, 0] * z
         y = (rows[:, None] + 0.5 - k[1, 2]) / k[1, 1] * z
         cam = np.stack([x, y, z], axis=-1)
+        # the GT point cloud first: a dataset's semantic images carry their own errors
+        # (Habitat's, or the synthetic SEM input's), which an encoder does not share
+        world = cam[valid] @ frame.pose[:3, :3].T + frame.pose[:3, 3]
+        truth = np.full(z.shape, -1, dtype=np.int64)
+        truth[valid] = self._gt_labels(world)
         if frame.semantic is not None:
             top = int(frame.semantic.max()) if frame.semantic.size else -1
             if top >= self.n_labels:
                 raise InputFormatError(f"semantic label {top} out of range "
                                        f"(dataset has {self.n_labels} labels)",
                                        frame=frame.index, field="frames/semantic")
-            truth = frame.semantic[::s, ::s].astype(np.int64)
-            truth = np.where(valid & (truth >= 0), truth, -1)
-        else:
-            world = cam[valid] @ frame.pose[:3, :3].T + frame.pose[:3, 3]
-            truth = np.full(z.shape, -1, dtype=np.int64)
-            truth[valid] = self._gt_labels(world)
+            sem = frame.semantic[::s, ::s].astype(np.int64)
+            truth = np.where(valid & (truth < 0) & (sem >= 0), sem, truth)
         return rows, cols, truth, cam, valid
 
     # -- 5. coherent draws ----------------------------------------------------------------
