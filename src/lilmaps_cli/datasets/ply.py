@@ -209,6 +209,12 @@ def _read_binary_slow(data: bytes, offset: int, el: PlyElement, order: str, path
                     raise _truncated(path, el)
                 cols[p.name].append(np.frombuffer(data, dtype=it, count=1, offset=offset)[0])
                 offset += it.itemsize
+    return _column_arrays(el, cols), offset
+
+
+def _column_arrays(el: PlyElement, cols: dict[str, list]) -> dict[str, np.ndarray]:
+    """Per-record values gathered by the slow readers -> arrays (object arrays of lists for
+    list properties, native-order arrays of the declared type otherwise)."""
     result: dict[str, np.ndarray] = {}
     for p in el.properties:
         if p.count_dtype:
@@ -216,8 +222,8 @@ def _read_binary_slow(data: bytes, offset: int, el: PlyElement, order: str, path
             arr[:] = cols[p.name]
             result[p.name] = arr
         else:
-            result[p.name] = np.array(cols[p.name])
-    return result, offset
+            result[p.name] = np.array(cols[p.name]).astype(p.dtype)
+    return result
 
 
 def _truncated(path: Path, el: PlyElement) -> InputFormatError:
@@ -292,15 +298,7 @@ def _read_ascii_slow(tokens: list[bytes], pos: int, el: PlyElement, path: Path
     except (IndexError, ValueError) as e:
         raise InputFormatError(f"bad or truncated data in element '{el.name}'", path=path,
                                field=el.name) from e
-    result: dict[str, np.ndarray] = {}
-    for p in el.properties:
-        if p.count_dtype:
-            arr = np.empty(el.count, dtype=object)
-            arr[:] = cols[p.name]
-            result[p.name] = arr
-        else:
-            result[p.name] = np.array(cols[p.name]).astype(p.dtype)
-    return result, pos
+    return _column_arrays(el, cols), pos
 
 
 # -- mesh ------------------------------------------------------------------------------

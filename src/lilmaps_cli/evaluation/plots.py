@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +28,16 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(plt: Any, fig: Any, out_png: str | Path) -> Path:
+    """Lay out ``fig``, write it as PNG atomically and close it."""
+    fig.tight_layout()
+    out = Path(out_png)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return out
 
 
 def tau_sweep_plot(counts: Mapping[str, Mapping[str, Mapping[float, int | None]]],
@@ -69,12 +80,7 @@ def tau_sweep_plot(counts: Mapping[str, Mapping[str, Mapping[float, int | None]]
         ax.set_ylabel("stored features")
         ax.set_title(scene)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out_png)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out_png)
 
 
 def f1_per_class_plot(per_variant: Mapping[str, Mapping[str, Mapping[str, float]]],
@@ -100,12 +106,7 @@ def f1_per_class_plot(per_variant: Mapping[str, Mapping[str, Mapping[str, float]
     ax.set_xlabel("F1 (%)")
     ax.set_title(title)
     ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    out = Path(out_png)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out_png)
 
 
 def tau_counts(rows: Sequence[RowRef], results: Mapping[str, CellResult]
