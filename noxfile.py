@@ -42,3 +42,4 @@ def benchmarks(session: nox.Session) -> None:
     _install(session)
     for script in ("bench_prepare.py", "bench_mapping.py"):
         session.run("python", f"benchmarks/{script}", *session.posargs)
+    session.run("python", "benchmarks/bench_unique.py")
