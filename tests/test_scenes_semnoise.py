@@ -12,10 +12,10 @@ from lilmaps_cli.scenes.semnoise import (
     add_semantic_noise,
     boundary_mask,
     confuse_segments,
-    image_segments,
     segment_probabilities,
     simulate_semantic_errors,
 )
+from lilmaps_cli.segments import label_segments
 
 
 def square_scene(h: int = 120, w: int = 160) -> tuple[np.ndarray, np.ndarray]:
@@ -87,16 +87,19 @@ ALWAYS = SegmentConfusion(rate=1.0, max_probability=1.0, large_factor=1.0, borde
                           small_factor=1.0, min_distance_factor=1.0, max_distance_factor=1.0)
 
 
-def test_image_segments_split_one_label_into_connected_parts():
+def test_segments_split_one_label_into_connected_parts():
     sem = np.zeros((6, 8), np.int32)
     sem[1:3, 1:3] = 1
     sem[4:6, 5:8] = 1  # a second, separate region of label 1
     sem[0, 7] = -1
-    seg, labels = image_segments(sem)
+    seg, labels = label_segments(sem, connectivity=8)
     assert sorted(labels.tolist()) == [0, 1, 1]
     assert seg[0, 7] == -1
     assert seg[1, 1] != seg[4, 5] and labels[seg[1, 1]] == labels[seg[4, 5]] == 1
     assert len(np.unique(seg[sem == 0])) == 1
+    diagonal = np.array([[1, 0], [0, 1]], np.int32)  # two pixels touching at a corner
+    assert len(label_segments(diagonal, connectivity=8)[1]) == 2  # label 0 and label 1
+    assert len(label_segments(diagonal, connectivity=4)[1]) == 4
 
 
 def test_segment_probabilities_by_hand():
@@ -128,7 +131,7 @@ def test_a_confused_segment_changes_whole_and_takes_its_surrounding_label():
     out = confuse_segments(sem, depth, seed=0, frame=0, model=model)
     assert (out[60:70, 10:20] == 0).all()  # the picture reads as the wall around it
     assert (out[40:80, 50:90] == 0).all()  # so does the square
-    seg, _ = image_segments(sem)
+    seg, _ = label_segments(sem, connectivity=8)
     for s in np.unique(seg[seg >= 0]):
         assert len(np.unique(out[seg == s])) == 1  # segments change whole, never in part
     assert (out[0:5, 0:5] == -1).all() and (out >= 0).sum() == (sem >= 0).sum()

@@ -79,6 +79,7 @@ from scipy.special import ndtr, ndtri
 
 from ..datasets.store import Dataset, Frame
 from ..errors import InputFormatError, LilmapsError
+from ..segments import dominant_neighbour, label_segments, touches_border
 from .text import normalize_label
 
 PAIR_GAIN = 2.5
@@ -213,40 +214,6 @@ def builtin_pairs(label_names: list[str]) -> tuple[np.ndarray, np.ndarray]:
     return target, driver
 
 
-def label_segments(truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Connected regions (4-neighbourhood) of one label: ``(segment (h, w), label (S,))``."""
-    segment = np.full(truth.shape, -1, dtype=np.int64)
-    seg_label: list[np.ndarray] = []
-    offset = 0
-    for lab in np.unique(truth[truth >= 0]):  # a loop over labels, not pixels
-        comp, n = ndimage.label(truth == lab)
-        inside = comp > 0
-        segment[inside] = comp[inside] + offset - 1
-        seg_label.append(np.full(n, lab, dtype=np.int64))
-        offset += n
-    labels = np.concatenate(seg_label) if seg_label else np.zeros(0, dtype=np.int64)
-    return segment, labels
-
-
-def dominant_neighbour(segment: np.ndarray, n_seg: int) -> np.ndarray:
-    """For each segment the one it shares the longest border with (-1 = none)."""
-    pairs = []
-    for a, b in ((segment[:, :-1], segment[:, 1:]), (segment[:-1], segment[1:])):
-        m = (a != b) & (a >= 0) & (b >= 0)
-        pairs += [np.stack([a[m], b[m]], 1), np.stack([b[m], a[m]], 1)]
-    nb = np.full(n_seg, -1, dtype=np.int64)
-    edges = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
-    if not len(edges):
-        return nb
-    keys, counts = np.unique(edges[:, 0] * n_seg + edges[:, 1], return_counts=True)
-    src, dst = keys // n_seg, keys % n_seg
-    order = np.lexsort((-counts, src))
-    src, dst = src[order], dst[order]
-    first = np.r_[True, src[1:] != src[:-1]]
-    nb[src[first]] = dst[first]
-    return nb
-
-
 def viewing_angle(cam: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Angle (degrees) between the viewing ray and the surface normal per pixel of a grid
     of camera-frame points (finite differences); NaN where undefined."""
@@ -283,9 +250,7 @@ def segment_geometry(segment: np.ndarray, n: int, cam: np.ndarray, valid: np.nda
     sum_ang = np.bincount(ids[finite], angle[finite], minlength=n)
     fallback = float(angle[finite].mean()) if finite.any() else 0.0
     seg_angle = np.where(n_ang > 0, sum_ang / np.maximum(n_ang, 1), fallback)
-    edge = np.unique(np.concatenate([segment[0], segment[-1], segment[:, 0], segment[:, -1]]))
-    border = np.zeros(n, dtype=bool)
-    border[edge[edge >= 0]] = True
+    border = touches_border(segment, n)
     centroid = np.stack([np.bincount(ids, pts[:, i], minlength=n) for i in range(3)], 1)
     centroid = centroid.astype(np.float64) / np.maximum(count, 1)[:, None]
     return seg_range, seg_angle, count, border, centroid @ pose[:3, :3].T + pose[:3, 3]

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..segments import label_segments, touches_border
+
 
 def _shifted(a: np.ndarray, dy: int, dx: int, fill: float | int) -> np.ndarray:
     """``out[y, x] = a[y + dy, x + dx]`` (``fill`` outside the image)."""
@@ -131,25 +133,6 @@ def segment_probabilities(area: np.ndarray, depth: np.ndarray, on_border: np.nda
     return np.clip(p, 0.0, model.max_probability)
 
 
-def image_segments(semantic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Connected (8-neighbour) regions of equal label: ``(segment id image (-1 = none),
-    label of each segment)``."""
-    from scipy import ndimage
-
-    sem = np.asarray(semantic)
-    seg = np.full(sem.shape, -1, np.int64)
-    seg_labels: list[np.ndarray] = []
-    n_total = 0
-    for lab in np.unique(sem[sem >= 0]):
-        comp, n = ndimage.label(sem == lab, structure=np.ones((3, 3), bool))
-        inside = comp > 0
-        seg[inside] = comp[inside] - 1 + n_total
-        seg_labels.append(np.full(n, lab, np.int64))
-        n_total += n
-    labels = np.concatenate(seg_labels) if seg_labels else np.zeros(0, np.int64)
-    return seg, labels
-
-
 def confuse_segments(semantic: np.ndarray, depth: np.ndarray, seed: int, frame: int,
                      model: SegmentConfusion = SegmentConfusion()) -> np.ndarray:
     """A copy of ``semantic`` in which whole segments carry a wrong label (see the module
@@ -163,7 +146,7 @@ def confuse_segments(semantic: np.ndarray, depth: np.ndarray, seed: int, frame: 
     if model.rate == 0 or not (sem >= 0).any():
         return out
     rng = np.random.default_rng([seed, frame, 0x534547])
-    seg, seg_label = image_segments(sem)
+    seg, seg_label = label_segments(sem, connectivity=8)
     n = len(seg_label)
     flat = seg.ravel()
     valid = flat >= 0
@@ -173,10 +156,7 @@ def confuse_segments(semantic: np.ndarray, depth: np.ndarray, seed: int, frame: 
     order = np.lexsort((d[valid], flat[valid]))
     starts = np.concatenate([[0], np.cumsum(area)[:-1]])
     median_depth = d[valid][order][starts + area // 2]
-    border = np.zeros(n, bool)
-    edge = np.concatenate([seg[0], seg[-1], seg[:, 0], seg[:, -1]])
-    border[edge[edge >= 0]] = True
-    p = segment_probabilities(area, median_depth, border, sem.size, model)
+    p = segment_probabilities(area, median_depth, touches_border(seg, n), sem.size, model)
     flip = (rng.random(n) < p) & (area >= model.min_pixels)
     present = np.unique(seg_label)
     boxes = ndimage.find_objects(seg + 1)  # bounding slices of segment s at boxes[s]
