@@ -75,15 +75,14 @@ QUATERNION_NORM_TOL = 1e-3
 # -- pose and camera conventions ---------------------------------------------------------
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternions ``x y z w`` (unit) -> (N, 3, 3) rotation matrices."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
+    """(N, 4) quaternions ``x y z w`` (scalar last, Habitat's order) -> (N, 3, 3) rotation
+    matrices; each quaternion is normalised first."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(q, np.float64).reshape(-1, 4)
+    if len(q) == 0:
+        return np.zeros((0, 3, 3))
+    return Rotation.from_quat(q, scalar_first=False).as_matrix()
 
 
 def habitat_base_to_camera_poses(base: np.ndarray, camera_height: float = CAMERA_HEIGHT
