@@ -12,7 +12,7 @@ from lilmaps_cli.baselines.common import SparseGridMap, pack_keys
 from lilmaps_cli.datasets.store import normalize_rows
 from lilmaps_cli.errors import DependencyError, LilmapsError
 from lilmaps_cli.maps import MapHeader
-from lilmaps_cli.plyio import read_ply, write_ply
+from lilmaps_cli.plyio import read_vertices, write_points
 from lilmaps_cli.query import find_label, run_query
 
 CELL = 0.05
@@ -57,11 +57,11 @@ def _map(tmp_path=None, *, text_encoder="table:/nonexistent/labels.npz") -> Spar
 def test_ply_roundtrip(tmp_path):
     pts = np.array([[0, 1, 2], [3.5, -1, 0]], np.float32)
     col = np.array([[255, 0, 0], [0, 10, 200]], np.uint8)
-    write_ply(tmp_path / "a.ply", pts, col, {"score": np.array([0.5, -0.25])})
+    write_points(tmp_path / "a.ply", pts, col, {"score": np.array([0.5, -0.25])})
     raw = (tmp_path / "a.ply").read_bytes()
     assert raw.startswith(b"ply\nformat binary_little_endian 1.0\n")
     assert b"element vertex 2\n" in raw and b"property float score\n" in raw
-    v = read_ply(tmp_path / "a.ply")
+    v = read_vertices(tmp_path / "a.ply")
     np.testing.assert_array_equal(np.c_[v["x"], v["y"], v["z"]], pts)
     np.testing.assert_array_equal(np.c_[v["red"], v["green"], v["blue"]], col)
     np.testing.assert_array_equal(v["score"], [0.5, -0.25])
@@ -87,7 +87,7 @@ def test_query_label_clusters_ply_png(tmp_path):
     np.testing.assert_allclose(c.extent, [2 * CELL] * 3, atol=1e-6)
     assert c.mean_score > 0.99 and c.mean_relevancy > 0.1
     # PLY: every occupied point, top ones pure red, scores stored
-    v = read_ply(res.ply_path)
+    v = read_vertices(res.ply_path)
     assert len(v) == 136
     rgb = np.c_[v["red"], v["green"], v["blue"]]
     red = np.all(rgb == [255, 0, 0], axis=1)

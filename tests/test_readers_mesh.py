@@ -1,4 +1,4 @@
-"""Generic labelled meshes (``mesh:PATH``), the strict PLY reader and the label-names formats."""
+"""Generic labelled meshes (``mesh:PATH``), the PLY module (plyfile) and the label-names formats."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ from lilmaps_cli.datasets.meshsource import (
     load_mesh_source,
     read_label_names,
 )
-from lilmaps_cli.datasets.ply import read_ply, write_ply
 from lilmaps_cli.errors import InputFormatError
+from lilmaps_cli.plyio import read_ply, write_ply
 
 TRI = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
 
@@ -60,13 +60,34 @@ def test_ply_big_endian_quads_and_mixed_polygons(tmp_path):
     p.write_bytes(head.encode() + v + quad + tri)
     m = read_ply(p)
     np.testing.assert_allclose(m.vertices, np.arange(15).reshape(5, 3))
-    # the quad is fan-triangulated, its property repeated; the mixed lengths take the slow path
+    # the quad is fan-triangulated, its property repeated; mixed lengths are read record by
+    # record (they cannot be memory-mapped)
     assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3], [1, 2, 4]]
     assert m.face_properties["label"].tolist() == [9, 9, -2]
-    # uniform quads take the vectorised path
+    # quads alone
     head2 = head.replace("element face 2", "element face 1")
     p.write_bytes(head2.encode() + v + quad)
     assert read_ply(p).faces.tolist() == [[0, 1, 2], [0, 2, 3]]
+
+
+def test_ply_mixed_polygons_and_other_elements_are_kept(tmp_path):
+    p = tmp_path / "poly.ply"
+    p.write_text("ply\nformat ascii 1.0\ncomment made by hand\nelement vertex 5\n"
+                 "property float x\nproperty float y\nproperty float z\nelement face 3\n"
+                 "property list uchar int vertex_indices\nproperty uchar part\n"
+                 "element edge 1\nproperty int vertex1\nproperty int vertex2\n"
+                 "property list uchar float weights\nend_header\n"
+                 + "".join(f"{i} 0 0\n" for i in range(5))
+                 + "5 0 1 2 3 4 7\n3 0 2 4 8\n4 1 2 3 4 9\n0 4 2 0.5 0.25\n")
+    m = read_ply(p)
+    # fans: (first, k, k + 1) per polygon, the face property repeated per triangle
+    assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 2, 4], [1, 2, 3],
+                                [1, 3, 4]]
+    assert m.face_properties["part"].tolist() == [7, 7, 7, 8, 9, 9]
+    edge = m.elements["edge"]
+    assert (int(edge["vertex1"][0]), int(edge["vertex2"][0])) == (0, 4)
+    assert edge["weights"][0].tolist() == [0.5, 0.25]
+    assert m.comments == ["made by hand"] and m.format == "ascii"
 
 
 @pytest.mark.parametrize("content,field,match", [

@@ -40,7 +40,7 @@ from .datasets.store import normalize_rows
 from .errors import DependencyError, LilmapsError
 from .fileio import atomic_path
 from .maps import MapHeader, SemanticMap, load_map
-from .plyio import write_ply
+from .plyio import write_points
 
 DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not given
 TIE_TOLERANCE = 1e-6  # scores this close to the k-th best are top points too
@@ -324,7 +324,7 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
     radius = cluster_radius if cluster_radius is not None else 1.8 * spacing
     clusters = cluster_top_points(points, top, score, rel, radius, min_size=min_cluster_size,
                                   max_clusters=max_clusters)
-    write_ply(out_ply, points, score_colors(score, top, valid),
+    write_points(out_ply, points, score_colors(score, top, valid),
               {"score": score, "relevancy": rel})
     png_path = None
     if png is not None:

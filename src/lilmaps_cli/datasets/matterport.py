@@ -21,8 +21,8 @@ import numpy as np
 
 from ..errors import InputFormatError
 from ..labels import MPCAT40, MPCAT40_UNLABELLED, natural_name
+from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
-from .ply import read_ply
 
 N_MPCAT40 = len(MPCAT40)  # 42: indices 0..41
 

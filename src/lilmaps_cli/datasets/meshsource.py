@@ -37,8 +37,8 @@ import numpy as np
 from ..config import PrepareOptions
 from ..errors import InputFormatError
 from ..labels import natural_name
+from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
-from .ply import read_ply
 from .source import SceneSource
 from .store import Frame
 

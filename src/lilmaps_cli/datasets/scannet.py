@@ -31,6 +31,7 @@ import numpy as np
 from ..config import PrepareOptions
 from ..errors import InputFormatError
 from ..geometry import is_rigid
+from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
 from . import nyu40
 from .imageio import (
@@ -43,7 +44,6 @@ from .imageio import (
     read_rgb,
 )
 from .meshsource import rendered_source, vertex_to_face_labels
-from .ply import read_ply
 from .source import SceneSource
 from .store import Frame
 
