@@ -1,14 +1,29 @@
-"""nox sessions: ``nox -s tests`` and ``nox -s lint`` (``bash setup.sh`` does the same set-up
-as the ``tests`` session, into ``.venv``)."""
+"""nox sessions.
+
+- ``lint``: ruff over the whole tree.
+- ``tests``: the pytest suite (``nox -s tests -- -k octree`` passes arguments to pytest).
+- ``benchmarks``: the speed and memory benchmarks (JSON + markdown into ``benchmarks/out/``).
+
+``nox -s lint tests`` is the README's test command and what CI runs. Virtual environments are
+reused between runs (``reuse_venv``), so a second run installs nothing new. On a machine
+without an NVIDIA GPU the sessions that need torch install its CPU build first, exactly as
+``setup.sh`` does for ``.venv``.
+"""
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 
 import nox
 
 nox.options.sessions = ["lint", "tests"]
+nox.options.reuse_venv = "yes"
+
+RUFF = "ruff==0.17.7"  # pinned: a new ruff release must not turn CI red on its own
+CPU_TORCH = "torch==2.13.0"  # a local CPU wheel on the project's machines
+LINT_PATHS = ("src", "tests", "benchmarks", "data_prep", "noxfile.py")
 
 
 def _has_nvidia_gpu() -> bool:
@@ -17,29 +32,38 @@ def _has_nvidia_gpu() -> bool:
     return subprocess.run(["nvidia-smi", "-L"], capture_output=True).returncode == 0
 
 
+def _torch_spec() -> str | None:
+    """The torch to install before the package, as ``setup.sh`` chooses it:
+    ``LILMAPS_TORCH`` if set (``skip`` = none), nothing with a GPU (torch then comes as an
+    ordinary dependency, its CUDA build), the CPU build otherwise."""
+    spec = os.environ.get("LILMAPS_TORCH", "")
+    if spec:
+        return None if spec == "skip" else spec
+    return None if _has_nvidia_gpu() else CPU_TORCH
+
+
 def _install(session: nox.Session) -> None:
-    # CPU machines take the CPU build of torch first (a local wheel on the project's machines);
-    # with a GPU, torch comes as an ordinary dependency.
-    if not _has_nvidia_gpu():
-        session.install("torch==2.13.0")
+    spec = _torch_spec()
+    if spec is not None:
+        session.install(spec)
     session.install("-e", ".[dev]")
+
+
+@nox.session
+def lint(session: nox.Session) -> None:
+    session.install(RUFF)
+    session.run("ruff", "check", *LINT_PATHS)
 
 
 @nox.session
 def tests(session: nox.Session) -> None:
     _install(session)
-    session.run("pytest", "-q", *session.posargs)
-
-
-@nox.session
-def lint(session: nox.Session) -> None:
-    session.install("ruff")
-    session.run("ruff", "check", "src", "tests", "benchmarks", "data_prep", "noxfile.py")
+    session.run("python", "-m", "pytest", "-q", *session.posargs,
+                env={"PIP_DISABLE_PIP_VERSION_CHECK": "1"})
 
 
 @nox.session
 def benchmarks(session: nox.Session) -> None:
     _install(session)
-    for script in ("bench_prepare.py", "bench_mapping.py"):
+    for script in ("bench_prepare.py", "bench_mapping.py", "bench_unique.py"):
         session.run("python", f"benchmarks/{script}", *session.posargs)
-    session.run("python", "benchmarks/bench_unique.py")
