@@ -20,11 +20,12 @@ from lilmaps_cli.baselines.common import (
 from lilmaps_cli.baselines.vlmaps2d import height_filter
 from lilmaps_cli.config import BaselineConfig, InputConfig, from_dict
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, normalize_rows, write_dataset
-from lilmaps_cli.encoders.inputs import LanguagePointCloud
+from lilmaps_cli.encoders.pointcloud import LanguagePointCloud
 from lilmaps_cli.errors import InputFormatError, LilmapsError
 from lilmaps_cli.evaluation.metrics import evaluate_map
 from lilmaps_cli.geometry import backproject, intrinsics_from_hfov, look_at
-from lilmaps_cli.maps import MapHeader, load_map
+from lilmaps_cli.mapheader import MapHeader
+from lilmaps_cli.maps import load_map
 
 
 def test_keys_roundtrip_and_range():

@@ -9,8 +9,8 @@ import pytest
 
 from lilmaps_cli.config import InputConfig
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, open_dataset, write_dataset
-from lilmaps_cli.encoders.pixel import make_input_source
-from lilmaps_cli.encoders.pixel_encoders import make_pixel_encoder
+from lilmaps_cli.encoders.input_variants import make_input_source
+from lilmaps_cli.encoders.per_pixel import make_pixel_encoder
 from lilmaps_cli.encoders.simulated import (
     SimulatedConfig,
     SimulatedEncoder,

@@ -16,7 +16,7 @@ from lilmaps_cli.evaluation.metrics import (
     f1_histogram,
     summary_metrics,
 )
-from lilmaps_cli.maps import MapHeader
+from lilmaps_cli.mapheader import MapHeader
 
 # 3 classes, 10 points; -1 = unmapped (outside the map)
 GT = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 2])

@@ -11,7 +11,7 @@ import pytest
 from lilmaps_cli.baselines.common import SparseGridMap, pack_keys
 from lilmaps_cli.datasets.store import normalize_rows
 from lilmaps_cli.errors import DependencyError, LilmapsError
-from lilmaps_cli.maps import MapHeader
+from lilmaps_cli.mapheader import MapHeader
 from lilmaps_cli.plyio import read_vertices, write_points
 from lilmaps_cli.query import find_label, run_query
 

@@ -39,7 +39,8 @@ import numpy as np
 from .datasets.store import normalize_rows
 from .errors import DependencyError, LilmapsError
 from .fileio import atomic_path
-from .maps import MapHeader, SemanticMap, load_map
+from .mapheader import MapHeader
+from .maps import SemanticMap, load_map
 from .plyio import write_points
 
 DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not given

@@ -29,10 +29,10 @@ import scipy.sparse
 
 from ..config import BaselineConfig
 from ..datasets.store import Dataset, Frame, normalize_rows
-from ..encoders.inputs import LanguagePointCloud
+from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
-from ..maps import MapHeader, read_map_header, write_map_header
+from ..mapheader import MapHeader, read_map_header, write_map_header
 from ..progress import ProgressCallback, report
 
 #: bits per axis of a packed key, by number of axes (3 * 21 = 63 and 2 * 31 = 62 bits)
@@ -304,7 +304,7 @@ def fuse_frames(dataset: Dataset, cfg: BaselineConfig, *, ndim: int, seed: int =
                 on_progress: ProgressCallback | None = None) -> FusionRun:
     """Run the input variant of ``cfg.inputs`` on the chosen frames and fuse every point's
     feature into its cell (the shared loop of both baselines)."""
-    from ..encoders.pixel import make_input_source
+    from ..encoders.input_variants import make_input_source
 
     source = make_input_source(dataset, cfg.inputs, seed)
     acc = SparseMeanAccumulator(dataset.embedding_dim, track_max=(ndim == 2))

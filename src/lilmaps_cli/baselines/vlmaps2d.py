@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config import BaselineConfig
 from ..datasets.store import Dataset, Frame
-from ..encoders.inputs import LanguagePointCloud
+from ..encoders.pointcloud import LanguagePointCloud
 from ..progress import ProgressCallback
 from .common import FusionRun, PointFilter, SparseGridMap, fuse_frames, load_grid_map
 

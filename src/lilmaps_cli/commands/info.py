@@ -58,7 +58,7 @@ def describe_map(path: Path) -> dict[str, Any]:
     """Kind, config, stats, labels, text encoder and size of a map file."""
     import h5py
 
-    from ..maps import read_map_header
+    from ..mapheader import read_map_header
 
     with h5py.File(path, "r") as f:
         h = read_map_header(f, path)

@@ -90,7 +90,7 @@ def _stored_config(path: Path) -> Any:
     import h5py
 
     from ..config import MappingConfig, from_dict
-    from ..maps import read_map_header
+    from ..mapheader import read_map_header
 
     try:
         with h5py.File(path, "r") as f:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..datasets.store import Dataset, Frame
+from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
 from .offline import (
     OPENAI_MEAN,
@@ -174,14 +175,6 @@ class MaskClipEncoder:
         return feats.cpu().numpy().astype(np.float32)
 
 
-def _device(choice: str) -> str:
-    if choice != "auto":
-        return choice
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def make_maskclip_encoder(arch: str, weights: str, dataset: Dataset | None,
                           cfg: MaskClipConfig | None = None) -> MaskClipEncoder:
     """``maskclip:ARCH:WEIGHTS``: load the open_clip model and check that its feature size
@@ -190,7 +183,7 @@ def make_maskclip_encoder(arch: str, weights: str, dataset: Dataset | None,
     spec = f"maskclip:{arch}:{weights}"
     open_clip = import_open_clip(spec)
     resolved = resolve_openclip_weights(open_clip, arch, weights, spec=spec)
-    device = _device(cfg.device)
+    device = str(resolve_device(cfg.device))
     model = create_openclip_model(open_clip, resolved, device)
     enc = MaskClipEncoder(model.visual, name=spec, mean=resolved.mean, std=resolved.std,
                           short_side=cfg.short_side, device=device)

@@ -4,7 +4,7 @@
 The file holds everything needed to decode, evaluate, query and *resume* mapping; nothing is
 pickled (arrays, JSON strings and attributes only)::
 
-    attrs (maps.write_map_header): format "lilmaps-map", kind "lilmaps", dataset_source,
+    attrs (mapheader.write_map_header): format "lilmaps-map", kind "lilmaps", dataset_source,
           dataset_path, text_encoder, prompt, config (MappingConfig JSON), stats (JSON)
     labels/names, labels/embeddings          the dataset's label set (for query)
     lilmaps      attrs: version, embedding_dim, feature_size, f_size, frames_done,
@@ -34,9 +34,10 @@ import numpy as np
 import torch
 
 from ..config import DecoderConfig, MappingConfig, OctreeConfig, from_dict, to_dict
+from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
-from ..maps import MapHeader, read_map_header, write_map_header
+from ..mapheader import MapHeader, read_map_header, write_map_header
 from .adaptive import AdaptiveMemory
 from .decoder import (
     Decoder,
@@ -332,7 +333,5 @@ class LiLMap:
 
 def load_lilmaps_map(path: str | Path, device: str = "cpu") -> LiLMap:
     """Open a LiLMaps map file (no unpickling: arrays and JSON only)."""
-    from .mapper import resolve_device
-
     state, header = MapState.load(path, resolve_device(device))
     return LiLMap(state, header)

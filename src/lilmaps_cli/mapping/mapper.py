@@ -46,9 +46,10 @@ import torch
 
 from ..config import MappingConfig, to_dict
 from ..datasets.store import Dataset
-from ..encoders.inputs import LanguagePointCloud
-from ..errors import DependencyError, InputFormatError, LilmapsError
-from ..maps import MapHeader
+from ..device import resolve_device
+from ..encoders.pointcloud import LanguagePointCloud
+from ..errors import InputFormatError, LilmapsError
+from ..mapheader import MapHeader
 from ..progress import ProgressCallback, report
 from . import adaptive
 from .decoder import set_trainable
@@ -91,18 +92,6 @@ class FrameStats:
     opt_seconds: float  # the eq. (1) iterations alone
     iterations: int
     loss: float
-
-
-def resolve_device(device: str) -> torch.device:
-    """``auto`` -> cuda if available else cpu; ``cuda`` without a GPU is an error."""
-    if device in ("", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise DependencyError("--device cuda requested but torch sees no CUDA device")
-    try:
-        return torch.device(device)
-    except RuntimeError as e:
-        raise LilmapsError(f"unknown device {device!r} (auto, cpu, cuda)") from e
 
 
 def validate_config(cfg: MappingConfig) -> None:
@@ -346,7 +335,7 @@ def check_resume(path: str | Path, cfg: MappingConfig) -> None:
     import h5py
 
     from ..config import from_dict
-    from ..maps import read_map_header
+    from ..mapheader import read_map_header
 
     path = Path(path)
     if not path.exists():
@@ -430,7 +419,7 @@ def run_mapping(dataset_path: str | Path, out_path: str | Path, cfg: MappingConf
 def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: torch.device,
          on_progress: ProgressCallback | None, resume: bool) -> MappingSummary:
     with Dataset(dataset_path) as ds:
-        from ..encoders.pixel import make_input_source
+        from ..encoders.input_variants import make_input_source
 
         if resume and out_path.exists():
             state, old_header = MapState.load(out_path, device)

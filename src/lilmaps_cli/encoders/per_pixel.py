@@ -13,14 +13,13 @@ Specs:
 
 from __future__ import annotations
 
-import dataclasses
-import typing
-from typing import Any, Protocol, TypeVar
+from typing import Protocol
 
 import numpy as np
 
 from ..datasets.store import Dataset, Frame
 from ..errors import LilmapsError
+from ..options import options_to_config, parse_options
 
 PIXEL_SCHEMES = "simulated[:key=value,...], maskclip:ARCH:WEIGHTS"
 
@@ -32,49 +31,6 @@ class PixelEncoder(Protocol):
     def encode(self, frame: Frame) -> np.ndarray:
         """(h, w, dim) float32 features of ``frame``; rows are unit length or all zero."""
         ...
-
-
-def parse_options(text: str, spec: str) -> dict[str, str]:
-    """``"a=1,b=x"`` -> ``{"a": "1", "b": "x"}`` (empty text -> ``{}``)."""
-    out: dict[str, str] = {}
-    for part in filter(None, (p.strip() for p in text.split(","))):
-        key, eq, value = part.partition("=")
-        if not eq or not key.strip() or not value.strip():
-            raise LilmapsError(f"encoder {spec!r}: option {part!r} is not key=value")
-        out[key.strip()] = value.strip()
-    return out
-
-
-C = TypeVar("C")
-
-
-def options_to_config(cls: type[C], opts: dict[str, str], spec: str) -> C:
-    """Build the dataclass ``cls`` from string options, converting each to its field's type;
-    an unknown key or a value that does not convert is a clear error."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    hints = typing.get_type_hints(cls)
-    unknown = sorted(set(opts) - set(fields))
-    if unknown:
-        raise LilmapsError(f"encoder {spec!r}: unknown option(s) {unknown} "
-                           f"(known: {', '.join(fields)})")
-    kwargs: dict[str, Any] = {}
-    for key, raw in opts.items():
-        kind = hints[key]
-        try:
-            if kind is bool:
-                if raw.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-                    raise ValueError(raw)
-                kwargs[key] = raw.lower() in ("1", "true", "yes", "on")
-            elif kind is int:
-                kwargs[key] = int(raw)
-            elif kind is float:
-                kwargs[key] = float(raw)
-            else:
-                kwargs[key] = raw
-        except ValueError:
-            raise LilmapsError(f"encoder {spec!r}: option {key}={raw!r} is not "
-                               f"{getattr(kind, '__name__', kind)}") from None
-    return cls(**kwargs)
 
 
 def make_pixel_encoder(spec: str, dataset: Dataset, seed: int = 0) -> PixelEncoder:

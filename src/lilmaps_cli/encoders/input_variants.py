@@ -5,7 +5,7 @@
 - ``sem``: the label of the frame's semantic image (LiLMaps_SEM). Simulated semantic errors
   are baked into the images by ``prepare`` (``--sem-noise``).
 - ``encoder``: a per-pixel vision-language encoder (LiLMaps_ENC), see
-  :mod:`lilmaps_cli.encoders.pixel_encoders`.
+  :mod:`lilmaps_cli.encoders.per_pixel`.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from ..config import InputConfig
 from ..datasets.store import Dataset, Frame
 from ..errors import InputFormatError
 from ..geometry import backproject
-from .inputs import InputSource, LanguagePointCloud
+from .pointcloud import InputSource, LanguagePointCloud
 
 
 def _backproject_frame(frame: Frame, dataset: Dataset, cfg: InputConfig
@@ -89,7 +89,7 @@ class EncoderInput:
     name: str = "encoder"
 
     def __post_init__(self) -> None:
-        from .pixel_encoders import make_pixel_encoder
+        from .per_pixel import make_pixel_encoder
 
         self._encoder = make_pixel_encoder(self.cfg.encoder, self.dataset, seed=self.seed)
 
