@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             "habitat-sim), e.g. `conda install habitat-sim headless -c conda-forge -c "
             "aihabitat`; lilmaps itself does not need it.\n")
         return 2
-    from PIL import Image
+    import cv2  # opencv-python-headless, a lilmaps dependency
 
     rng = np.random.default_rng(args.seed)
     sim = make_simulator(habitat_sim, args)
@@ -188,8 +188,8 @@ def main(argv: list[str] | None = None) -> int:
             state.rotation = quat_from_coeffs(row[3:7])
             agent.set_state(state, reset_sensors=True)
             obs = sim.get_sensor_observations()
-            Image.fromarray(np.asarray(obs["color_sensor"])[:, :, :3]).save(
-                out / "rgb" / f"{i:06d}.png")
+            rgb = np.ascontiguousarray(np.asarray(obs["color_sensor"])[:, :, :3])
+            cv2.imwrite(str(out / "rgb" / f"{i:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             np.save(out / "depth" / f"{i:06d}.npy",
                     np.asarray(obs["depth_sensor"], np.float32))
             inst = np.asarray(obs["semantic_sensor"]).astype(np.int64)

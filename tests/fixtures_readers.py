@@ -19,8 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
-from PIL import Image
 
 from lilmaps_cli.labels import MPCAT40
 
@@ -203,14 +203,15 @@ def write_scannet_frames(root: Path, depths_m: list[np.ndarray], poses: list[np.
     np.savetxt(root / "intrinsic" / "intrinsic_color.txt", kc, fmt="%f")
     for i, (depth, pose) in enumerate(zip(depths_m, poses, strict=True)):
         mm = np.round(np.nan_to_num(depth) * 1000).astype(np.uint16)
-        Image.fromarray(mm).save(root / "depth" / f"{i}.png")
+        assert cv2.imwrite(str(root / "depth" / f"{i}.png"), mm)
         np.savetxt(root / "pose" / f"{i}.txt", pose, fmt="%.9f")
         h, w = depth.shape
         if colors is not None:
             col = colors[i]
         else:
             col = np.full((h * color_scale, w * color_scale, 3), (i * 40) % 255, np.uint8)
-        Image.fromarray(col).save(root / "color" / f"{i}.jpg", quality=95)
+        assert cv2.imwrite(str(root / "color" / f"{i}.jpg"), cv2.cvtColor(col, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, 95])
 
 
 # -- VLMaps --------------------------------------------------------------------------------
@@ -231,7 +232,8 @@ def write_vlmaps_sequence(root: Path, depths: list[np.ndarray], pose_rows: np.nd
     for i, depth in enumerate(depths):
         np.save(root / "depth" / f"{name(i)}.npy", np.asarray(depth, np.float32))
         rgb = rgbs[i] if rgbs is not None else np.full((*depth.shape, 3), 90 + i, np.uint8)
-        Image.fromarray(rgb).save(root / "rgb" / f"{name(i)}.png")
+        assert cv2.imwrite(str(root / "rgb" / f"{name(i)}.png"),
+                           cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
         if semantics is not None:
             np.save(root / "semantic" / f"{name(i)}.npy", semantics[i])
     if layout == "master":

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
-from PIL import Image
 
 from fixtures_readers import (
     box_rects,
@@ -188,10 +188,10 @@ def _break(kind: str, root: Path):
         np.savetxt(root / "pose" / "1.txt", m)
         return root / "pose" / "1.txt", 1, "pose"
     if kind == "8-bit depth":
-        Image.fromarray(np.zeros((H, W), np.uint8)).save(root / "depth" / "2.png")
+        cv2.imwrite(str(root / "depth" / "2.png"), np.zeros((H, W), np.uint8))
         return root / "depth" / "2.png", 2, "depth"
     if kind == "depth size differs":
-        Image.fromarray(np.zeros((H + 2, W), np.uint16)).save(root / "depth" / "1.png")
+        cv2.imwrite(str(root / "depth" / "1.png"), np.zeros((H + 2, W), np.uint16))
         return root / "depth" / "1.png", 1, "depth"
     verts, faces, _ = rects_to_mesh(scene_rects())
     if kind == "unknown label id":

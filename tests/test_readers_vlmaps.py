@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
-from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from fixtures_readers import (
@@ -264,7 +264,7 @@ def _break(kind: str, seq: Path, mesh: Path, mapping: Path) -> tuple[Path | str,
         np.save(seq / "semantic" / "000003.npy", s)
         return seq / "semantic" / "000003.npy", 3, "semantic"
     if kind == "image size differs":
-        Image.new("RGB", (20, 20)).save(seq / "rgb" / "000001.png")
+        cv2.imwrite(str(seq / "rgb" / "000001.png"), np.zeros((20, 20, 3), np.uint8))
         return seq / "rgb" / "000001.png", 1, "rgb"
     if kind == "empty mesh":
         write_house_segmentation_ply(mesh, np.zeros((3, 3)), np.zeros((0, 3), int),

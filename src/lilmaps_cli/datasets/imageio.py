@@ -66,52 +66,70 @@ def check_same_indices(lists: dict[str, tuple[Path, list[tuple[int, Path]]]]) ->
                 path=folder, frame=idx0[k], field=field)
 
 
-def image_size(path: Path, frame: int, field: str) -> tuple[int, int]:
-    """(width, height) of an image file without decoding its pixels."""
-    from PIL import Image, UnidentifiedImageError
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _decode(path: Path, flags: int, frame: int, field: str, what: str = "image") -> np.ndarray:
+    """Decode an image file with OpenCV (bytes read here, so any path works and a missing
+    file is an error that says so, not a silent ``None``)."""
+    import cv2
 
     try:
-        with Image.open(path) as im:
-            return int(im.width), int(im.height)
-    except (OSError, UnidentifiedImageError) as e:
+        buf = np.fromfile(path, dtype=np.uint8)
+    except OSError as e:
+        raise InputFormatError(f"cannot read {what} ({e})", path=path, frame=frame,
+                               field=field) from e
+    img = cv2.imdecode(buf, flags) if buf.size else None
+    if img is None:
+        raise InputFormatError(f"cannot read {what} (not a PNG/JPG image OpenCV decodes)",
+                               path=path, frame=frame, field=field)
+    return img
+
+
+def image_size(path: Path, frame: int, field: str) -> tuple[int, int]:
+    """(width, height) of an image file: from a PNG's IHDR header (its first 24 bytes,
+    nothing decoded), decoding other formats."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+    except OSError as e:
         raise InputFormatError(f"cannot read image ({e})", path=path, frame=frame,
                                field=field) from e
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    import cv2
+
+    img = _decode(path, cv2.IMREAD_UNCHANGED, frame, field)
+    return int(img.shape[1]), int(img.shape[0])
 
 
 def read_rgb(path: Path, frame: int, field: str = "rgb",
              size: tuple[int, int] | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from a png/jpg; resized (bilinear) to ``size`` = (w, h) if given."""
-    from PIL import Image, UnidentifiedImageError
+    """(H, W, 3) uint8 RGB from a png/jpg (grey, palette and alpha images converted, the
+    EXIF orientation ignored); resized to ``size`` = (w, h) if given (pixel-area averaging
+    when shrinking, bilinear when enlarging)."""
+    import cv2
 
-    try:
-        with Image.open(path) as im:
-            im = im.convert("RGB")
-            if size is not None and im.size != tuple(size):
-                im = im.resize(tuple(size), Image.BILINEAR)
-            return np.asarray(im, dtype=np.uint8).copy()
-    except (OSError, UnidentifiedImageError) as e:
-        raise InputFormatError(f"cannot read image ({e})", path=path, frame=frame,
-                               field=field) from e
+    bgr = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, frame, field)
+    if size is not None and (bgr.shape[1], bgr.shape[0]) != tuple(size):
+        w, h = int(size[0]), int(size[1])
+        shrink = w <= bgr.shape[1] and h <= bgr.shape[0]
+        bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA if shrink
+                         else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
 def read_depth_png_mm(path: Path, frame: int, field: str = "depth") -> np.ndarray:
     """(H, W) float32 metres from a 16-bit png in millimetres (0 = invalid)."""
-    from PIL import Image, UnidentifiedImageError
+    import cv2
 
-    try:
-        with Image.open(path) as im:
-            if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
-                raise InputFormatError(f"depth png must be 16-bit millimetres, got mode "
-                                       f"{im.mode}", path=path, frame=frame, field=field)
-            arr = np.asarray(im)
-    except (OSError, UnidentifiedImageError) as e:
-        raise InputFormatError(f"cannot read depth image ({e})", path=path, frame=frame,
-                               field=field) from e
+    arr = _decode(path, cv2.IMREAD_UNCHANGED, frame, field, "depth image")
+    if arr.dtype != np.uint16:
+        raise InputFormatError("depth png must be 16-bit millimetres, got "
+                               f"{8 * arr.dtype.itemsize}-bit pixels", path=path, frame=frame, field=field)
     if arr.ndim != 2:
         raise InputFormatError(f"depth image must be single-channel, got shape {arr.shape}",
                                path=path, frame=frame, field=field)
-    if np.any(arr < 0):
-        raise InputFormatError("negative depth", path=path, frame=frame, field=field)
     return (arr.astype(np.float32) / 1000.0).astype(np.float32)
 
 
