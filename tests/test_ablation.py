@@ -19,6 +19,7 @@ from lilmaps_cli.evaluation import runs
 from lilmaps_cli.evaluation.ablation import GridOptions, RowRef, build_grid, run_grid
 from lilmaps_cli.evaluation.executors import SequentialExecutor
 from lilmaps_cli.evaluation.plots import f1_per_class_plot, tau_sweep_plot
+from lilmaps_cli.evaluation.results import results_csv
 from lilmaps_cli.evaluation.runs import CellResult, CellSpec, cell_id
 from lilmaps_cli.evaluation.tables import (
     cost_table,
@@ -26,7 +27,6 @@ from lilmaps_cli.evaluation.tables import (
     f1_ranges,
     human_bytes,
     quality_table,
-    results_csv,
     tau_table,
     to_csv,
     to_latex,
@@ -384,6 +384,48 @@ def test_report_files(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
     assert set(m["cells"]) == set(grid.cells)
     assert len((out / "results.csv").read_text().splitlines()) == 1 + len(grid.cells)
     assert not list(out.glob(".*.tmp"))
+
+
+def test_load_results_from_csv_and_from_cells(scene: Path, tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    from lilmaps_cli.evaluation import load_results
+    from lilmaps_cli.evaluation.report import make_manifest, write_report
+    from lilmaps_cli.evaluation.results import RESULT_COLUMNS
+
+    monkeypatch.setattr(runs, "run_cell", lambda cell, workdir, **kw: fake_result(cell, workdir))
+    opts = GridOptions(taus=(0.01, 0.02), other_vocabularies=("scannet20",))
+    grid = build_grid([scene], opts)
+    out = tmp_path / "out"
+    with pytest.raises(LilmapsError, match="neither results.csv nor cells"):
+        load_results(out)
+    res = run_grid(grid, out, SequentialExecutor())
+    # before the report: from cells/*.json, labels and inputs from the cell specs
+    cells = load_results(out)
+    assert list(cells.columns) == list(RESULT_COLUMNS) and len(cells) == len(grid.cells)
+    assert (cells["tables"] == "").all()
+    write_report(out, grid, res.results, manifest=make_manifest(grid, opts, executor="local",
+                                                                argv=["lilmaps"]))
+    df = load_results(out)
+    assert list(df.columns) == list(RESULT_COLUMNS) and len(df) == len(grid.cells)
+    assert str(df["miou"].dtype) == "float64" and str(df["known_features"].dtype) == "Int64"
+    # no update rule: 2 baselines x 3 inputs and the vocabulary decoder
+    assert df["update"].tolist().count("") == 7
+    quality = df[df["tables"].str.contains("quality")]
+    wide = quality.pivot_table(index=["method", "update"], columns="input", values="miou")
+    assert wide.shape == (5, 3) and (wide == 0.6).all().all()  # fake_result's mIoU
+    assert list(wide.columns) == ["ENC", "GT", "SEM"]
+    # the vocabulary decoder: no metrics; the tau=0.01 cells: 0.1 / 0.01 known features
+    vocab = df[(df["method"] == "LiLMaps") & (df["decoder_init"] == "scannet20")]
+    assert vocab["accuracy"].isna().tolist() == [True, False]
+    assert df.loc[df["tau"] == 0.01, "known_features"].tolist() == [10, 10]
+    # the same cells and numbers either way; the cells' labels for the quality rows agree
+    a, b = df.set_index("cell_id"), cells.set_index("cell_id").loc[df["cell_id"]]
+    for col in ("scene", "method", "input", "update", "decoder", "decoder_init", "tau",
+                "accuracy", "miou", "map_bytes", "known_features", "frames"):
+        pd_equal = (a[col] == b[col]) | (a[col].isna() & b[col].isna())
+        assert pd_equal.all(), col
+    q = a["tables"].str.startswith("quality")
+    assert (a.loc[q, "label"] == b.loc[q, "label"]).all()
 
 
 # -- the eval command -----------------------------------------------------------------------

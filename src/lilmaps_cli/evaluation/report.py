@@ -1,7 +1,7 @@
 """Everything the ablation writes to OUTDIR from its cell results (all files atomic).
 
     report.md        all tables (markdown), the figures, notes, failed cells
-    results.csv      long format, one line per cell (tables.RESULT_COLUMNS)
+    results.csv      long format, one line per cell (results.RESULT_COLUMNS)
     map_quality.csv, decoders.csv, tau_sweep.csv, cost.csv   one per table
     tables.tex       every table as a LaTeX booktabs table
     tau_sweep.png    the feature-count figure; f1_per_class.png the decoders' F1 per class
@@ -24,20 +24,20 @@ from typing import Any
 from ..fileio import write_text_atomic
 from .ablation import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
+from .results import results_csv
 from .runs import CellResult
 from .tables import (
     Table,
     cost_table,
     decoders_table,
     quality_table,
-    results_csv,
     tau_table,
     to_csv,
     to_latex,
     to_markdown,
 )
 
-PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "matplotlib", "ray")
+PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "pandas", "matplotlib", "ray")
 
 
 @dataclass
@@ -137,7 +137,7 @@ def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequenc
 def build_tables(grid: Grid, results: Mapping[str, CellResult]) -> list[Table]:
     tables = [quality_table(grid.rows, results), decoders_table(grid.rows, results),
               tau_table(grid.rows, results, grid.n_classes), cost_table(grid.rows, results)]
-    return [t for t in tables if t.rows]
+    return [t for t in tables if t.n_rows]
 
 
 def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResult], *,

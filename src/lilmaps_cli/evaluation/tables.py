@@ -1,23 +1,28 @@
-"""The ablation's tables: built from table rows and cell results, rendered as markdown, CSV,
-LaTeX (booktabs) and rich tables.
+"""The ablation's tables: pandas DataFrames built from the grid's rows joined with the cell
+results (:func:`.results.grid_frame`), rendered as markdown, CSV, LaTeX (booktabs) and rich
+tables.
 
-A :class:`Table` holds typed values and a format per column, so every renderer shows the
-same numbers: percentages with one decimal, byte counts human-readable (markdown, LaTeX,
-terminal) or exact (CSV). CSV cells hold the raw numbers: percentages rounded to two
-decimals, byte counts as integers, other floats rounded to three decimals, missing values
-empty. Missing values (a cell that failed or has not run) show as ``-`` (``--`` in LaTeX).
+A :class:`Table` holds a DataFrame of typed values and a format per column, so every
+renderer shows the same numbers: percentages with one decimal, byte counts human-readable
+(markdown, LaTeX, terminal) or exact (CSV). CSV cells hold the raw numbers: percentages
+rounded to two decimals, byte counts as integers, other floats rounded to three decimals,
+missing values empty. Missing values (a cell that failed or has not run) show as ``-``
+(``--`` in LaTeX). CSV goes through ``DataFrame.to_csv``; markdown and LaTeX through the
+frame's ``Styler`` (``to_string`` / ``to_latex``, jinja2), which adds the markdown pipes and
+the booktabs rules between column groups and row groups.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import pandas as pd
+
 from .ablation import RowRef
+from .results import QUALITY_KEYS, grid_frame
 from .runs import CellResult
 
 Value = str | int | float | None
@@ -28,40 +33,61 @@ F1_BINS: tuple[tuple[float, float, str], ...] = (
     (0.9, 1.0, "100-90"), (0.8, 0.9, "90-80"), (0.7, 0.8, "80-70"), (0.5, 0.7, "70-50"),
     (0.0, 0.5, "50-0"))
 NAME_BELOW = 0.8
-QUALITY_METRICS = (("accuracy", "A"), ("mean_recall", "mR"), ("mean_precision", "mP"),
-                   ("miou", "mIoU"), ("coverage", "Cov"))
+QUALITY_METRICS = tuple(zip(QUALITY_KEYS, ("A", "mR", "mP", "mIoU", "Cov"), strict=True))
 
 
 @dataclass
 class Table:
-    """Rows of typed values; ``formats[j]`` is one of ``str pct int f1 f2 f3 bytes ratio``.
-
-    ``groups`` (optional) spans header labels over leaf columns: ``[(label, n_columns)]``
-    summing to the number of columns (LaTeX ``\\multicolumn``; markdown/CSV/rich prefix the
-    leaf header with the group label). ``latex_first`` replaces the first column in LaTeX
-    (labels with sub/superscripts). ``breaks`` are row indices before which LaTeX draws a
-    ``\\midrule``."""
+    """``frame``: one column per leaf column, typed values (None: missing); its columns are
+    a (group, leaf) MultiIndex when a group label spans several leaf columns (LaTeX
+    ``\\multicolumn``; markdown/CSV/rich prefix the leaf header with the group label).
+    ``formats[j]`` is one of ``str pct int f1 f2 f3 bytes ratio``. ``latex_columns``
+    replace whole columns in LaTeX (labels with sub/superscripts). ``breaks`` are row
+    indices before which LaTeX draws a ``\\midrule``."""
 
     name: str  # file stem and LaTeX label
     title: str
-    columns: list[str]
+    frame: pd.DataFrame
     formats: list[str]
-    rows: list[list[Value]] = field(default_factory=list)
-    groups: list[tuple[str, int]] | None = None
     latex_columns: dict[int, list[str]] = field(default_factory=dict)
     breaks: list[int] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        if len(self.formats) != self.frame.shape[1]:
+            raise ValueError(f"{self.name}: {len(self.formats)} formats for "
+                             f"{self.frame.shape[1]} columns")
+        self.frame = self.frame.astype(object).where(self.frame.notna(), None)
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.frame)
+
+    @property
+    def grouped(self) -> bool:
+        return isinstance(self.frame.columns, pd.MultiIndex)
+
+    def groups(self) -> list[tuple[str, int]]:
+        """Consecutive (group label, number of leaf columns); one group per leaf if flat."""
+        if not self.grouped:
+            return [("", 1)] * self.frame.shape[1]
+        out: list[tuple[str, int]] = []
+        for label in self.frame.columns.get_level_values(0):
+            if out and out[-1][0] == label:
+                out[-1] = (label, out[-1][1] + 1)
+            else:
+                out.append((label, 1))
+        return out
+
+    def leaves(self) -> list[str]:
+        cols = self.frame.columns
+        return [str(c) for c in (cols.get_level_values(-1) if self.grouped else cols)]
+
     def header(self) -> list[str]:
         """Flat leaf headers, prefixed by their group label where there is one."""
-        if not self.groups:
-            return list(self.columns)
-        out, j = [], 0
-        for label, span in self.groups:
-            for col in self.columns[j:j + span]:
-                out.append(f"{label} {col}" if label else col)
-            j += span
-        return out
+        if not self.grouped:
+            return self.leaves()
+        return [f"{g} {leaf}" if g else leaf for g, leaf in self.frame.columns]
 
 
 # -- value formatting ---------------------------------------------------------------------
@@ -106,6 +132,13 @@ def raw(value: Value, fmt: str) -> str:
 
 # -- renderers ----------------------------------------------------------------------------
 
+def _cells(table: Table, render: Callable[[Value, str], str]) -> pd.DataFrame:
+    """The table's values as text, column by column, with integer column labels."""
+    return pd.DataFrame({j: [render(v, fmt) for v in table.frame.iloc[:, j]]
+                         for j, fmt in enumerate(table.formats)}, index=range(table.n_rows),
+                        columns=range(len(table.formats)), dtype=object)
+
+
 def _md_escape(text: str) -> str:
     for ch in ("\\", "*", "_", "|"):
         text = text.replace(ch, "\\" + ch)
@@ -113,25 +146,23 @@ def _md_escape(text: str) -> str:
 
 
 def to_markdown(table: Table) -> str:
-    head = [_md_escape(h) for h in table.header()]
-    align = ["---" if f == "str" else "---:" for f in table.formats]
-    lines = [f"### {table.title}", "", "| " + " | ".join(head) + " |",
-             "|" + "|".join(align) + "|"]
-    for row in table.rows:
-        cells = [_md_escape(display(v, f)) for v, f in zip(row, table.formats, strict=True)]
-        lines.append("| " + " | ".join(cells) + " |")
+    """A GitHub pipe table under a ``###`` title: the Styler's text rendering with
+    ``|`` delimiters, framed, and the alignment row after the header."""
+    cells = _cells(table, lambda v, f: _md_escape(display(v, f)))
+    styler = cells.style.hide(axis="index").relabel_index(
+        [_md_escape(h) for h in table.header()], axis="columns")
+    body = [f"| {line} |" for line in styler.to_string(delimiter=" | ").splitlines()]
+    align = "|" + "|".join("---" if f == "str" else "---:" for f in table.formats) + "|"
+    lines = [f"### {table.title}", "", body[0], align, *body[1:]]
     for note in table.notes:
         lines += ["", _md_escape(note)]
     return "\n".join(lines) + "\n"
 
 
 def to_csv(table: Table) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(table.header())
-    for row in table.rows:
-        w.writerow([raw(v, f) for v, f in zip(row, table.formats, strict=True)])
-    return buf.getvalue()
+    text = _cells(table, raw)
+    text.columns = table.header()
+    return text.to_csv(index=False, lineterminator="\n")
 
 
 _LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
@@ -155,45 +186,47 @@ def _latex_value(value: Value, fmt: str) -> str:
 
 
 def to_latex(table: Table) -> str:
+    """A booktabs table (``Styler.to_latex``, jinja2) with a ``\\cmidrule`` under each
+    group label and a ``\\midrule`` before each row group (``table.breaks``)."""
+    cells = _cells(table, _latex_value)
+    for j, col in table.latex_columns.items():
+        cells[j] = list(col)
+    if table.grouped:
+        cells.columns = pd.MultiIndex.from_tuples(
+            [(latex_escape(g), _latex_value(leaf, "str")) for g, leaf in table.frame.columns])
+    else:
+        cells.columns = [_latex_value(leaf, "str") for leaf in table.leaves()]
     spec = "".join("l" if f == "str" else "r" for f in table.formats)
-    lines = [f"% {table.title}", r"\begin{table}[t]", r"\centering",
-             f"\\caption{{{latex_escape(table.title)}}}", f"\\label{{tab:{table.name}}}",
-             f"\\begin{{tabular}}{{{spec}}}", r"\toprule"]
-    if table.groups:
-        cells, rules, j = [], [], 1
-        for label, span in table.groups:
+    tex = cells.style.hide(axis="index").to_latex(
+        hrules=True, column_format=spec, multicol_align="c", position="t",
+        position_float="centering", caption=latex_escape(table.title),
+        label=f"tab:{table.name}")
+    lines = tex.splitlines()
+    top = lines.index(r"\toprule")
+    if table.grouped:
+        rules, j = [], 1
+        for label, span in table.groups():
             if label and span > 1:
-                cells.append(f"\\multicolumn{{{span}}}{{c}}{{{latex_escape(label)}}}")
                 rules.append(f"\\cmidrule(lr){{{j}-{j + span - 1}}}")
-            else:
-                cells += [latex_escape(label)] + [""] * (span - 1)
             j += span
-        lines.append(" & ".join(cells) + r" \\")
-        lines += rules
-    header = [_latex_value(c, "str") for c in table.columns]
-    lines += [" & ".join(header) + r" \\", r"\midrule"]
-    for i, row in enumerate(table.rows):
-        if i in table.breaks and i > 0:
-            lines.append(r"\midrule")
-        cells = [_latex_value(v, f) for v, f in zip(row, table.formats, strict=True)]
-        for j, col in table.latex_columns.items():
-            cells[j] = col[i]
-        lines.append(" & ".join(cells) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
-    return "\n".join(lines) + "\n"
+        lines[top + 2:top + 2] = rules
+    body = lines.index(r"\midrule") + 1
+    for i in sorted((b for b in table.breaks if 0 < b < table.n_rows), reverse=True):
+        lines.insert(body + i, r"\midrule")
+    return "\n".join([f"% {table.title}", *lines]) + "\n"
 
 
 def to_rich(table: Table) -> Any:
     from rich.table import Table as RichTable
 
+    cells = _cells(table, display)
     t = RichTable(title=table.title, title_justify="left", header_style="bold")
     for j, (h, f) in enumerate(zip(table.header(), table.formats, strict=True)):
-        width = max([len(h)] + [len(display(row[j], f)) for row in table.rows])
+        width = max([len(h)] + [len(c) for c in cells[j]])
         t.add_column(h, justify="left" if f == "str" else "right", no_wrap=f != "str",
                      min_width=min(width, 24) if f == "str" else None)
-    for i, row in enumerate(table.rows):
-        t.add_row(*[display(v, f) for v, f in zip(row, table.formats, strict=True)],
-                  end_section=(i + 1) in table.breaks)
+    for i, row in enumerate(cells.itertuples(index=False)):
+        t.add_row(*row, end_section=(i + 1) in table.breaks)
     if table.notes:
         t.caption = "  ".join(table.notes)
         t.caption_justify = "left"
@@ -202,39 +235,32 @@ def to_rich(table: Table) -> Any:
 
 # -- the ablation's tables --------------------------------------------------------------
 
-def _scenes(rows: Sequence[RowRef]) -> list[str]:
-    return list(dict.fromkeys(r.scene for r in rows))
+def _first_seen(values: Any) -> list[Any]:
+    return list(dict.fromkeys(values))
 
 
 def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
     """Table 1: one line per method/input, A / mR / mP / mIoU in % per scene, and the
     coverage (Cov: GT points inside the mapped region; the others count as wrong in A)."""
-    rows = [r for r in rows if r.table == "quality"]
-    scenes = _scenes(rows)
-    labels: dict[str, str] = {}
-    inputs: dict[str, str] = {}
-    for r in rows:
-        labels.setdefault(r.label, r.latex)
-        inputs.setdefault(r.label, r.input)
-    by_key = {(r.scene, r.label): r.cell_id for r in rows}
-    cols = [m[1] for _ in scenes for m in QUALITY_METRICS]
-    table = Table(name="map_quality", title="Map quality (A / mR / mP / mIoU / coverage in %)",
-                  columns=["Method", *cols], formats=["str"] + ["pct"] * len(cols),
-                  groups=[("", 1)] + [(s, len(QUALITY_METRICS)) for s in scenes],
-                  latex_columns={0: []})
-    last_input = None
-    for label, latex in labels.items():
-        line: list[Value] = [label]
-        for s in scenes:
-            res = results.get(by_key.get((s, label), ""))
-            m = res.metrics if res is not None and res.metrics else None
-            line += [None if m is None else float(m[k]) for k, _ in QUALITY_METRICS]
-        if inputs[label] != last_input:
-            table.breaks.append(len(table.rows))
-            last_input = inputs[label]
-        table.rows.append(line)
-        table.latex_columns[0].append(latex)
-    return table
+    g = grid_frame(rows, results)
+    q = g[g["table"] == "quality"]
+    scenes, labels = _first_seen(q["scene"]), _first_seen(q["label"])
+    keys = [k for k, _ in QUALITY_METRICS]
+    if q.empty:
+        return Table(name="map_quality", title="Map quality", formats=["str"],
+                     frame=pd.DataFrame(columns=pd.MultiIndex.from_tuples([("", "Method")])))
+    wide = (q.pivot(index="label", columns="scene", values=keys).swaplevel(axis=1)
+            .reindex(index=labels, columns=pd.MultiIndex.from_product([scenes, keys])))
+    wide.columns = pd.MultiIndex.from_tuples([(s, dict(QUALITY_METRICS)[k])
+                                              for s, k in wide.columns])
+    wide.insert(0, ("", "Method"), labels)
+    first = q.drop_duplicates("label").set_index("label")
+    inputs = list(first.loc[labels, "input"])
+    breaks = [i for i, inp in enumerate(inputs) if i == 0 or inp != inputs[i - 1]]
+    return Table(name="map_quality", title="Map quality (A / mR / mP / mIoU / coverage in %)",
+                 frame=wide.reset_index(drop=True),
+                 formats=["str"] + ["pct"] * (wide.shape[1] - 1),
+                 latex_columns={0: list(first.loc[labels, "latex"])}, breaks=breaks)
 
 
 def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
@@ -255,121 +281,56 @@ def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
 
 def decoders_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
     """Table 2: classes per F1 range for the simple decoder's variants."""
-    rows = [r for r in rows if r.table == "decoders"]
-    table = Table(name="decoders", title="Decoders: number of classes per F1 range (%)",
-                  columns=["Scene", "Decoder", *(h for _, _, h in F1_BINS)],
-                  formats=["str"] * (2 + len(F1_BINS)), latex_columns={1: []})
-    for r in rows:
-        res = results.get(r.cell_id)
-        if res is None or not res.metrics:
-            cells: list[Value] = [None] * len(F1_BINS)
-        else:
-            cells = list(f1_ranges(res.metrics["per_class"]))
-        table.rows.append([r.scene, r.label, *cells])
-        table.latex_columns[1].append(r.latex)
-    table.notes.append("Simple decoder (corner features only), GT input. Pretrained[X]: "
-                       "decoder pretrained on vocabulary X and frozen during mapping.")
-    return table
+    g = grid_frame(rows, results)
+    d = g[g["table"] == "decoders"].reset_index(drop=True)
+    bins = [h for _, _, h in F1_BINS]
+    ranges = pd.DataFrame([f1_ranges(p) if isinstance(p, Mapping) else [None] * len(bins)
+                           for p in d["per_class"]], columns=bins, index=d.index)
+    frame = pd.concat([d[["scene", "label"]].set_axis(["Scene", "Decoder"], axis=1), ranges],
+                      axis=1)
+    return Table(name="decoders", title="Decoders: number of classes per F1 range (%)",
+                 frame=frame, formats=["str"] * frame.shape[1],
+                 latex_columns={1: list(d["latex"])},
+                 notes=["Simple decoder (corner features only), GT input. Pretrained[X]: "
+                        "decoder pretrained on vocabulary X and frozen during mapping."])
 
 
 def tau_table(rows: Sequence[RowRef], results: Mapping[str, CellResult],
               n_classes: Mapping[str, int]) -> Table:
     """The tau sweep: known features at the end of mapping per tau and input."""
-    rows = [r for r in rows if r.table == "tau"]
-    inputs = list(dict.fromkeys(r.input for r in rows))
-    cells: dict[tuple[str, float], dict[str, Value]] = {}
-    for r in rows:
-        res = results.get(r.cell_id)
-        value = None if res is None else res.known_features
-        cells.setdefault((r.scene, float(r.tau or 0.0)), {})[r.input] = value
-    table = Table(name="tau_sweep", title="Stored features at the end of mapping per tau",
-                  columns=["Scene", "tau", *(f"{i} features" for i in inputs), "GT classes"],
-                  formats=["str", "f3", *(["int"] * len(inputs)), "int"])
-    for (scene, tau), by_input in cells.items():
-        table.rows.append([scene, tau, *(by_input.get(i) for i in inputs),
-                           n_classes.get(scene)])
-    return table
-
-
-def _cost_label(r: RowRef) -> str:
-    return r.label if r.table != "tau" else f"LiLMaps_{r.input} (tau={r.tau:g})"
+    g = grid_frame(rows, results)
+    t = g[g["table"] == "tau"].assign(tau=lambda f: f["tau"].fillna(0.0))
+    inputs = _first_seen(t["input"])
+    keys = _first_seen(zip(t["scene"], t["tau"], strict=True))
+    wide = (t.pivot(index=["scene", "tau"], columns="input", values="known_features")
+            .reindex(index=pd.MultiIndex.from_tuples(keys, names=["scene", "tau"]),
+                     columns=inputs))
+    wide.columns = [f"{i} features" for i in inputs]
+    frame = wide.reset_index().rename(columns={"scene": "Scene"})
+    frame["GT classes"] = [n_classes.get(s) for s in frame["Scene"]]
+    return Table(name="tau_sweep", title="Stored features at the end of mapping per tau",
+                 frame=frame, formats=["str", "f3", *(["int"] * len(inputs)), "int"])
 
 
 def cost_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
     """Per variant: wall time, frames/s, peak memory, map bytes, and how many times smaller
     the map is than Fusion3D's on the same scene and input."""
-    table = Table(name="cost", title="Cost per variant",
-                  columns=["Scene", "Variant", "Frames", "Seconds", "Frames/s",
-                           "Peak RSS (MB)", "Map bytes", "Fusion3D / map"],
-                  formats=["str", "str", "int", "f1", "f2", "int", "bytes", "ratio"])
-    fusion: dict[tuple[str, str], int] = {}
-    for r in rows:
-        res = results.get(r.cell_id)
-        if r.method == "Fusion3D" and res is not None:
-            fusion[(r.scene, r.input)] = res.map_bytes
-    seen: set[str] = set()
-    for r in rows:
-        if r.cell_id in seen:
-            continue
-        seen.add(r.cell_id)
-        res = results.get(r.cell_id)
-        if res is None:
-            table.rows.append([r.scene, _cost_label(r), None, None, None, None, None, None])
-            continue
-        ref = fusion.get((r.scene, r.input))
-        ratio = ref / res.map_bytes if ref and res.map_bytes else None
-        table.rows.append([r.scene, _cost_label(r), res.frames, res.seconds, res.fps,
-                           round(res.peak_rss_mb), res.map_bytes, ratio])
-    table.notes.append("Peak RSS: the job's own peak resident memory (Linux VmHWM reset "
-                       "at the job's start). Map bytes: the map's stored representation.")
-    return table
-
-
-def _mapped_accuracy(m: Mapping[str, Any]) -> str:
-    """Accuracy over the mapped GT points: unmapped points are always wrong, so it is
-    ``accuracy * n / (n - n_unmapped)``."""
-    n, unmapped = m.get("n_points"), m.get("n_unmapped")
-    if "accuracy" not in m or not n or unmapped is None or n - unmapped <= 0:
-        return ""
-    return f"{float(m['accuracy']) * n / (n - unmapped):.6f}"
-
-
-RESULT_COLUMNS = ("scene", "method", "input", "update", "accuracy", "mean_recall",
-                  "mean_precision", "miou", "coverage", "seconds", "map_bytes", "label",
-                  "accuracy_mapped",
-                  "tables", "decoder", "decoder_init", "tau", "known_features", "frames",
-                  "fps", "peak_rss_mb", "eval_seconds", "cell_id")
-
-
-def results_csv(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> str:
-    """Long format, one line per finished cell (first row label; ``tables`` lists every
-    table it fills). Metrics are fractions in [0, 1] as in ``eval --json``;
-    ``accuracy_mapped`` is the accuracy over the GT points inside the mapped region."""
-    tables: dict[str, list[str]] = {}
-    first: dict[str, RowRef] = {}
-    for r in rows:
-        first.setdefault(r.cell_id, r)
-        if r.table not in tables.setdefault(r.cell_id, []):
-            tables[r.cell_id].append(r.table)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(RESULT_COLUMNS)
-    for cid, r in first.items():
-        res = results.get(cid)
-        if res is None:
-            continue
-        m = res.metrics or {}
-
-        def metric(key: str, _m: Mapping[str, Any] = m) -> str:
-            return "" if key not in _m else f"{float(_m[key]):.6f}"
-
-        w.writerow([r.scene, r.method, r.input, r.update, metric("accuracy"),
-                    metric("mean_recall"), metric("mean_precision"), metric("miou"),
-                    metric("coverage"), f"{res.seconds:.3f}", res.map_bytes, r.label,
-                    _mapped_accuracy(m),
-                    ";".join(tables[cid]), r.decoder, r.decoder_init,
-                    "" if r.tau is None else f"{r.tau:g}",
-                    "" if res.known_features is None else res.known_features, res.frames,
-                    f"{res.fps:.3f}", f"{res.peak_rss_mb:.1f}", f"{res.eval_seconds:.3f}",
-                    cid])
-    return buf.getvalue()
+    g = grid_frame(rows, results)
+    fusion = (g[(g["method"] == "Fusion3D") & g["done"]]
+              .groupby(["scene", "input"], sort=False)["map_bytes"].last().rename("ref"))
+    c = g.drop_duplicates("cell_id").merge(fusion, on=["scene", "input"], how="left",
+                                           sort=False)
+    label = c["label"].where(c["table"] != "tau",
+                             "LiLMaps_" + c["input"] + " (tau=" + c["tau"].map(
+                                 lambda t: f"{t:g}") + ")")
+    ok = (c["ref"] > 0) & (c["map_bytes"] > 0)
+    frame = pd.DataFrame({
+        "Scene": c["scene"], "Variant": label, "Frames": c["frames"],
+        "Seconds": c["seconds"], "Frames/s": c["fps"],
+        "Peak RSS (MB)": [None if pd.isna(v) else round(v) for v in c["peak_rss_mb"]],
+        "Map bytes": c["map_bytes"],
+        "Fusion3D / map": (c["ref"] / c["map_bytes"]).where(ok)})
+    return Table(name="cost", title="Cost per variant", frame=frame,
+                 formats=["str", "str", "int", "f1", "f2", "int", "bytes", "ratio"],
+                 notes=["Peak RSS: the job's own peak resident memory (Linux VmHWM reset "
+                        "at the job's start). Map bytes: the map's stored representation."])
