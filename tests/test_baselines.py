@@ -12,18 +12,17 @@ from lilmaps_cli.baselines import build_baseline
 from lilmaps_cli.baselines.common import (
     SparseGridMap,
     SparseMeanAccumulator,
-    frame_indices,
-    pack_keys,
     point_keys,
-    unpack_keys,
 )
 from lilmaps_cli.baselines.vlmaps2d import height_filter
 from lilmaps_cli.config import BaselineConfig, InputConfig, from_dict
+from lilmaps_cli.datasets.schedule import frame_schedule
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, normalize_rows, write_dataset
 from lilmaps_cli.encoders.pointcloud import LanguagePointCloud
 from lilmaps_cli.errors import InputFormatError, LilmapsError
 from lilmaps_cli.evaluation.metrics import evaluate_map
 from lilmaps_cli.geometry import backproject, intrinsics_from_hfov, look_at
+from lilmaps_cli.keys import pack_keys, unpack_keys
 from lilmaps_cli.mapheader import MapHeader
 from lilmaps_cli.maps import load_map
 
@@ -128,10 +127,10 @@ def test_height_filter():
     np.testing.assert_allclose(kept.points[:, 2], [0.0])
 
 
-def test_frame_indices():
-    assert frame_indices(10) == list(range(10))
-    assert frame_indices(10, 3) == [0, 3, 6, 9]
-    assert frame_indices(10, 2, 3) == [0, 2, 4]
+def test_frame_schedule():
+    assert frame_schedule(10) == list(range(10))
+    assert frame_schedule(10, 3) == [0, 3, 6, 9]
+    assert frame_schedule(10, 2, 3) == [0, 2, 4]
 
 
 # -- a tiny dataset: a floor seen from above twice, a ceiling seen from below --------------

@@ -9,13 +9,10 @@ import torch
 
 from lilmaps_cli.config import OctreeConfig
 from lilmaps_cli.errors import LilmapsError
-from lilmaps_cli.mapping.octree import (
-    KEY_OFFSET,
-    KeyIndex,
-    SparseOctree,
-    pack_keys,
-    unpack_keys,
-)
+from lilmaps_cli.keys import key_offset, pack_keys, unpack_keys
+from lilmaps_cli.mapping.octree import KeyIndex, SparseOctree
+
+KEY_OFFSET = key_offset(3)
 
 
 def test_keys_round_trip_and_range():

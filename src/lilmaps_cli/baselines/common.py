@@ -28,15 +28,14 @@ import numpy as np
 import scipy.sparse
 
 from ..config import BaselineConfig
+from ..datasets.schedule import frame_schedule
 from ..datasets.store import Dataset, Frame, normalize_rows
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
+from ..keys import pack_keys, unpack_keys
 from ..mapheader import MapHeader, read_map_header, write_map_header
 from ..progress import ProgressCallback, report
-
-#: bits per axis of a packed key, by number of axes (3 * 21 = 63 and 2 * 31 = 62 bits)
-_BITS = {2: 31, 3: 21}
 
 
 # -- keys ------------------------------------------------------------------------------
@@ -45,39 +44,6 @@ def cell_coords(points: np.ndarray, cell_size: float, ndim: int) -> np.ndarray:
     over the first ``ndim`` axes (x, y for the 2D grid, x, y, z for voxels)."""
     p = np.asarray(points, dtype=np.float64)[:, :ndim]
     return np.floor(p / float(cell_size)).astype(np.int64)
-
-
-def pack_keys(coords: np.ndarray) -> np.ndarray:
-    """Pack integer cell coordinates (N, 2 or 3) into exact, order-preserving int64 keys.
-
-    Each axis gets 21 bits (3D) or 31 bits (2D), offset to be non-negative: +-1 048 575
-    cells per axis in 3D, i.e. +-52 km at 5 cm. Out-of-range coordinates are an error
-    (never a silent collision).
-    """
-    c = np.asarray(coords, dtype=np.int64)
-    ndim = c.shape[1]
-    bits = _BITS[ndim]
-    off = np.int64(1 << (bits - 1))
-    if c.size and (c.min() < -off or c.max() >= off):
-        raise LilmapsError(f"scene too large for {ndim}D cell keys: a coordinate is beyond "
-                           f"{int(off)} cells from the origin")
-    key = np.zeros(c.shape[0], dtype=np.int64)
-    for axis in range(ndim):
-        key = (key << np.int64(bits)) | (c[:, axis] + off)
-    return key
-
-
-def unpack_keys(keys: np.ndarray, ndim: int) -> np.ndarray:
-    """Inverse of :func:`pack_keys`: (N,) int64 -> (N, ndim) int64 cell coordinates."""
-    bits = _BITS[ndim]
-    off = np.int64(1 << (bits - 1))
-    mask = np.int64((1 << bits) - 1)
-    k = np.asarray(keys, dtype=np.int64)
-    out = np.empty((k.shape[0], ndim), dtype=np.int64)
-    for axis in range(ndim - 1, -1, -1):
-        out[:, axis] = (k & mask) - off
-        k = k >> np.int64(bits)
-    return out
 
 
 def point_keys(points: np.ndarray, cell_size: float, ndim: int) -> np.ndarray:
@@ -282,13 +248,6 @@ def load_grid_map(path: str | Path, kind: str) -> SparseGridMap:
 
 
 # -- the frame loop ---------------------------------------------------------------------
-def frame_indices(n_frames: int, frame_step: int = 1, max_frames: int | None = None
-                  ) -> list[int]:
-    """Frames a run uses: every ``frame_step``-th, at most ``max_frames`` of them."""
-    idx = list(range(0, n_frames, max(1, int(frame_step))))
-    return idx[:max_frames] if max_frames is not None else idx
-
-
 PointFilter = Callable[[LanguagePointCloud, Frame], LanguagePointCloud]
 
 
@@ -308,7 +267,7 @@ def fuse_frames(dataset: Dataset, cfg: BaselineConfig, *, ndim: int, seed: int =
 
     source = make_input_source(dataset, cfg.inputs, seed)
     acc = SparseMeanAccumulator(dataset.embedding_dim, track_max=(ndim == 2))
-    indices = frame_indices(dataset.n_frames, cfg.frame_step, cfg.max_frames)
+    indices = frame_schedule(dataset.n_frames, cfg.frame_step, cfg.max_frames)
     t0 = time.perf_counter()
     for done, i in enumerate(indices, start=1):
         frame = dataset.frame(i)

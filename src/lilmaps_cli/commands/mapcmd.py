@@ -163,7 +163,9 @@ def map_command(
 ) -> None:
     """Build a LiLMaps map frame by frame (Algorithm 1 + octree optimisation)."""
     from ..datasets.store import open_dataset
-    from ..mapping.mapper import check_resume, run_mapping, validate_config
+    from ..mapping.mapper import run_mapping
+    from ..mapping.resume import check_resume
+    from ..mapping.validate import validate_config
 
     options = dict(tau=tau, levels=levels, leaf_size=leaf_size, feature_size=feature_size,
                    f_size=f_size, decoder_iters=decoder_iters, map_iters=map_iters,

@@ -37,6 +37,7 @@ from ..config import DecoderConfig, MappingConfig, OctreeConfig, from_dict, to_d
 from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
+from ..keys import pack_keys, unpack_keys
 from ..mapheader import MapHeader, read_map_header, write_map_header
 from .adaptive import AdaptiveMemory
 from .decoder import (
@@ -48,7 +49,7 @@ from .decoder import (
     make_decoder,
     set_trainable,
 )
-from .octree import CORNER_OFFSETS, GrowArray, KeyIndex, SparseOctree, pack_keys, unpack_keys
+from .octree import CORNER_OFFSETS, GrowArray, KeyIndex, SparseOctree
 
 MAP_KIND = "lilmaps"
 VERSION = 1

@@ -7,9 +7,9 @@ interpolation of the 8 corner features of the voxel that holds it; a level witho
 there contributes zero. The coarsest level additionally holds one ``L``-dimensional F vector
 per voxel (the decoder's high-dimensional input).
 
-Lookups are exact: integer voxel/corner coordinates are packed into int64 keys (21 bits per
-axis, offset so that +-2**20 voxels are addressable: +-52 km at 0.05 m, more on coarser
-levels) and found by binary search in a sorted copy of the keys. Rows (voxels, corners,
+Lookups are exact: integer voxel/corner coordinates are packed into int64 keys
+(:mod:`lilmaps_cli.keys`: 21 bits per axis, +-2**20 voxels: +-52 km at 0.05 m, more on
+coarser levels) and found by binary search in a sorted copy of the keys. Rows (voxels, corners,
 features) are numbered in insertion order, so indices stay stable while the map grows: a
 new frame only appends rows, never moves old ones. All operations are vectorised; the
 per-frame cost follows the frame except the O(map) memory copy of merging new keys into
@@ -23,29 +23,10 @@ import torch
 
 from ..config import OctreeConfig
 from ..errors import LilmapsError
-
-KEY_BITS = 21
-KEY_OFFSET = 1 << (KEY_BITS - 1)
-KEY_MAX = (1 << KEY_BITS) - 1
+from ..keys import pack_keys, unpack_keys
 
 # corner c of a voxel sits at voxel + CORNER_OFFSETS[c]; c = 4 * dx + 2 * dy + dz
 CORNER_OFFSETS = np.array([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], np.int64)
-
-
-def pack_keys(coords: np.ndarray) -> np.ndarray:
-    """(N, 3) integer coordinates -> (N,) int64 keys (exact, collision free)."""
-    shifted = np.asarray(coords, np.int64) + KEY_OFFSET
-    if shifted.size and (shifted.min() < 0 or shifted.max() > KEY_MAX):
-        raise LilmapsError(f"points lie beyond the octree's range of +-{KEY_OFFSET} voxels "
-                           "from the origin (check the poses and depth units)")
-    return (shifted[:, 0] << (2 * KEY_BITS)) | (shifted[:, 1] << KEY_BITS) | shifted[:, 2]
-
-
-def unpack_keys(keys: np.ndarray) -> np.ndarray:
-    keys = np.asarray(keys, np.int64)
-    out = np.stack([(keys >> (2 * KEY_BITS)) & KEY_MAX, (keys >> KEY_BITS) & KEY_MAX,
-                    keys & KEY_MAX], axis=1)
-    return out - KEY_OFFSET
 
 
 class GrowArray:

@@ -1,0 +1,212 @@
+"""One frame into the LiLMaps map (paper Sections 3.1-3.3): Algorithm 1 on the frame's
+candidate features, voxel allocation, the measurement update and the eq. (1) optimisation
+of the corner features and F vectors the frame's sample touches (see :mod:`.mapper` for
+the whole per-frame sequence and its determinism)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..encoders.pointcloud import LanguagePointCloud
+from ..errors import InputFormatError
+from . import adaptive
+from .decoder import set_trainable
+from .mapfile import MapState
+from .update import update_targets
+
+
+@dataclass
+class FrameStats:
+    points: int
+    new_features: int
+    decoder_seconds: float  # Algorithm 1
+    map_seconds: float  # allocation, measurement update and optimisation
+    opt_seconds: float  # the eq. (1) iterations alone
+    iterations: int
+    loss: float
+
+
+def initial_f(state: MapState) -> torch.Tensor | None:
+    """F vector of new coarse voxels: mean of the stored F vectors (the replay memory's; the
+    map's when the memory has none), random before any exists."""
+    if not state.octree.f_size:
+        return None
+    mean = state.memory.mean_f()
+    if mean is None and len(state.octree.fvectors):
+        mean = state.octree.fvectors.data.mean(dim=0)
+    if mean is None:
+        mean = torch.randn(state.octree.f_size, generator=state.torch_gen).to(state.device)
+    return mean
+
+
+def candidate_features(lpc: LanguagePointCloud, max_points: int, rng: np.random.Generator
+                       ) -> np.ndarray:
+    """The palette entries the frame's points use (Algorithm 1's inFeatures); when more than
+    ``max_points`` are used, those of ``max_points`` randomly drawn points."""
+    used = np.unique(lpc.index)
+    if len(used) > max_points:
+        pick = rng.choice(len(lpc), size=max_points, replace=False)
+        used = np.unique(lpc.index[pick])
+    return lpc.palette[used]
+
+
+@dataclass
+class FrameTables:
+    """The frame's sample expressed in frame-local parameter rows.
+
+    ``corners`` / ``fvectors`` are copies of the map rows the sample touches (all levels'
+    corners stacked); ``local`` (S, n_levels * 8) indexes ``corners``, ``weights`` holds the
+    trilinear weights (0 where a level has no voxel), ``f_local`` (S,) indexes ``fvectors``.
+    """
+
+    corners: torch.Tensor
+    corner_rows: list[np.ndarray]  # per level: map rows of the stacked corner blocks
+    local: torch.Tensor
+    weights: torch.Tensor
+    fvectors: torch.Tensor | None
+    f_rows: np.ndarray
+    f_local: torch.Tensor | None
+
+
+def frame_tables(state: MapState, points: np.ndarray, vidx: np.ndarray) -> FrameTables:
+    """Gather the corner features and F vectors that ``points`` (with voxel indices
+    ``vidx``) touch. Works on unique voxels first, so its cost follows the frame."""
+    tree, dev = state.octree, state.device
+    n, nl = len(points), len(tree.levels)
+    local = np.zeros((n, nl, 8), np.int64)
+    weights = np.zeros((n, nl, 8), np.float32)
+    rows_per_level, parts, base = [], [], 0
+    for li, lv in enumerate(tree.levels):
+        ok = vidx[:, li] >= 0
+        uv, vinv = np.unique(vidx[ok, li], return_inverse=True)
+        uc, cinv = np.unique(lv.voxel_corners.data[uv].reshape(-1), return_inverse=True)
+        local[ok, li] = cinv.reshape(len(uv), 8)[vinv.reshape(-1)] + base
+        weights[ok, li] = lv.trilinear_weights(points[ok])
+        rows_per_level.append(uc)
+        parts.append(lv.features.data[torch.from_numpy(uc).to(dev)])
+        base += len(uc)
+    fv = f_local = None
+    f_rows = np.zeros(0, np.int64)
+    if tree.f_size:
+        f_rows, finv = np.unique(vidx[:, tree.coarse], return_inverse=True)
+        fv = tree.fvectors.data[torch.from_numpy(f_rows).to(dev)].clone()
+        f_local = torch.from_numpy(finv.reshape(-1)).to(dev)
+    return FrameTables(torch.cat(parts).clone(), rows_per_level,
+                       torch.from_numpy(local.reshape(n, nl * 8)).to(dev),
+                       torch.from_numpy(weights.reshape(n, nl * 8)).to(dev), fv, f_rows, f_local)
+
+
+def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
+                fvectors: torch.Tensor | None, sl: slice | torch.Tensor, bf16: bool = False
+                ) -> torch.Tensor:
+    """Decoder output (float32) for sample rows ``sl`` from frame-local parameters; with
+    ``bf16`` the decoder's matrix products run in bfloat16 (autocast)."""
+    # index_select, not table[idx]: its backward (index_add) is deterministic on CPU,
+    # advanced indexing's (index_put with accumulate) is not
+    rows_b = tables.local[sl]
+    e = (corners.index_select(0, rows_b.reshape(-1)).view(*rows_b.shape, -1)
+         * tables.weights[sl][..., None]).sum(dim=1)
+    f_b = None
+    if fvectors is not None and tables.f_local is not None:
+        f_b = fvectors.index_select(0, tables.f_local[sl])
+    if not bf16:
+        return decoder(e, f_b)
+    with torch.autocast(e.device.type, dtype=torch.bfloat16):
+        out = decoder(e, f_b)
+    return out.float()
+
+
+def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
+    """Add one language point cloud to the map (Algorithm 1, allocation, measurement
+    update, eq. (1) optimisation). Updates ``state`` in place."""
+    cfg, tree, dev = state.cfg, state.octree, state.device
+    n = len(lpc)
+    if n == 0:
+        return FrameStats(0, 0, 0.0, 0.0, 0.0, 0, float("nan"))
+    if lpc.palette.shape[1] != state.embedding_dim:
+        raise InputFormatError(f"input features have dimension {lpc.palette.shape[1]}, the map "
+                               f"{state.embedding_dim}", field="palette")
+
+    # 1. adaptive decoder optimisation (Algorithm 1)
+    t0 = time.perf_counter()
+    new = 0
+    if not state.decoder_frozen:
+        cands = candidate_features(lpc, cfg.unique_samples, state.rng)
+        res = adaptive.optimize(state.decoder, state.memory, cands, tau=cfg.tau,
+                                iters=cfg.decoder_iters, lr=cfg.lr_decoder,
+                                generator=state.torch_gen)
+        new = res.new_features
+        if new:
+            state.decoder_steps += 1
+    t_dec = time.perf_counter() - t0
+
+    # 2. allocation (every point) and the frame's sample
+    t1 = time.perf_counter()
+    vidx_all, _ = tree.allocate(lpc.points, initial_f(state))
+    fine_all = vidx_all[:, tree.fine]
+    state.counts.append(np.zeros(len(tree.levels[tree.fine].voxels) - len(state.counts),
+                                 np.int64))
+    n_sample = min(n, cfg.map_iters * cfg.batch_size)
+    iters = cfg.map_iters if n_sample else 0
+    sample = state.rng.permutation(n)[:n_sample]
+    vidx = vidx_all[sample]
+    n_obs_np = state.counts.data[vidx[:, tree.fine]] + 1  # observation number, this frame incl.
+    tables = frame_tables(state, lpc.points[sample], vidx)
+    bf16 = cfg.precision == "bf16"
+
+    # 3. measurement update: the map's prediction before this frame's optimisation, on the
+    #    sampled points whose finest voxel was observed before (targets are mixed per batch)
+    palette = torch.from_numpy(np.ascontiguousarray(lpc.palette, np.float32)).to(dev)
+    pal_idx = torch.from_numpy(lpc.index[sample].astype(np.int64)).to(dev)
+    n_obs = torch.from_numpy(n_obs_np).to(dev)
+    observed = np.flatnonzero(n_obs_np > 1)
+    pred: torch.Tensor | None = None
+    if cfg.update != "none" and len(observed):
+        pred = torch.zeros((n_sample, state.embedding_dim), device=dev)
+        obs_t = torch.from_numpy(observed).to(dev)
+        with torch.no_grad():
+            for s in range(0, len(observed), 8192):
+                sl = obs_t[s: s + 8192]
+                pred[sl] = decode_rows(state.decoder, tables, tables.corners, tables.fvectors,
+                                       sl, bf16)
+
+    # 4. eq. (1): optimise the frame's corner features and F vectors, decoder frozen
+    t2 = time.perf_counter()
+    set_trainable(state.decoder, False)
+    corners = tables.corners.requires_grad_(True)
+    fv = tables.fvectors
+    params = [corners] + ([fv.requires_grad_(True)] if fv is not None else [])
+    opt = adaptive.make_adam(params, cfg.lr_features)
+    bs = min(cfg.batch_size, n_sample)
+    last_loss: torch.Tensor | None = None
+    for it in range(iters):
+        start = (it * bs) % n_sample
+        if start + bs <= n_sample:
+            sl: slice | torch.Tensor = slice(start, start + bs)
+        else:
+            sl = torch.arange(start, start + bs, device=dev) % n_sample
+        meas = palette.index_select(0, pal_idx[sl])
+        target = update_targets(cfg.update, meas, None if pred is None else pred[sl], n_obs[sl])
+        loss = adaptive.cosine_loss(target,
+                                    decode_rows(state.decoder, tables, corners, fv, sl, bf16))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        last_loss = loss.detach()
+    loss_v = float(last_loss) if last_loss is not None else float("nan")  # one sync per frame
+    t_opt = time.perf_counter() - t2
+
+    # 5. scatter the frame's parameters back; count the observation of each finest voxel
+    with torch.no_grad():
+        base = 0
+        for lv, u in zip(tree.levels, tables.corner_rows, strict=True):
+            lv.features.data[torch.from_numpy(u).to(dev)] = corners[base: base + len(u)]
+            base += len(u)
+        if fv is not None and len(tables.f_rows):
+            tree.fvectors.data[torch.from_numpy(tables.f_rows).to(dev)] = fv.detach()
+    state.counts.data[np.unique(fine_all)] += 1
+    return FrameStats(n, new, t_dec, time.perf_counter() - t1, t_opt, iters, loss_v)
