@@ -11,7 +11,7 @@ Targets on the 2-core reference CPU: decoder optimisation >= 4 steps/s; mapping 
 late/early per-frame time <= 1.3.
 
 Label embeddings: ``--dim 512`` (default) replaces the prepared dataset's text embeddings by
-CLIP ViT-B/32 ones (the real table in ``../shared/data/clip`` where a label is in it, else a
+CLIP ViT-B/32 ones (the built-in table ``clip:matterport21-vitb32`` where a label is in it, else a
 random direction mixed into the table's mean so that labels stay about as close together as
 CLIP's), because the decoder's last layer (512 x D) dominates the cost and the paper used
 CLIP; ``--dim 0`` keeps the dataset's own (minilm, D = 384).
@@ -38,9 +38,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import OUT_DIR, peak_rss_mb, write_results  # noqa: E402
 
+from lilmaps_cli.encoders.text import builtin_table_path  # noqa: E402
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 REPO = Path(__file__).resolve().parents[1]
-CLIP_TABLE = REPO.parent / "shared" / "data" / "clip" / "matterport21_vitb32.npz"
+CLIP_TABLE = builtin_table_path("matterport21-vitb32")
 
 
 def prepared_apartment(frames: int, seed: int = 0) -> Path:

@@ -1,4 +1,4 @@
-"""Shared fixtures: the real CLIP label-embedding tables in ``../shared/data/clip``."""
+"""Shared fixtures: the CLIP label-embedding tables shipped in ``lilmaps_cli/data/clip``."""
 
 from __future__ import annotations
 
@@ -11,15 +11,13 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-REPO = Path(__file__).resolve().parents[1]
-CLIP_DIR = Path(os.environ.get("LILMAPS_CLIP_DIR", REPO.parent / "shared" / "data" / "clip"))
-
 
 @pytest.fixture(scope="session")
 def clip_dir() -> Path:
-    if not (CLIP_DIR / "matterport21_vitb32.npz").exists():
-        pytest.fail(f"CLIP label tables not found in {CLIP_DIR} (set LILMAPS_CLIP_DIR)")
-    return CLIP_DIR
+    """The package's folder of built-in CLIP tables (``clip:NAME`` text encoders)."""
+    from lilmaps_cli.encoders.text import builtin_table_path
+
+    return builtin_table_path("matterport21-vitb32").parent
 
 
 @pytest.fixture(scope="session")

@@ -13,7 +13,10 @@ import pytest
 
 from lilmaps_cli.encoders import offline
 from lilmaps_cli.encoders.text import (
+    BUILTIN_TABLES,
+    builtin_table_path,
     check_prompt,
+    is_table_spec,
     make_text_encoder,
     normalize_label,
     parse_text_spec,
@@ -61,6 +64,49 @@ def test_table_lookup_matches_the_file(clip_dir: Path, matterport_clip) -> None:
                                          names.index("shower curtain")]], atol=1e-6)
     # the ViT-L/14@336 table is 768-D
     assert make_text_encoder(f"table:{clip_dir / 'matterport21_vitl14-336.npz'}").dim == 768
+
+
+MATTERPORT21 = ["wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door", "window",
+                "bookshelf", "picture", "counter", "desk", "curtain", "refrigerator",
+                "shower curtain", "toilet", "sink", "bathtub", "other", "ceiling"]
+
+
+@pytest.mark.parametrize("name, n, dim", [("matterport21-vitb32", 21, 512),
+                                          ("matterport21-vitl14-336", 21, 768),
+                                          ("scannet20-vitb32", 20, 512),
+                                          ("scannet20-vitl14-336", 20, 768)])
+def test_builtin_clip_tables_ship_with_the_package(name: str, n: int, dim: int) -> None:
+    path = builtin_table_path(name)
+    assert path.is_file() and path.parent.parts[-3:] == ("lilmaps_cli", "data", "clip")
+    enc = make_text_encoder(f"clip:{name}")
+    # the spec is the name, not a path into site-packages: a dataset made here is
+    # usable wherever the package is installed
+    assert enc.spec == f"clip:{name}" and enc.dim == dim == BUILTIN_TABLES[name].dim
+    assert enc.labels == MATTERPORT21[:n]  # scannet20 = matterport21 without ceiling
+    e = enc.encode(enc.labels)
+    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+    # real CLIP geometry: different labels are close (mean cosine about 0.78 for ViT-B/32)
+    # but no two coincide
+    cos = (e @ e.T)[~np.eye(n, dtype=bool)]
+    assert 0.5 < cos.mean() < 0.9 and cos.max() < 0.99
+    with np.load(path, allow_pickle=False) as d:  # the file's rows (re-normalised)
+        np.testing.assert_allclose(e, d["embeddings"], atol=1e-6)
+    assert (path.parent / "NOTICE").is_file()
+
+
+def test_builtin_tables_match_table_paths_and_refuse_prompts(clip_dir: Path) -> None:
+    by_name = make_text_encoder("clip:scannet20-vitb32").encode(["sofa", "other"])
+    by_path = make_text_encoder(f"table:{clip_dir / 'scannet20_vitb32.npz'}")
+    np.testing.assert_array_equal(by_name, by_path.encode(["sofa", "other"]))
+    assert by_path.spec == f"table:{(clip_dir / 'scannet20_vitb32.npz').resolve()}"
+    with pytest.raises(LilmapsError, match="cannot be applied"):
+        make_text_encoder("clip:scannet20-vitb32", prompt="a {}")
+    with pytest.raises(LilmapsError, match="--label-set matterport21"):
+        make_text_encoder("clip:matterport21-vitb32").encode(["cushion"])
+    with pytest.raises(LilmapsError, match="no such built-in CLIP table.*clip:scannet20-vitb32"):
+        make_text_encoder("clip:scannet21-vitb32")
+    assert is_table_spec("clip:scannet20-vitb32") and is_table_spec("table:/x.npz")
+    assert not is_table_spec("minilm") and not is_table_spec("openclip:ViT-B-32:openai")
 
 
 def test_table_lookup_normalises_names(clip_dir: Path, matterport_clip) -> None:
@@ -119,10 +165,12 @@ def test_table_file_errors(tmp_path: Path) -> None:
 def test_spec_parser() -> None:
     assert parse_text_spec("minilm") == ("minilm", [])
     assert parse_text_spec("table:/a/b.npz") == ("table", ["/a/b.npz"])
+    assert parse_text_spec("clip:matterport21-vitb32") == ("clip", ["matterport21-vitb32"])
     assert parse_text_spec("openclip:ViT-B-32:openai") == ("openclip", ["ViT-B-32", "openai"])
     assert parse_text_spec("openclip:ViT-B-32:/w/x:y.pt") == ("openclip", ["ViT-B-32",
                                                                           "/w/x:y.pt"])
-    for bad, match in [("clip", "unknown text encoder"), ("table:", "needs a path"),
+    for bad, match in [("clap", "unknown text encoder"), ("clip", "no such built-in"),
+                       ("table:", "needs a path"),
                        ("openclip:ViT-B-32", "openclip:ARCH:WEIGHTS"),
                        ("minilm:x", "no arguments")]:
         with pytest.raises(LilmapsError, match=match):

@@ -224,7 +224,8 @@ def test_cli_passes_reader_options(tmp_path, monkeypatch):
     assert captured["source"] == "vlmaps:/data/seq"
     assert opts.extra == {"mesh": "/m/house.ply", "category_mapping": "/m/cm.tsv",
                           "intrinsics": (540.0, 540.0, 540.0, 360.0),
-                          "label_names": "/m/n.txt", "scannet20": True}
+                          "label_names": "/m/n.txt"}
+    assert opts.label_set == "scannet20"  # --scannet20 is --label-set scannet20
     assert opts.render and opts.hfov_deg == 70.0 and opts.prompt == "a {}"
     assert (opts.width, opts.height) == (640, 480) and opts.with_rgb
 

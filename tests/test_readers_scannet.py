@@ -1,4 +1,6 @@
-"""ScanNet reader: labelled mesh (nyu40 / ScanNet20), exported frames, invalid poses, errors."""
+"""ScanNet reader: labelled mesh (nyu40), exported frames, invalid poses, errors.
+
+The ScanNet20 subset is a label set: tests/test_label_sets.py."""
 
 from __future__ import annotations
 
@@ -103,22 +105,11 @@ def test_frames_land_on_mesh_and_labels(tmp_path):
         assert agree > 0.97, agree  # rendered from the mesh: only edge pixels may differ
 
 
-def test_scannet20_subset(tmp_path):
-    root, *_ = write_scene(tmp_path, frames=False)
-    mesh = load_scannet_mesh(root / "scene0000_00_vh_clean_2.labels.ply", scannet20=True)
-    assert mesh.label_names == ["wall", "floor", "table"]  # blinds 13, ceiling 22 not in it
-    assert (mesh.face_labels == -1).sum() == 16  # the blinds wall and the ceiling
-
-
-def test_scannet20_table():
-    assert nyu40.SCANNET20_IDS == (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33,
-                                   34, 36, 39)
-    assert [nyu40.SCANNET20_NAMES[i] for i in (14, 24, 28, 39)] == [
-        "desk", "refrigerator", "shower curtain", "other"]
+def test_nyu40_table():
     assert len(nyu40.NYU40_NAMES) == 40 and nyu40.NYU40_NAMES[40] == "other prop"
-    names, lut = nyu40.label_set(np.array([0, 3, 13, 3, 39]), scannet20=True)
-    assert names == ["cabinet", "other"]
-    assert lut[[0, 3, 13, 39]].tolist() == [-1, 0, -1, 1]
+    names, lut = nyu40.label_set(np.array([0, 3, 13, 3, 39]))
+    assert names == ["cabinet", "blinds", "other furniture"]
+    assert lut[[0, 3, 13, 39, 22]].tolist() == [-1, 0, 1, 2, -1]
 
 
 def test_ascii_ply_reads_like_binary(tmp_path):

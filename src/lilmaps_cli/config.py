@@ -151,4 +151,7 @@ class PrepareOptions:
     # "all": GT from the whole mesh; "observed": only GT points some frame sees (scanned
     # datasets hold only observed surfaces; also crops a multi-floor house to the visited floor)
     gt_region: str = "all"
+    # None: the source's own categories; else a built-in label set (matterport21, scannet20,
+    # mpcat40, nyu40) or a TSV file that maps them (datasets/label_sets.py)
+    label_set: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)  # source-specific options

@@ -1,4 +1,5 @@
-"""``lilmaps info FILE``: what a prepared dataset or a map file holds."""
+"""``lilmaps info [FILE]``: what a prepared dataset or a map file holds; without FILE, the
+built-in text encoders (CLIP tables) and label sets."""
 
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ def describe_dataset(path: Path) -> dict[str, Any]:
             "hfov_deg": float(np.degrees(2 * np.arctan(ds.width / (2 * k[0, 0])))),
             "gt_points": int(labels.shape[0]), "gt_unlabelled": int((labels < 0).sum()),
             "labels": {n: int(c) for n, c in zip(ds.label_names, counts, strict=True)},
+            "label_set": ds.label_set,
             "text_encoder": ds.text_encoder, "prompt": ds.prompt,
             "embedding_dim": ds.embedding_dim, "has_semantic": ds.has_semantic,
             "has_rgb": ds.has_rgb, "extra": ds.extra, "file_bytes": path.stat().st_size,
@@ -105,6 +107,7 @@ def _print_dataset(d: dict[str, Any]) -> None:
               f"(hfov {d['hfov_deg']:.1f} deg)")
     _row(t, "GT points", f"{d['gt_points']} ({d['gt_unlabelled']} unlabelled)")
     _row(t, "labels", str(len(d["labels"])))
+    _row(t, "label set", d["label_set"] or "none (the source's own categories)")
     _row(t, "text encoder", f"{d['text_encoder']} (dim {d['embedding_dim']}, "
               f"prompt {d['prompt']!r})")
     _row(t, "images", "depth" + (" + semantic" if d["has_semantic"] else "")
@@ -146,13 +149,54 @@ def _print_map(d: dict[str, Any]) -> None:
     out.print(t)
 
 
+def describe_builtins() -> dict[str, Any]:
+    """The built-in CLIP tables (``--text-encoder clip:NAME``) and label sets."""
+    from ..datasets.label_sets import BUILTIN_LABEL_SETS
+    from ..encoders.text import BUILTIN_TABLES
+
+    return {
+        "text_encoders": {t.spec: {"labels": t.label_set, "model": t.model, "dim": t.dim}
+                          for t in BUILTIN_TABLES.values()},
+        "label_sets": dict(BUILTIN_LABEL_SETS),
+    }
+
+
+def _print_builtins(d: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    t = Table(title="built-in text encoders (prepare --text-encoder)", title_justify="left")
+    t.add_column("name", no_wrap=True)
+    for col in ("labels", "model", "dim"):
+        t.add_column(col)
+    t.add_row("minilm", "any", "all-MiniLM-L6-v2 (default)", "384")
+    for spec, v in d["text_encoders"].items():
+        t.add_row(spec, v["labels"], v["model"], str(v["dim"]))
+    out.print(t)
+    ls = Table(title="built-in label sets (prepare --label-set; or a TSV FILE)",
+               title_justify="left")
+    ls.add_column("name")
+    ls.add_column("classes")
+    for name, what in d["label_sets"].items():
+        ls.add_row(name, what)
+    out.print(ls)
+
+
 @guarded
 def info_command(
-    path: Path = typer.Argument(..., help="A prepared dataset or a map file (.h5)."),
+    path: Path | None = typer.Argument(None, help="A prepared dataset or a map file (.h5); "
+                                       "without it, the built-in CLIP tables and label sets."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
 ) -> None:
     """Summarise a prepared dataset (source, frames, resolution, labels with GT point
-    counts, text encoder) or a map (kind, config, stats, labels, size)."""
+    counts, label set, text encoder) or a map (kind, config, stats, labels, size); without
+    FILE, list the built-in text encoders (CLIP tables) and label sets."""
+    if path is None:
+        b = describe_builtins()
+        if as_json:
+            typer.echo(json.dumps(b, indent=2))
+        else:
+            _print_builtins(b)
+        return
     fmt = file_format(path)
     d = describe_dataset(path) if fmt == "lilmaps-dataset" else describe_map(path)
     if as_json:

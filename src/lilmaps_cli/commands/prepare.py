@@ -7,8 +7,11 @@ from typing import Any
 
 import typer
 
+from ..encoders.text import BUILTIN_TABLES
 from ..errors import LilmapsError
 from .common import guarded, out, progress_task
+
+BUILTIN_CLIP_HELP = ", ".join(f"clip:{n}" for n in BUILTIN_TABLES)
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -48,6 +51,8 @@ def _summary_table(summary: Any) -> Any:
     t.add_row("frames/s", f"{summary.fps:.2f}")
     t.add_row("GT points", f"{summary.n_gt_points:,}")
     t.add_row("labels", f"{len(summary.labels)}: {', '.join(summary.labels)}")
+    if summary.label_set:
+        t.add_row("label set", summary.label_set)
     t.add_row("text encoder", f"{summary.text_encoder} ({summary.embedding_dim}-D)")
     t.add_row("wall time", f"{summary.seconds:.1f} s")
     t.add_row("file", str(summary.path))
@@ -65,8 +70,9 @@ def prepare_command(
                                       "datasets: all]."),
     resolution: str = typer.Option("640x480", help="Rendered image size WIDTHxHEIGHT."),
     hfov: float = typer.Option(90.0, help="Horizontal field of view of rendered frames (deg)."),
-    text_encoder: str = typer.Option("minilm", help="minilm | table:PATH.npz | "
-                                     "openclip:ARCH:WEIGHTS."),
+    text_encoder: str = typer.Option(
+        "minilm", help="minilm | clip:NAME, a built-in CLIP table: " + BUILTIN_CLIP_HELP
+        + " | table:PATH.npz | openclip:ARCH:WEIGHTS."),
     prompt: str = typer.Option("{}", help='Prompt template, e.g. "a {} in a scene".'),
     density: float = typer.Option(2500.0, help="Ground-truth points per m^2."),
     sem_noise: float = typer.Option(0.1, help="Synthetic: fraction of object-edge pixels "
@@ -90,8 +96,13 @@ def prepare_command(
                                           "(overrides --hfov)."),
     label_names: Path | None = typer.Option(None, "--label-names", help="mesh: names file, "
                                             "one label name per line (line i = id i)."),
-    scannet20: bool = typer.Option(False, "--scannet20", help="scannet: keep only the "
-                                   "ScanNet20 benchmark classes."),
+    label_set: str | None = typer.Option(
+        None, "--label-set", metavar="NAME|FILE",
+        help="Map the source's categories onto a label set before embedding them: "
+             "matterport21 (OpenScene's 21 classes), scannet20, mpcat40, nyu40, or a TSV "
+             "file of source_name<TAB>target_name lines (empty target = unlabelled)."),
+    scannet20: bool = typer.Option(False, "--scannet20", help="Same as --label-set "
+                                   "scannet20 (the ScanNet benchmark's 20 classes)."),
 ) -> None:
     """Prepare a scene: ground-truth points, RGB-D(-S) frames and label embeddings."""
     from ..config import PrepareOptions
@@ -108,11 +119,15 @@ def prepare_command(
     if label_names is not None:
         extra["label_names"] = str(label_names)
     if scannet20:
-        extra["scannet20"] = True
+        if label_set not in (None, "scannet20"):
+            raise LilmapsError(f"--scannet20 is --label-set scannet20; it contradicts "
+                               f"--label-set {label_set}", field="label_set")
+        label_set = "scannet20"
     opts = PrepareOptions(seed=seed, frames=frames, width=width, height=height, hfov_deg=hfov,
                           text_encoder=text_encoder, prompt=prompt, density=density,
                           sem_noise=sem_noise, sem_segment_noise=sem_segment_noise,
-                          render=render, with_rgb=not no_rgb, gt_region=gt_region, extra=extra)
+                          render=render, with_rgb=not no_rgb, gt_region=gt_region,
+                          label_set=label_set, extra=extra)
     parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)

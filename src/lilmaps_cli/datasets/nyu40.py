@@ -1,11 +1,10 @@
-"""The NYU-Depth v2 40-class label set used by ScanNet, and the ScanNet20 benchmark subset.
+"""The NYU-Depth v2 40-class vocabulary used by ScanNet.
 
 ScanNet's ``*_vh_clean_2.labels.ply`` stores one nyu40 id per vertex (0 = unannotated).
 Ids and order follow ScanNet's ``labelids_all.txt``; the names are written as natural text
 (``floor mat``, ``other furniture``) because they are embedded by a text encoder.
-The ScanNet20 benchmark keeps the 20 ids of ``VALID_CLASS_IDS`` in ScanNet's evaluation
-scripts; its names follow the benchmark's ``CLASS_LABELS`` (OpenScene writes
-``otherfurniture`` as ``other``, and so do the CLIP tables in ``shared/data/clip``).
+Benchmark subsets (ScanNet20, Matterport21) are label sets (:mod:`.label_sets`,
+``prepare --label-set``).
 """
 
 from __future__ import annotations
@@ -23,31 +22,18 @@ NYU40_NAMES: dict[int, str] = {
     36: "bathtub", 37: "bag", 38: "other structure", 39: "other furniture", 40: "other prop",
 }
 
-# ScanNet v2 semantic-segmentation benchmark (VALID_CLASS_IDS of its evaluation scripts)
-SCANNET20_IDS: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34,
-                                  36, 39)
-SCANNET20_NAMES: dict[int, str] = {i: NYU40_NAMES[i] for i in SCANNET20_IDS} | {39: "other"}
-
 MAX_ID = 40
 
 
-def vocabulary(scannet20: bool = False) -> dict[int, str]:
-    """The id -> name table of the chosen label set (full nyu40 or the ScanNet20 subset)."""
-    return dict(SCANNET20_NAMES if scannet20 else NYU40_NAMES)
+def label_set(present_ids: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """Label names for the nyu40 ids that occur, and a lookup table nyu40 id -> label index.
 
-
-def label_set(present_ids: np.ndarray, scannet20: bool = False
-              ) -> tuple[list[str], np.ndarray]:
-    """Label names for the ids that occur, and a lookup table nyu40 id -> label index.
-
-    ``present_ids`` are the nyu40 ids found in a mesh (0 = unannotated is ignored; ids
-    outside the chosen set map to -1). Returns ``(names, lut)`` with ``lut`` of length
-    ``MAX_ID + 1``: ``lut[nyu40_id]`` is the index into ``names`` or -1. Names keep the
-    vocabulary's id order.
+    ``present_ids`` are the nyu40 ids found in a mesh (0 = unannotated is ignored). Returns
+    ``(names, lut)`` with ``lut`` of length ``MAX_ID + 1``: ``lut[nyu40_id]`` is the index
+    into ``names`` or -1. Names keep the id order.
     """
-    vocab = vocabulary(scannet20)
     present = {int(i) for i in np.unique(present_ids)}
-    ids = [i for i in sorted(vocab) if i in present]
+    ids = [i for i in sorted(NYU40_NAMES) if i in present]
     lut = np.full(MAX_ID + 1, -1, np.int32)
     lut[ids] = np.arange(len(ids), dtype=np.int32)
-    return [vocab[i] for i in ids], lut
+    return [NYU40_NAMES[i] for i in ids], lut

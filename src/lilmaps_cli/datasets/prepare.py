@@ -7,6 +7,9 @@ reader, embeds the label names with the text encoder ``opts.text_encoder`` (prom
 temporary file renamed into place at the end: an interrupted or failed prepare leaves no
 file under the output name (and an older file there untouched).
 
+``opts.label_set`` (``--label-set``) maps the source's categories onto a label set's classes
+first (:mod:`.label_sets`); its name goes into the dataset's ``label_set`` attribute.
+
 Label names are stored in natural text form (``"tv monitor"``, not ``tv_monitor``) so that
 queries by name find them; the names a reader gave, when different, are kept in
 ``extra["source_label_names"]``.
@@ -24,6 +27,7 @@ from ..config import PrepareOptions
 from ..errors import InputFormatError, LilmapsError
 from ..labels import natural_name
 from ..progress import ProgressCallback, report
+from .label_sets import apply_label_set, load_label_set
 from .observed import frame_observes
 from .source import SceneSource
 from .store import DatasetHeader, DatasetWriter
@@ -45,6 +49,7 @@ class PrepareSummary:
     text_encoder: str = ""
     embedding_dim: int = 0
     fps: float = 0.0  # frames per second of rendering/reading + writing
+    label_set: str = ""  # the label set the categories were mapped onto ("" = none)
 
 
 def parse_source_spec(spec: str) -> tuple[str, str | None]:
@@ -113,9 +118,12 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
     t0 = time.perf_counter()
     out_path = Path(out_path)
     parse_source_spec(source_spec)  # bad specs fail before any work
+    label_set = load_label_set(opts.label_set) if opts.label_set is not None else None
     encoder = make_encoder(opts.text_encoder, opts.prompt)
     src = load_source(source_spec, opts)
     _check_source(src)
+    if label_set is not None:
+        src = apply_label_set(src, label_set)
     names = [natural_name(n) for n in src.label_names]
     if len(set(names)) != len(names):
         raise InputFormatError("label names are not unique after normalisation: "
@@ -133,7 +141,8 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         source=src.spec, label_names=names, label_embeddings=emb, gt_points=src.gt_points,
         gt_labels=src.gt_labels, intrinsics=np.asarray(src.intrinsics, np.float64),
         width=int(src.width), height=int(src.height), text_encoder=encoder.spec,
-        prompt=encoder.prompt, extra=extra)
+        prompt=encoder.prompt, extra=extra,
+        label_set=label_set.name if label_set is not None else "")
     with_rgb = bool(src.has_rgb and opts.with_rgb)
     if opts.gt_region not in ("all", "observed"):
         raise LilmapsError(f"--gt-region must be 'all' or 'observed', got {opts.gt_region!r}",
@@ -165,7 +174,8 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         height=int(src.height),
         n_gt_points=int(len(src.gt_points) if seen is None else seen.sum()), labels=names,
         seconds=seconds, text_encoder=encoder.spec, embedding_dim=int(encoder.dim),
-        fps=count / max(time.perf_counter() - t_frames, 1e-9))
+        fps=count / max(time.perf_counter() - t_frames, 1e-9),
+        label_set=header.label_set)
 
 
 def _check_frame(frame, src: SceneSource, k: int) -> None:

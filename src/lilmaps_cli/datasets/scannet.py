@@ -11,9 +11,10 @@ ScanNet's SensReader exports:
 Poses with ``-inf``/``nan`` (tracking lost) are skipped; their count is recorded in the
 source's ``extra["skipped_invalid_poses"]``. A finite pose that is not rigid is an error.
 
-Labels: nyu40 names (:mod:`.nyu40`); ``opts.extra["scannet20"]`` keeps only the ScanNet20
-benchmark classes (others -> -1). Vertex labels become face labels by majority of the three
-corners (the first corner's when all three differ).
+Labels: the nyu40 classes that occur, by name (:mod:`.nyu40`); ``prepare --label-set
+scannet20`` (alias ``--scannet20``) maps them onto the ScanNet benchmark's 20 classes
+(:mod:`.label_sets`). Vertex labels become face labels by majority of the three corners
+(the first corner's when all three differ).
 
 Semantic images of real frames are rendered from the labelled mesh at each pose
 (:class:`~lilmaps_cli.scenes.render.MeshRenderer`) unless ``opts.extra["render_semantic"]``
@@ -68,8 +69,8 @@ def find_scannet_mesh(root: Path, opts: PrepareOptions) -> Path:
     return found[0]
 
 
-def load_scannet_mesh(path: Path, scannet20: bool = False) -> LabelledMesh:
-    """The ScanNet labelled mesh (nyu40 names, or the ScanNet20 subset) in ScanNet's z-up world."""
+def load_scannet_mesh(path: Path) -> LabelledMesh:
+    """The ScanNet labelled mesh (the nyu40 names that occur) in ScanNet's z-up world."""
     ply = read_ply(path)
     if len(ply.faces) == 0:
         raise InputFormatError("empty mesh (no faces)", path=path, field="face")
@@ -85,10 +86,10 @@ def load_scannet_mesh(path: Path, scannet20: bool = False) -> LabelledMesh:
                                f"{', '.join(map(str, vals[:10]))} ({int(bad.sum())} vertices)",
                                path=path, field="vertex.label")
     flab = vertex_to_face_labels(vlab, ply.faces)
-    names, lut = nyu40.label_set(flab, scannet20)
+    names, lut = nyu40.label_set(flab)
     if not names:
-        raise InputFormatError("no face carries a label of the chosen set", path=path,
-                               field="vertex.label")
+        raise InputFormatError("no face carries an nyu40 label (all 0 = unannotated)",
+                               path=path, field="vertex.label")
     colors = ply.vertex_colors()
     face_colors = None
     if colors is not None:
@@ -115,12 +116,11 @@ def load_scannet_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
     from ..scenes.sampling import sample_surface_points
 
     root = Path(dir)
-    scannet20 = bool(opts.extra.get("scannet20", False))
     mesh_path = find_scannet_mesh(root, opts)
-    mesh = load_scannet_mesh(mesh_path, scannet20)
+    mesh = load_scannet_mesh(mesh_path)
     extra: dict = {"reader": "scannet", "scene": mesh_path.name[:-len(MESH_SUFFIX)]
                    if mesh_path.name.endswith(MESH_SUFFIX) else mesh_path.stem,
-                   "mesh": str(mesh_path), "label_set": "scannet20" if scannet20 else "nyu40"}
+                   "mesh": str(mesh_path), "label_source": "nyu40"}
     frame_dirs = [root / d for d in ("color", "depth", "pose")]
     if not any(d.is_dir() for d in frame_dirs):
         if not opts.render:

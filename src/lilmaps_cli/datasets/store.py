@@ -2,7 +2,8 @@
 
 Layout (DESIGN.md)::
 
-    attrs: format ("lilmaps-dataset"), version, source, text_encoder, prompt
+    attrs: format ("lilmaps-dataset"), version, source, text_encoder, prompt,
+           label_set ("" = the source's own categories; else e.g. "matterport21")
     labels/names        (K,) utf-8 strings
     labels/embeddings   (K, D) float32, L2-normalised
     gt/points           (N, 3) float32, world
@@ -62,6 +63,7 @@ class DatasetHeader:
     text_encoder: str = "minilm"
     prompt: str = "{}"
     extra: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable provenance
+    label_set: str = ""  # the label set the source's categories were mapped onto ("" = none)
 
 
 def normalize_rows(x: np.ndarray) -> np.ndarray:
@@ -106,6 +108,7 @@ class DatasetWriter:
         f.attrs["source"] = h.source
         f.attrs["text_encoder"] = h.text_encoder
         f.attrs["prompt"] = h.prompt
+        f.attrs["label_set"] = h.label_set
         f.attrs["extra"] = json.dumps(h.extra)
         emb = normalize_rows(h.label_embeddings)
         if emb.shape[0] != len(h.label_names):
@@ -198,6 +201,7 @@ class Dataset:
         self.source: str = str(f.attrs.get("source", ""))
         self.text_encoder: str = str(f.attrs.get("text_encoder", ""))
         self.prompt: str = str(f.attrs.get("prompt", "{}"))
+        self.label_set: str = str(f.attrs.get("label_set", ""))
         self.extra: dict[str, Any] = json.loads(f.attrs.get("extra", "{}"))
         self.label_names: list[str] = [
             n.decode() if isinstance(n, bytes) else str(n) for n in f["labels/names"][()]
@@ -239,7 +243,7 @@ class Dataset:
             label_embeddings=self.label_embeddings, gt_points=self.gt_points,
             gt_labels=self.gt_labels, intrinsics=self.intrinsics, width=self.width,
             height=self.height, text_encoder=self.text_encoder, prompt=self.prompt,
-            extra=dict(self.extra))
+            extra=dict(self.extra), label_set=self.label_set)
 
     # -- frames -----------------------------------------------------------------------
     def frame(self, index: int) -> Frame:

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import BaselineConfig, MappingConfig, to_dict
+from ..encoders.text import is_table_spec
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import write_text_atomic
 from .executors import Executor, JobEvents, threads_per_job
@@ -216,7 +217,7 @@ def _vocab_specs(entries: Sequence[str], text_encoder: str, notes: list[str], sc
     out: list[dict[str, Any]] = []
     for entry in entries:
         if entry in BUILTIN_VOCABULARIES:
-            if text_encoder.startswith("table:"):
+            if is_table_spec(text_encoder):
                 notes.append(
                     f"{scene}: decoder pretrained on {entry} skipped: the scene's text encoder "
                     f"is a label table ({text_encoder}); give the other vocabulary's table "
