@@ -16,8 +16,9 @@ import pytest
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
 from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.evaluation import runs
-from lilmaps_cli.evaluation.ablation import GridOptions, RowRef, build_grid, run_grid
+from lilmaps_cli.evaluation.ablation import run_grid
 from lilmaps_cli.evaluation.executors import SequentialExecutor
+from lilmaps_cli.evaluation.grid import GridOptions, RowRef, build_grid
 from lilmaps_cli.evaluation.plots import f1_per_class_plot, tau_sweep_plot
 from lilmaps_cli.evaluation.results import results_csv
 from lilmaps_cli.evaluation.runs import CellResult, CellSpec, cell_id

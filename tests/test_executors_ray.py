@@ -127,7 +127,8 @@ def plane_scene(path: Path) -> Path:
 def test_real_cells_on_ray_equal_local(ray_local: Any, tmp_path: Path) -> None:
     pytest.importorskip("lilmaps_cli.mapping.mapper")
     from lilmaps_cli.config import InputConfig, MappingConfig
-    from lilmaps_cli.evaluation.ablation import GridOptions, build_grid, run_grid
+    from lilmaps_cli.evaluation.ablation import run_grid
+    from lilmaps_cli.evaluation.grid import GridOptions, build_grid
 
     scene = plane_scene(tmp_path / "plane.h5")
     opts = GridOptions(inputs=("gt",), updates=("ema",), baselines=("fusion3d",),

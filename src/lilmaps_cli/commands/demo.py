@@ -57,7 +57,7 @@ QUERY_TEXT = "a sofa"
 
 def demo_grid_options(size: DemoSize, *, device: str = "auto", seed: int = 0) -> Any:
     from ..config import InputConfig, MappingConfig
-    from ..evaluation.ablation import GridOptions
+    from ..evaluation.grid import GridOptions
 
     base = MappingConfig()
     if size.pixel_stride is not None:

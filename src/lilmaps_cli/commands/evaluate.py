@@ -109,7 +109,7 @@ def eval_command(
     if executor != "ray" and any(v is not None for v in (ray_address, ray_num_cpus,
                                                           ray_num_gpus)):
         raise LilmapsError("--ray-address / --ray-num-cpus / --ray-num-gpus need --executor ray")
-    from ..evaluation.ablation import GridOptions
+    from ..evaluation.grid import GridOptions
 
     opts = GridOptions.quick() if quick else GridOptions()
     overrides: dict[str, Any] = {}
@@ -212,7 +212,7 @@ def grid_progress(grid: Any, n_done: int) -> Iterator[Any]:
         TimeRemainingColumn,
     )
 
-    from ..evaluation.ablation import GridEvents
+    from ..evaluation.executors import JobEvents
     from .common import StatsColumn
 
     names = {cid: escape(name) for cid, name in _cell_names(grid).items()}
@@ -251,7 +251,7 @@ def grid_progress(grid: Any, n_done: int) -> Iterator[Any]:
             progress.console.print(f"[red]failed[/] {names.get(cid, cid)}: {escape(message)}",
                                    highlight=False)
 
-        yield GridEvents(on_start=start, on_progress=step, on_done=done, on_error=error)
+        yield JobEvents(on_start=start, on_progress=step, on_done=done, on_error=error)
 
 
 def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: str = "local",
@@ -259,9 +259,11 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
                      ray_num_gpus: float = 0.0, print_tables: bool = True) -> Any:
     """Build the grid, run what is not done yet with a progress display, write the report,
     print the tables. Raises after writing the report when cells failed."""
-    from ..evaluation.ablation import ResultStore, build_grid, run_grid
+    from ..evaluation.ablation import run_grid
     from ..evaluation.executors import make_executor
+    from ..evaluation.grid import build_grid
     from ..evaluation.report import make_manifest, write_report
+    from ..evaluation.result_store import ResultStore
     from ..evaluation.tables import to_rich
     from .common import debug_enabled
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..fileio import atomic_path
-from .ablation import RowRef
+from .grid import RowRef
 from .runs import CellResult
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:gray")

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ..fileio import write_text_atomic
-from .ablation import Grid, GridOptions
+from .grid import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
 from .results import results_csv
 from .runs import CellResult

@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputFormatError
-from .ablation import RowRef
+from .grid import RowRef
 from .runs import CellResult
 
 QUALITY_KEYS = ("accuracy", "mean_recall", "mean_precision", "miou", "coverage")
@@ -181,7 +181,7 @@ def load_results(outdir: str | Path) -> pd.DataFrame:
 
 def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef | None:
     """The table row a cell would fill, from its spec alone (no grid at hand)."""
-    from .ablation import INPUT_NAMES, baseline_label, decoder_label, lilmaps_label
+    from .method_labels import INPUT_NAMES, baseline_label, decoder_label, lilmaps_label
 
     spec = res.spec or {}
     cfg = spec.get("config") or {}

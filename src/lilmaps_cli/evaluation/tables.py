@@ -21,7 +21,7 @@ from typing import Any
 
 import pandas as pd
 
-from .ablation import RowRef
+from .grid import RowRef
 from .results import QUALITY_KEYS, grid_frame
 from .runs import CellResult
 

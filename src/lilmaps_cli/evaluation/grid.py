@@ -1,0 +1,322 @@
+"""The paper's ablation as a grid of independent cells (:func:`build_grid`).
+
+Per scene the grid holds (``build_grid``):
+
+- **map quality** (Table 1): LiLMaps with update ``none`` (LiLMaps*), ``ema`` (LiLMaps) and
+  ``mean`` (LiLMaps^mean) on the GT, SEM and ENC inputs, and the explicit baselines
+  Fusion3D and VLMaps2D on the same three inputs (VLMaps' own setting is ENC, its LSeg
+  features; GT and SEM are kept because they cost little and separate what the 2D
+  projection loses from what the input loses).
+- **decoders** (Table 2): the simple decoder (corner features only) on GT input, trained
+  adaptively, pretrained on the scene's labels, and pretrained on each other vocabulary
+  (the analogue of OpenScene's heads trained on other datasets; a ``vocab-decoder`` cell
+  builds that decoder first and the mapping cell loads it frozen).
+- **tau sweep** (the feature-count figure): LiLMaps (ema) on GT and ENC for every tau.
+- **cost**: every cell's wall time, frames/s, peak memory and map bytes.
+
+Cells that coincide (LiLMaps_GT is also the tau sweep's GT cell at the default tau) have the
+same id and run once. Results live in ``OUTDIR/cells/<id>.json`` next to the map file; a
+rerun skips every cell whose JSON is there, so an interrupted ablation resumes.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from ..config import BaselineConfig, MappingConfig, to_dict
+from ..encoders.text import is_table_spec
+from ..errors import InputFormatError, LilmapsError
+from .method_labels import (
+    INPUT_NAMES,
+    UPDATE_MARKS,
+    baseline_label,
+    decoder_label,
+    lilmaps_label,
+)
+from .runs import CellSpec, cell_id, scene_fingerprint
+
+#: built-in label vocabularies for the "decoder pretrained on another vocabulary" rows,
+#: embedded with the scene's own text encoder (the datasets OpenScene's heads were trained on)
+BUILTIN_VOCABULARIES: dict[str, tuple[str, ...]] = {
+    "scannet20": ("wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door",
+                  "window", "bookshelf", "picture", "counter", "desk", "curtain",
+                  "refrigerator", "shower curtain", "toilet", "sink", "bathtub",
+                  "other furniture"),
+    "nuscenes16": ("barrier", "bicycle", "bus", "car", "construction vehicle", "motorcycle",
+                   "pedestrian", "traffic cone", "trailer", "truck", "driveable surface",
+                   "other flat", "sidewalk", "terrain", "manmade", "vegetation"),
+    "matterport21": ("wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door",
+                     "window", "bookshelf", "picture", "counter", "desk", "curtain",
+                     "refrigerator", "shower curtain", "toilet", "sink", "bathtub", "other",
+                     "ceiling"),
+}
+
+DEFAULT_TAUS = (0.005, 0.01, 0.02, 0.05, 0.1)
+
+
+@dataclass
+class GridOptions:
+    """What the ablation runs. ``None`` iteration/frame counts keep ``base``'s values."""
+
+    taus: tuple[float, ...] = DEFAULT_TAUS
+    max_frames: int | None = None
+    map_iters: int | None = None
+    decoder_iters: int | None = None
+    device: str = "auto"
+    seed: int = 0
+    encoder: str | None = None  # per-pixel encoder spec of the ENC input (None: base's)
+    inputs: tuple[str, ...] = ("gt", "sem", "encoder")
+    updates: tuple[str, ...] = ("none", "ema", "mean")
+    baselines: tuple[str, ...] = ("fusion3d", "vlmaps2d")
+    sweep_inputs: tuple[str, ...] = ("gt", "encoder")
+    # Tau-sweep cells off the default tau only count the stored features: no mapping or
+    # decoder iterations and no evaluation. The count is exactly the same as with full
+    # iterations: Algorithm 1's Unique and Unknown compare input features with the stored
+    # ones, never with decoder outputs, and the random draws that pick the candidates do
+    # not depend on the iteration counts.
+    sweep_counts_only: bool = False
+    decoders: bool = True
+    other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")  # names or file paths
+    base: MappingConfig = field(default_factory=MappingConfig)
+    baseline_base: BaselineConfig = field(default_factory=BaselineConfig)
+
+    @classmethod
+    def quick(cls, **overrides: Any) -> GridOptions:
+        """A smoke run: few frames, few iterations, three taus."""
+        opts = cls(taus=(0.01, 0.02, 0.05), max_frames=20, map_iters=20, decoder_iters=30,
+                   sweep_counts_only=True)
+        return replace(opts, **overrides)
+
+    def mapping_config(self, variant: str, update: str, tau: float | None = None, *,
+                       decoder: str = "full", decoder_init: str = "adaptive",
+                       sweep: bool = False) -> MappingConfig:
+        cfg = copy.deepcopy(self.base)
+        cfg.inputs.variant = variant  # type: ignore[assignment]
+        if self.encoder is not None:
+            cfg.inputs.encoder = self.encoder
+        cfg.update = update  # type: ignore[assignment]
+        cfg.tau = float(cfg.tau if tau is None else tau)
+        cfg.decoder.kind = decoder  # type: ignore[assignment]
+        cfg.decoder_init = decoder_init
+        cfg.device = self.device
+        cfg.seed = int(self.seed)
+        if self.max_frames is not None:
+            cfg.max_frames = int(self.max_frames)
+        if self.map_iters is not None:
+            cfg.map_iters = int(self.map_iters)
+        if self.decoder_iters is not None:
+            cfg.decoder_iters = int(self.decoder_iters)
+        if sweep and self.sweep_counts_only:
+            cfg.map_iters = 0
+            cfg.decoder_iters = 0
+        return cfg
+
+    def baseline_config(self, variant: str) -> BaselineConfig:
+        cfg = copy.deepcopy(self.baseline_base)
+        cfg.inputs = copy.deepcopy(self.base.inputs)
+        cfg.inputs.variant = variant  # type: ignore[assignment]
+        if self.encoder is not None:
+            cfg.inputs.encoder = self.encoder
+        if self.max_frames is not None:
+            cfg.max_frames = int(self.max_frames)
+        cfg.frame_step = self.base.frame_step
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k not in ("base", "baseline_base")}
+        d = json.loads(json.dumps(d))
+        d["base"] = to_dict(self.base)
+        d["baseline_base"] = to_dict(self.baseline_base)
+        return d
+
+
+@dataclass(frozen=True)
+class RowRef:
+    """One row of one table, pointing at the cell that fills it."""
+
+    table: str  # "quality" | "decoders" | "tau" | "pretrain" (a vocabulary decoder)
+    scene: str  # scene name (file stem, made unique)
+    label: str  # plain text, e.g. "LiLMaps*_GT"
+    latex: str  # the same in LaTeX, e.g. "LiLMaps*$_\\textrm{GT}$"
+    cell_id: str
+    method: str  # "LiLMaps" | "Fusion3D" | "VLMaps2D"
+    input: str  # "GT" | "SEM" | "ENC"
+    update: str = ""
+    tau: float | None = None
+    decoder: str = ""  # "full" | "simple"
+    decoder_init: str = ""  # "adaptive" | "pretrained" | vocabulary name
+
+
+@dataclass
+class Grid:
+    scenes: dict[str, str]  # name -> absolute dataset path
+    cells: dict[str, CellSpec]  # id -> spec (prerequisites first)
+    rows: list[RowRef]
+    notes: list[str] = field(default_factory=list)
+    n_classes: dict[str, int] = field(default_factory=dict)  # scene -> GT classes present
+
+    def stages(self) -> list[list[str]]:
+        """Cell ids in dependency order: cells needing no other cell, then the rest."""
+        first = [cid for cid, c in self.cells.items() if not c.requires]
+        second = [cid for cid, c in self.cells.items() if c.requires]
+        # prerequisites first inside the first stage, so dependants can start sooner
+        first.sort(key=lambda cid: self.cells[cid].method != "vocab-decoder")
+        return [s for s in (first, second) if s]
+
+    def rows_of(self, table: str) -> list[RowRef]:
+        return [r for r in self.rows if r.table == table]
+
+
+def _scene_names(paths: Sequence[str]) -> list[str]:
+    names: list[str] = []
+    for p in paths:
+        stem = Path(p).stem
+        name, k = stem, 2
+        while name in names:
+            name, k = f"{stem}_{k}", k + 1
+        names.append(name)
+    return names
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _vocab_specs(entries: Sequence[str], text_encoder: str, notes: list[str], scene: str
+                 ) -> list[dict[str, Any]]:
+    """The other vocabularies usable with a scene's text encoder (notes say what is not)."""
+    out: list[dict[str, Any]] = []
+    for entry in entries:
+        if entry in BUILTIN_VOCABULARIES:
+            if is_table_spec(text_encoder):
+                notes.append(
+                    f"{scene}: decoder pretrained on {entry} skipped: the scene's text encoder "
+                    f"is a label table ({text_encoder}); give the other vocabulary's table "
+                    "with --other-labels PATH.npz (or a prepared SCENE.h5)")
+                continue
+            out.append({"name": entry, "labels": list(BUILTIN_VOCABULARIES[entry])})
+            continue
+        path = Path(entry).expanduser().resolve()
+        if not path.is_file():
+            raise InputFormatError(
+                f"--other-labels: neither a built-in vocabulary "
+                f"({', '.join(BUILTIN_VOCABULARIES)}) nor an existing .npz / .h5 file",
+                path=entry)
+        if path.suffix not in (".npz", ".h5", ".hdf5"):
+            raise InputFormatError("--other-labels takes a label table (.npz with 'labels' "
+                                   "and 'embeddings') or a prepared dataset (.h5)", path=path)
+        out.append({"name": path.stem, "path": str(path), "sha256": _file_sha256(path)})
+    return out
+
+
+def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
+    """Every cell and table row of the ablation on ``scenes`` (prepared dataset files)."""
+    import numpy as np
+
+    from ..datasets.store import open_dataset
+
+    if not scenes:
+        raise LilmapsError("the ablation needs at least one prepared scene (SCENE.h5)")
+    for v in (*opts.inputs, *opts.sweep_inputs):
+        if v not in INPUT_NAMES:
+            raise LilmapsError(f"unknown input variant {v!r} (gt, sem, encoder)")
+    for u in opts.updates:
+        if u not in UPDATE_MARKS:
+            raise LilmapsError(f"unknown update rule {u!r} ({', '.join(UPDATE_MARKS)})")
+    fingerprints = [scene_fingerprint(p) for p in scenes]
+    names = _scene_names([f[0] for f in fingerprints])
+    grid = Grid(scenes={}, cells={}, rows=[])
+
+    def add(spec: CellSpec) -> str:
+        cid = cell_id(spec)
+        grid.cells.setdefault(cid, spec)
+        return cid
+
+    for name, (path, size, mtime) in zip(names, fingerprints, strict=True):
+        grid.scenes[name] = path
+        with open_dataset(path) as ds:
+            has_sem = ds.has_semantic
+            text_encoder = ds.text_encoder
+            grid.n_classes[name] = int(np.unique(ds.gt_labels[ds.gt_labels >= 0]).size)
+
+        def spec(method: str, cfg: Any, requires: dict[str, str] | None = None,
+                 vocab: dict[str, Any] | None = None, *, evaluate: bool = True,
+                 _p: str = path, _s: int = size, _m: int = mtime) -> CellSpec:
+            return CellSpec(scene=_p, scene_size=_s, scene_mtime_ns=_m, method=method,
+                            config=to_dict(cfg), requires=dict(requires or {}), vocab=vocab,
+                            seed=int(opts.seed), evaluate=evaluate)
+
+        def usable(variant: str, _name: str = name, _has_sem: bool = has_sem) -> bool:
+            if variant == "sem" and not _has_sem:
+                note = f"{_name}: SEM rows skipped: the dataset has no semantic images"
+                if note not in grid.notes:
+                    grid.notes.append(note)
+                return False
+            return True
+
+        # Table 1: map quality
+        for variant in opts.inputs:
+            if not usable(variant):
+                continue
+            for update in opts.updates:
+                cid = add(spec("lilmaps", opts.mapping_config(variant, update)))
+                text, latex = lilmaps_label(update, variant)
+                grid.rows.append(RowRef("quality", name, text, latex, cid, "LiLMaps",
+                                        INPUT_NAMES[variant], update=update,
+                                        tau=opts.base.tau, decoder="full",
+                                        decoder_init="adaptive"))
+            for kind in opts.baselines:
+                cid = add(spec(kind, opts.baseline_config(variant)))
+                text, latex = baseline_label(kind, variant)
+                grid.rows.append(RowRef("quality", name, text, latex, cid,
+                                        text.split("_")[0], INPUT_NAMES[variant]))
+
+        # Table 2: decoders (simple decoder, GT input, ema update)
+        if opts.decoders:
+            inits: list[tuple[str, dict[str, str]]] = [("adaptive", {}), ("pretrained", {})]
+            for vocab in _vocab_specs(opts.other_vocabularies, text_encoder, grid.notes, name):
+                vcfg = opts.mapping_config("gt", "ema", decoder="simple",
+                                           decoder_init="pretrained")
+                vid = add(spec("vocab-decoder", vcfg, vocab=vocab))
+                inits.append((vocab["name"], {"decoder_init": vid}))
+                grid.rows.append(RowRef(
+                    "pretrain", name, f"decoder pretraining [{vocab['name']}]",
+                    f"decoder pretraining [{vocab['name']}]", vid, "LiLMaps", "GT",
+                    decoder="simple", decoder_init=vocab["name"]))
+            for init, requires in inits:
+                cfg = opts.mapping_config("gt", "ema", decoder="simple",
+                                          decoder_init="adaptive" if requires else init)
+                cid = add(spec("lilmaps", cfg, requires))
+                text, latex = decoder_label(init)
+                grid.rows.append(RowRef("decoders", name, text, latex, cid, "LiLMaps", "GT",
+                                        update="ema", tau=cfg.tau, decoder="simple",
+                                        decoder_init=init))
+
+        # the tau sweep
+        for variant in opts.sweep_inputs:
+            if not usable(variant):
+                continue
+            for tau in opts.taus:
+                sweep = abs(float(tau) - opts.base.tau) > 1e-12
+                cfg = opts.mapping_config(variant, "ema", tau, sweep=sweep)
+                cid = add(spec("lilmaps", cfg,
+                               evaluate=not (sweep and opts.sweep_counts_only)))
+                grid.rows.append(RowRef("tau", name, f"tau={tau:g}_{INPUT_NAMES[variant]}",
+                                        f"$\\tau={tau:g}$, {INPUT_NAMES[variant]}", cid,
+                                        "LiLMaps", INPUT_NAMES[variant], update="ema",
+                                        tau=float(tau), decoder="full",
+                                        decoder_init="adaptive"))
+    # prerequisites first
+    order = sorted(grid.cells, key=lambda c: grid.cells[c].method != "vocab-decoder")
+    grid.cells = {c: grid.cells[c] for c in order}
+    return grid
