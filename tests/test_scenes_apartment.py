@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from lilmaps_cli.labels import MPCAT40, MPCAT40_INDEX, mpcat40_index, natural_name
-from lilmaps_cli.scenes.apartment import PRESETS, build_apartment
+from lilmaps_cli.scenes.apartment import build_apartment
 from lilmaps_cli.scenes.layout import WALL_T
+from lilmaps_cli.scenes.presets import PRESETS
 from lilmaps_cli.scenes.primitives import box_triangles, cylinder_triangles
 
 HARD = ["picture", "tv_monitor", "appliances", "stool", "towel", "shelving", "objects"]

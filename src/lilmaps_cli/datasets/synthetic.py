@@ -23,7 +23,8 @@ import numpy as np
 from ..config import PrepareOptions
 from ..errors import LilmapsError
 from ..geometry import intrinsics_from_hfov
-from ..scenes.apartment import PRESET_NAMES, SyntheticScene, build_apartment
+from ..scenes.apartment import SyntheticScene, build_apartment
+from ..scenes.presets import PRESET_NAMES
 from .source import SceneSource
 from .store import Frame
 
