@@ -16,7 +16,7 @@ Layout (DESIGN.md)::
 
 Writing is streamed frame by frame (:class:`DatasetWriter`) into a temporary file that is
 renamed into place when complete. Reading is lazy (:class:`Dataset`): frames are read one
-at a time.
+at a time, each checked as it is read (:mod:`lilmaps_cli.validate.dataset`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..errors import InputFormatError
 from ..fileio import atomic_path, open_h5
 
 FORMAT = "lilmaps-dataset"
@@ -185,34 +184,29 @@ class Dataset:
     """Lazy reader of a prepared dataset. Use as a context manager or call :meth:`close`."""
 
     def __init__(self, path: str | Path) -> None:
+        from ..validate import validate_dataset
+
         self.path = Path(path)
         self._f = open_h5(self.path, "dataset")
-        f = self._f
-        if f.attrs.get("format") != FORMAT:
-            fmt = f.attrs.get("format")
-            f.close()
-            raise InputFormatError(f"not a lilmaps dataset (format attribute is {fmt!r})",
-                                   path=self.path, field="format")
-        for key in ("labels/names", "labels/embeddings", "gt/points", "gt/labels",
-                    "camera/intrinsics", "frames/pose", "frames/depth"):
-            if key not in f:
-                f.close()
-                raise InputFormatError("missing dataset", path=self.path, field=key)
-        self.source: str = str(f.attrs.get("source", ""))
-        self.text_encoder: str = str(f.attrs.get("text_encoder", ""))
-        self.prompt: str = str(f.attrs.get("prompt", "{}"))
-        self.label_set: str = str(f.attrs.get("label_set", ""))
-        self.extra: dict[str, Any] = json.loads(f.attrs.get("extra", "{}"))
-        self.label_names: list[str] = [
-            n.decode() if isinstance(n, bytes) else str(n) for n in f["labels/names"][()]
-        ]
-        self.label_embeddings: np.ndarray = f["labels/embeddings"][()].astype(np.float32)
-        self.intrinsics: np.ndarray = f["camera/intrinsics"][()]
-        self.width = int(f["camera/intrinsics"].attrs["width"])
-        self.height = int(f["camera/intrinsics"].attrs["height"])
-        self.poses: np.ndarray = f["frames/pose"][()]
-        self.has_semantic = "frames/semantic" in f
-        self.has_rgb = "frames/rgb" in f
+        try:
+            chk = validate_dataset(self._f, self.path)
+            self.label_names: list[str] = [str(n) for n in chk.read("labels/names")]
+            self.label_embeddings: np.ndarray = chk.read("labels/embeddings").astype(np.float32)
+            self.intrinsics: np.ndarray = chk.read("camera/intrinsics").astype(np.float64)
+            self.poses: np.ndarray = chk.read("frames/pose").astype(np.float64)
+        except BaseException:
+            self._f.close()
+            raise
+        self._chk = chk
+        self.source: str = chk.value("source")
+        self.text_encoder: str = chk.value("text_encoder", default="")
+        self.prompt: str = chk.value("prompt", default="{}")
+        self.label_set: str = chk.value("label_set", default="")
+        self.extra: dict[str, Any] = chk.value("extra", default={})
+        self.width = int(chk.dims["W"])
+        self.height = int(chk.dims["H"])
+        self.has_semantic = chk.has("frames/semantic")
+        self.has_rgb = chk.has("frames/rgb")
         self._gt_points: np.ndarray | None = None
         self._gt_labels: np.ndarray | None = None
 
@@ -228,13 +222,13 @@ class Dataset:
     @property
     def gt_points(self) -> np.ndarray:
         if self._gt_points is None:
-            self._gt_points = self._f["gt/points"][()].astype(np.float32)
+            self._gt_points = self._chk.read("gt/points").astype(np.float32)
         return self._gt_points
 
     @property
     def gt_labels(self) -> np.ndarray:
         if self._gt_labels is None:
-            self._gt_labels = self._f["gt/labels"][()].astype(np.int32)
+            self._gt_labels = self._chk.read("gt/labels").astype(np.int32)
         return self._gt_labels
 
     def header(self) -> DatasetHeader:
@@ -247,15 +241,17 @@ class Dataset:
 
     # -- frames -----------------------------------------------------------------------
     def frame(self, index: int) -> Frame:
+        """Frame ``index``, its depth (finite, >= 0) and semantic labels (in range) checked
+        as they are read (an :class:`InputFormatError` naming the frame otherwise)."""
         if not 0 <= index < self.n_frames:
             raise IndexError(f"frame {index} out of range 0..{self.n_frames - 1}")
-        f = self._f
+        chk = self._chk
         return Frame(
             index=index,
             pose=self.poses[index],
-            depth=f["frames/depth"][index],
-            semantic=f["frames/semantic"][index] if self.has_semantic else None,
-            rgb=f["frames/rgb"][index] if self.has_rgb else None,
+            depth=chk.read("frames/depth", index),
+            semantic=chk.read("frames/semantic", index) if self.has_semantic else None,
+            rgb=chk.read("frames/rgb", index) if self.has_rgb else None,
         )
 
     def frames(self, indices: list[int] | range | None = None) -> Iterator[Frame]:

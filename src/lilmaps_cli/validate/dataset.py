@@ -1,0 +1,66 @@
+"""The prepared dataset's rules (layout: :mod:`lilmaps_cli.datasets.store`).
+
+On open (:func:`validate_dataset`): the ``format`` and ``version`` attributes; every
+required array present with the right dtype and shape; counts that agree (poses = depth
+frames = semantic frames = RGB frames; names = embeddings; GT labels = GT points); image
+size = the intrinsics' ``width`` x ``height``; JSON attributes that parse. The small arrays
+(names, embeddings, intrinsics, poses) are read and checked on open: embeddings finite and
+non-zero, intrinsics positive, every pose rigid. GT points (finite) and labels (in range)
+are checked when first read; each frame's depth (finite, >= 0) and semantic labels (in
+range) when that frame is read, so no frame is read twice.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from . import rules as r
+from .core import Array, Attr, Checked, Spec
+
+VERSION = 1
+
+DATASET = Spec(
+    what="dataset",
+    format="lilmaps-dataset",
+    attrs=(
+        Attr("version", "int", optional=True, rules=(r.version_at_most(VERSION),)),
+        Attr("source", "str"),
+        Attr("text_encoder", "str", optional=True),
+        Attr("prompt", "str", optional=True),
+        Attr("label_set", "str", optional=True),
+        Attr("extra", "json", optional=True),
+        Attr("width", "int", on="camera/intrinsics", dim="W", rules=(r.at_least(1),)),
+        Attr("height", "int", on="camera/intrinsics", dim="H", rules=(r.at_least(1),)),
+    ),
+    arrays=(
+        Array("labels/names", ("K",), "str", rules=(r.names(),)),
+        Array("labels/embeddings", ("K", "D"), "float",
+              rules=(r.finite("label embedding"), r.nonzero_rows("label embedding"))),
+        Array("camera/intrinsics", (3, 3), "float", rules=(r.camera_matrix(),)),
+        Array("frames/pose", ("T", 4, 4), "float", frames=True, rules=(r.rigid_pose(),)),
+        Array("frames/depth", ("T", "H", "W"), "float", frames=True,
+              rules=(r.finite("depth"), r.non_negative("depth"))),
+        Array("frames/semantic", ("T", "H", "W"), "int", optional=True, frames=True,
+              rules=(r.index_range("K", "semantic label", low=-1),)),
+        Array("frames/rgb", ("T", "H", "W", 3), "uint8", optional=True, frames=True),
+        Array("gt/points", ("N", 3), "float", rules=(r.finite("GT point coordinate"),)),
+        Array("gt/labels", ("N",), "int", rules=(r.index_range("K", "GT label", low=-1),)),
+    ),
+)
+
+#: arrays small enough to read and check on open
+HEADER_ARRAYS = ("labels/names", "labels/embeddings", "camera/intrinsics", "frames/pose")
+
+
+def validate_dataset(f: Any, path: str | Path) -> Checked:
+    """Check an open prepared dataset (cheap checks; see the module docstring). Returns the
+    :class:`Checked` file whose :meth:`~Checked.read` applies the per-array rules."""
+    chk = Checked(f, path, DATASET)
+    if chk.dims["T"] == 0:
+        chk.fail("the dataset has no frames", field="frames/pose")
+    if chk.dims["K"] == 0:
+        chk.fail("the dataset has no labels", field="labels/names")
+    if chk.dims["D"] == 0:
+        chk.fail("label embeddings have no dimensions", field="labels/embeddings")
+    return chk
