@@ -16,7 +16,6 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .errors import InputFormatError
 from .fileio import open_h5
 
 MAP_FORMAT = "lilmaps-map"
@@ -53,28 +52,28 @@ def write_map_header(f: h5py.File, header: MapHeader) -> None:
     f.create_dataset("labels/embeddings", data=np.asarray(header.label_embeddings, np.float32))
 
 
-def read_map_header(f: h5py.File, path: str | Path = "") -> MapHeader:
-    if f.attrs.get("format") != MAP_FORMAT:
-        raise InputFormatError(
-            f"not a lilmaps map (format attribute is {f.attrs.get('format')!r})",
-            path=path, field="format")
-    try:
-        return MapHeader(
-            kind=str(f.attrs["kind"]),
-            dataset_source=str(f.attrs.get("dataset_source", "")),
-            dataset_path=str(f.attrs.get("dataset_path", "")),
-            text_encoder=str(f.attrs.get("text_encoder", "")),
-            prompt=str(f.attrs.get("prompt", "{}")),
-            label_names=[n.decode() if isinstance(n, bytes) else str(n)
-                         for n in f["labels/names"][()]],
-            label_embeddings=f["labels/embeddings"][()].astype(np.float32),
-            config=json.loads(f.attrs.get("config", "{}")),
-            stats=json.loads(f.attrs.get("stats", "{}")),
-        )
-    except KeyError as e:
-        raise InputFormatError(f"map file lacks {e}", path=path) from e
+def read_map_header(f: h5py.File, path: str | Path = "", *, validate: bool = True
+                    ) -> MapHeader:
+    """The header of an open map file. With ``validate`` (the default) the whole file is
+    checked first (:func:`lilmaps_cli.validate.validate_map`: header, the kind's arrays and
+    every value), so nothing reads a malformed or non-finite map."""
+    from .validate import MAP_HEADER, Checked, validate_map
+
+    chk = validate_map(f, path) if validate else Checked(f, path, MAP_HEADER)
+    return MapHeader(
+        kind=chk.value("kind"),
+        dataset_source=chk.value("dataset_source", default=""),
+        dataset_path=chk.value("dataset_path", default=""),
+        text_encoder=chk.value("text_encoder", default=""),
+        prompt=chk.value("prompt", default="{}"),
+        label_names=[str(n) for n in chk.read("labels/names")],
+        label_embeddings=chk.read("labels/embeddings").astype(np.float32),
+        config=chk.value("config"),
+        stats=chk.value("stats", default={}),
+    )
 
 
 def map_kind(path: str | Path) -> str:
+    """The ``kind`` of a map file (its header checked, not its arrays)."""
     with open_h5(path, "map") as f:
-        return read_map_header(f, path).kind
+        return read_map_header(f, path, validate=False).kind

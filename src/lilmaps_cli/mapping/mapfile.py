@@ -176,9 +176,8 @@ class MapState:
     def load(cls, path: str | Path, device: torch.device | str = "cpu"
              ) -> tuple[MapState, MapHeader]:
         path = Path(path)
-        f = _open_map(path)
+        f, header = _open_map(path)
         with f:
-            header = read_map_header(f, path)
             try:
                 cfg = from_dict(MappingConfig, header.config)
                 g = f["lilmaps"]
@@ -213,13 +212,22 @@ def _as_points(points: np.ndarray) -> np.ndarray:
     return pts
 
 
-def _open_map(path: Path) -> h5py.File:
+def _open_map(path: Path) -> tuple[h5py.File, MapHeader]:
+    """The open map file and its header, after checking that it is a LiLMaps map and
+    validating all of it (:func:`lilmaps_cli.validate.validate_map`)."""
+    from ..validate import shown
+
     f = open_h5(path, "map")
-    if f.attrs.get("kind") != MAP_KIND or "lilmaps" not in f:
-        kind = f.attrs.get("kind")
+    try:
+        kind = read_map_header(f, path, validate=False).kind
+        if kind != MAP_KIND:
+            raise InputFormatError(f"is a {shown(kind)} map, not a LiLMaps map", path=path,
+                                   field="attrs[kind]")
+        header = read_map_header(f, path)
+    except BaseException:
         f.close()
-        raise InputFormatError(f"not a LiLMaps map (kind {kind!r})", path=path, field="kind")
-    return f
+        raise
+    return f, header
 
 
 def _write_memory(g: h5py.Group, mem: AdaptiveMemory) -> None:
@@ -272,7 +280,7 @@ def load_decoder_from_map(path: str | Path, cfg: MappingConfig, embedding_dim: i
     """Decoder and replay memory of another map (``--decoder-init MAP.h5``), checked for
     compatibility with ``cfg`` (decoder kind, D, L, m, hidden size)."""
     path = Path(path)
-    f = _open_map(path)
+    f, _ = _open_map(path)
     with f:
         dg = f["decoder"]
         want = {"kind": cfg.decoder.kind,
