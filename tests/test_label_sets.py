@@ -306,3 +306,33 @@ def test_synthetic_matterport21_with_the_builtin_clip_table(tmp_path):
         for fr, raw in zip(ds.frames(), src.frames(), strict=True):
             np.testing.assert_array_equal(fr.semantic, np.where(raw.semantic >= 0,
                                                                 lut[raw.semantic], -1))
+
+
+def test_mesh_names_file_with_matterport21(tmp_path):
+    from fixtures_readers import box_rects, rects_to_mesh
+    from lilmaps_cli.plyio import write_ply
+
+    verts, faces, cats = rects_to_mesh(box_rects((0, 0, 0), (4, 3, 2.5), 1))  # 6 x 8 faces
+    cats[:8], cats[8:16], cats[16:24], cats[24:32] = 2, 0, 3, 4
+    ply = tmp_path / "room.ply"
+    write_ply(ply, verts, faces, face_properties={"label": cats.astype(np.int32)})
+    names = tmp_path / "names.txt"
+    names.write_text("unlabeled\nwall\nfloor\ncushion\notherfurniture\n")
+    own = tmp_path / "own.npz"  # a table with the mesh's own names, for the unmapped run
+    np.savez(own, labels=np.array(["wall", "floor", "cushion", "otherfurniture"]),
+             embeddings=np.random.default_rng(0).normal(size=(4, 8)).astype(np.float32))
+    common = [f"mesh:{ply}", "--label-names", str(names), "--frames", "2", "--resolution",
+              "32x24", "--density", "50"]
+    _prepare([*common, "--text-encoder", f"table:{own}", "-o", str(tmp_path / "raw.h5")])
+    _prepare([*common, "--label-set", "matterport21", "--text-encoder",
+              "clip:matterport21-vitb32", "-o", str(tmp_path / "mp.h5")])
+    lut = np.array([0, 1, -1, 2])  # wall, floor, cushion -> unlabelled, otherfurniture -> other
+    with open_dataset(tmp_path / "raw.h5") as raw, open_dataset(tmp_path / "mp.h5") as ds:
+        assert raw.label_names == ["wall", "floor", "cushion", "otherfurniture"]
+        assert ds.label_names == ["wall", "floor", "other"] and ds.label_set == "matterport21"
+        assert (raw.gt_labels == 2).sum() > 0
+        np.testing.assert_array_equal(ds.gt_labels, np.where(raw.gt_labels >= 0,
+                                                             lut[raw.gt_labels], -1))
+        for a, b in zip(raw.frames(), ds.frames(), strict=True):
+            np.testing.assert_array_equal(b.semantic, np.where(a.semantic >= 0,
+                                                               lut[a.semantic], -1))

@@ -1,4 +1,5 @@
-"""The repository stands alone: nothing under src/ or tests/ reads a folder beside it."""
+"""The repository stands alone: nothing in it (src/ and tests/ above all) reads a folder
+beside it, and every package-data file is declared for wheels."""
 
 from __future__ import annotations
 
@@ -20,16 +21,20 @@ def offending_lines(text: str) -> list[str]:
     return [line.strip() for line in text.splitlines() if FORBIDDEN.search(line)]
 
 
-def test_no_file_under_src_or_tests_names_the_shared_folder() -> None:
+def test_no_file_of_the_repository_names_the_shared_folder() -> None:
+    """src/ and tests/ (the issue's check) and every other shipped text: docs, examples,
+    benchmarks, CI."""
     offenders = []
-    for top in ("src", "tests"):
-        for path in sorted((REPO / top).rglob("*")):
-            if not path.is_file() or "__pycache__" in path.parts:
-                continue
-            if path.suffix.lower() not in TEXT_SUFFIXES:
-                continue
-            text = path.read_text(encoding="utf-8", errors="replace")
-            offenders += [f"{path.relative_to(REPO)}: {line}" for line in offending_lines(text)]
+    paths = [REPO / f for f in ("README.md", "noxfile.py", "pyproject.toml", "setup.sh")]
+    for top in ("src", "tests", "benchmarks", "data_prep", "docs", ".ci"):
+        paths += sorted((REPO / top).rglob("*"))
+    for path in paths:
+        if not path.is_file() or {"__pycache__", "out"} & set(path.relative_to(REPO).parts):
+            continue
+        if path.suffix.lower() not in TEXT_SUFFIXES:
+            continue
+        text = path.read_text(encoding="utf-8", errors="replace")
+        offenders += [f"{path.relative_to(REPO)}: {line}" for line in offending_lines(text)]
     assert not offenders, "files that name a folder outside the repository:\n" + \
         "\n".join(offenders)
 
