@@ -17,7 +17,7 @@ from lilmaps_cli.baselines.common import (
 from lilmaps_cli.baselines.vlmaps2d import height_filter
 from lilmaps_cli.config import BaselineConfig, InputConfig, from_dict
 from lilmaps_cli.datasets.schedule import frame_schedule
-from lilmaps_cli.datasets.store import DatasetHeader, Frame, normalize_rows, write_dataset
+from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
 from lilmaps_cli.encoders.pointcloud import LanguagePointCloud
 from lilmaps_cli.errors import InputFormatError, LilmapsError
 from lilmaps_cli.evaluation.metrics import evaluate_map
@@ -25,6 +25,7 @@ from lilmaps_cli.geometry import backproject, intrinsics_from_hfov, look_at
 from lilmaps_cli.keys import pack_keys, unpack_keys
 from lilmaps_cli.mapheader import MapHeader
 from lilmaps_cli.maps import load_map
+from lilmaps_cli.vectors import normalize_rows
 
 
 def test_keys_roundtrip_and_range():

@@ -13,8 +13,9 @@ from lilmaps_cli.baselines import build_baseline
 from lilmaps_cli.commands.info import info_command
 from lilmaps_cli.commands.query import query_command
 from lilmaps_cli.config import BaselineConfig, InputConfig
-from lilmaps_cli.datasets.store import DatasetHeader, Frame, normalize_rows, write_dataset
+from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
 from lilmaps_cli.geometry import intrinsics_from_hfov, look_at
+from lilmaps_cli.vectors import normalize_rows
 
 NAMES = ["floor", "table", "lamp"]
 

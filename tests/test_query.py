@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from lilmaps_cli.baselines.common import SparseGridMap
-from lilmaps_cli.datasets.store import normalize_rows
 from lilmaps_cli.errors import DependencyError, LilmapsError
 from lilmaps_cli.keys import pack_keys
 from lilmaps_cli.mapheader import MapHeader
 from lilmaps_cli.plyio import read_vertices, write_points
 from lilmaps_cli.query import find_label, run_query
+from lilmaps_cli.vectors import normalize_rows
 
 CELL = 0.05
 NAMES = ["floor", "sofa", "chair"]

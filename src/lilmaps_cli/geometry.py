@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+"""Rotation taking y-up coordinates (Habitat's world, glTF and most mesh tools) to the
+lilmaps world (z up): ``(x, y, z) -> (x, -z, y)``, +90 deg about x."""
+
 
 def intrinsics_from_hfov(width: int, height: int, hfov_deg: float = 90.0) -> np.ndarray:
     """Pinhole intrinsics with square pixels and the principal point at the image centre."""

@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from .datasets.store import normalize_rows
 from .errors import DependencyError, LilmapsError
 from .fileio import atomic_path
 from .mapheader import MapHeader
 from .maps import SemanticMap, load_map
 from .plyio import write_points
+from .vectors import normalize_rows
 
 DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not given
 TIE_TOLERANCE = 1e-6  # scores this close to the k-th best are top points too

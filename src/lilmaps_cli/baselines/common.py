@@ -29,13 +29,14 @@ import scipy.sparse
 
 from ..config import BaselineConfig
 from ..datasets.schedule import frame_schedule
-from ..datasets.store import Dataset, Frame, normalize_rows
+from ..datasets.store import Dataset, Frame
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
 from ..keys import pack_keys, unpack_keys
 from ..mapheader import MapHeader, read_map_header, write_map_header
 from ..progress import ProgressCallback, report
+from ..vectors import normalize_rows
 
 
 # -- keys ------------------------------------------------------------------------------

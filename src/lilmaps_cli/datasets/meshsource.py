@@ -36,6 +36,7 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import InputFormatError
+from ..geometry import Y_UP_TO_Z_UP
 from ..labels import natural_name
 from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
@@ -45,7 +46,6 @@ from .store import Frame
 LABEL_PROPERTIES = ("label", "category_id", "class", "semantic", "semantic_id", "label_id",
                     "object_id")
 UNLABELLED_NAMES = frozenset({"", "void", "unlabeled", "unlabelled", "unknown", "none"})
-Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 DEFAULT_RENDER_FRAMES = 300
 
 

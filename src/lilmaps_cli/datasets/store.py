@@ -31,6 +31,7 @@ import h5py
 import numpy as np
 
 from ..fileio import atomic_path, open_h5
+from ..vectors import normalize_rows
 
 FORMAT = "lilmaps-dataset"
 VERSION = 1
@@ -63,12 +64,6 @@ class DatasetHeader:
     prompt: str = "{}"
     extra: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable provenance
     label_set: str = ""  # the label set the source's categories were mapped onto ("" = none)
-
-
-def normalize_rows(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float32)
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
-    return x / np.maximum(n, 1e-12)
 
 
 class DatasetWriter:

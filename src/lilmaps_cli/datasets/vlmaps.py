@@ -47,7 +47,7 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import InputFormatError
-from ..geometry import intrinsics_from_hfov, is_rigid
+from ..geometry import Y_UP_TO_Z_UP, intrinsics_from_hfov, is_rigid
 from .imageio import (
     check_depth,
     check_same_indices,
@@ -62,7 +62,7 @@ from .matterport import N_MPCAT40, MatterportMesh, load_house_segmentation
 from .source import SceneSource
 from .store import Frame
 
-HABITAT_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+HABITAT_TO_WORLD = Y_UP_TO_Z_UP
 """Rotation taking Habitat world coordinates (y up) to the Matterport3D / lilmaps world (z up)."""
 
 HABITAT_CAMERA_TO_OPENCV = np.diag([1.0, -1.0, -1.0])

@@ -80,6 +80,7 @@ from scipy.special import ndtr, ndtri
 from ..datasets.store import Dataset, Frame
 from ..errors import InputFormatError, LilmapsError
 from ..segments import dominant_neighbour, label_segments, touches_border
+from ..vectors import normalize_rows
 from .text import normalize_label
 
 PAIR_GAIN = 2.5
@@ -266,7 +267,7 @@ class SimulatedEncoder:
         self.seed = int(seed)
         self.dataset = dataset
         emb = np.asarray(dataset.label_embeddings, dtype=np.float32)
-        self.embeddings = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+        self.embeddings = normalize_rows(emb)
         self.n_labels, self.dim = int(emb.shape[0]), int(emb.shape[1])
         self.intrinsics = np.asarray(dataset.intrinsics, dtype=np.float64)
         self.width, self.height = int(dataset.width), int(dataset.height)

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..errors import DependencyError, InputFormatError, LilmapsError
 from ..resources import package_file
+from ..vectors import normalize_rows
 from .offline import (
     create_openclip_model,
     import_open_clip,
@@ -92,11 +93,6 @@ class TextEncoder(Protocol):
     def encode(self, texts: list[str]) -> np.ndarray:
         """(n, dim) float32, L2-normalised rows, the prompt applied to each text."""
         ...
-
-
-def _normalize(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
 def check_prompt(prompt: str) -> str:
@@ -159,7 +155,7 @@ class MiniLMTextEncoder:
         out = self._model.encode([self.prompt.format(t) for t in texts], batch_size=64,
                                  convert_to_numpy=True, normalize_embeddings=True,
                                  show_progress_bar=False)
-        return _normalize(out)
+        return normalize_rows(out)
 
 
 # -- table ------------------------------------------------------------------------------
@@ -203,7 +199,7 @@ class TableTextEncoder:
         if not np.all(np.isfinite(emb)) or np.any(np.linalg.norm(emb, axis=1) == 0):
             raise InputFormatError("embeddings hold zero or non-finite rows", path=self.path,
                                    field="embeddings")
-        self.labels, self._emb, self.dim = labels, _normalize(emb), int(emb.shape[1])
+        self.labels, self._emb, self.dim = labels, normalize_rows(emb), int(emb.shape[1])
         self._exact = {name: i for i, name in reversed(list(enumerate(labels)))}
         self._loose = {normalize_label(name): i for i, name in reversed(list(enumerate(labels)))}
 
@@ -257,7 +253,7 @@ class OpenClipTextEncoder:
         tokens = self._tokenizer([self.prompt.format(t) for t in texts]).to(self.device)
         with torch.no_grad():
             out = self._model.encode_text(tokens).float().cpu().numpy()
-        return _normalize(out)
+        return normalize_rows(out)
 
 
 # -- factory ----------------------------------------------------------------------------

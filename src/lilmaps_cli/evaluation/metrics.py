@@ -37,9 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets.store import Dataset, normalize_rows
+from ..datasets.store import Dataset
 from ..errors import InputFormatError, LilmapsError
 from ..maps import SemanticMap, load_map
+from ..vectors import normalize_rows
 
 UNMAPPED = -1
 

@@ -18,15 +18,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..vectors import normalize_rows
+
 # Initial scale of the random encodings of new features (Algorithm 1 line "Random(n, m)").
 ENCODING_INIT_STD = 1.0
 
 
 def _unit_rows(x: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """Rows scaled to unit length, float32 (cosines to ~1e-7, far below any useful tau)."""
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x.detach())
-    t = t.to(device="cpu", dtype=torch.float32)
-    return t / t.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    """Rows scaled to unit length (:func:`~lilmaps_cli.vectors.normalize_rows`) as a float32
+    CPU tensor (cosines to ~1e-7, far below any useful tau)."""
+    a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else x
+    return torch.from_numpy(normalize_rows(a))
 
 
 #: rows per block of the cosine matrices (a 4096 x 4096 block is 64 MB)
