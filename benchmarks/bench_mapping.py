@@ -92,7 +92,7 @@ def decoder_steps_per_s(dim_emb: np.ndarray, repeats: int = 3) -> dict[str, floa
 
     from lilmaps_cli.config import DecoderConfig
     from lilmaps_cli.mapping.adaptive import AdaptiveMemory, optimize
-    from lilmaps_cli.mapping.decoder import make_decoder
+    from lilmaps_cli.mapping.decoders.common import make_decoder
 
     gen = torch.Generator().manual_seed(0)
     dec = make_decoder(DecoderConfig(), 16, dim_emb.shape[1], gen)

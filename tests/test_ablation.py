@@ -467,7 +467,7 @@ def test_eval_rejects_wrong_combinations(eval_app, args: list[str], message: str
 def test_eval_one_map_prints_and_writes_json(eval_app, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from lilmaps_cli.baselines import build_baseline
+    from lilmaps_cli.baselines.build import build_baseline
     from lilmaps_cli.config import BaselineConfig, InputConfig
 
     scene = tiny_scene(tmp_path / "tiny.h5")

@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lilmaps_cli.baselines import build_baseline
+from lilmaps_cli.baselines.build import build_baseline
 from lilmaps_cli.baselines.common import (
     SparseGridMap,
     SparseMeanAccumulator,
+    load_grid_map,
     point_keys,
 )
 from lilmaps_cli.baselines.vlmaps2d import height_filter
@@ -245,12 +246,10 @@ def test_frame_selection_and_errors(tmp_path):
     assert s.frames == 2 and len(m) == W * H  # the ceiling frame was not used
     s = build_baseline("fusion3d", ds, out, _cfg(frame_step=2))
     assert s.frames == 2 and len(load_map(out)) == 2 * W * H  # frames 0 and 2
-    with pytest.raises(ValueError, match="unknown baseline"):
+    with pytest.raises(LilmapsError, match="unknown baseline 'octomap' \\(fusion3d, vlmaps2d\\)"):
         build_baseline("octomap", ds, out, _cfg())
     with pytest.raises(InputFormatError, match="expected 'vlmaps2d'"):
-        from lilmaps_cli.baselines.vlmaps2d import load_vlmaps2d_map
-
-        load_vlmaps2d_map(out)
+        load_grid_map(out, "vlmaps2d")
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
 
 

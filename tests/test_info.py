@@ -9,7 +9,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from lilmaps_cli.baselines import build_baseline
+from lilmaps_cli.baselines.build import build_baseline
 from lilmaps_cli.commands.info import info_command
 from lilmaps_cli.commands.query import query_command
 from lilmaps_cli.config import BaselineConfig, InputConfig

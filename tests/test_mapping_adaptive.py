@@ -15,7 +15,7 @@ from lilmaps_cli.mapping.adaptive import (
     unique_features,
     unknown_mask,
 )
-from lilmaps_cli.mapping.decoder import make_decoder
+from lilmaps_cli.mapping.decoders.common import make_decoder
 
 TAU = 0.02
 

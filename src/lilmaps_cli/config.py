@@ -16,7 +16,6 @@ import tomllib
 
 InputVariant = Literal["gt", "sem", "encoder"]
 UpdateRule = Literal["ema", "ema-printed", "mean", "none"]
-DecoderKind = Literal["full", "simple"]
 
 
 @dataclass
@@ -35,7 +34,7 @@ class OctreeConfig:
 
 @dataclass
 class DecoderConfig:
-    kind: DecoderKind = "full"
+    kind: str = "full"  # a name in lilmaps_cli.mapping.decoders.DECODERS
     f_size: int = 512  # L
     hidden_size: int = 64  # width of FC1 (full) / hidden layers (simple)
     simple_feature_size: int = 96  # m for the simple decoder (paper Table 2)

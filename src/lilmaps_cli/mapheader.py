@@ -19,6 +19,7 @@ import numpy as np
 from .fileio import open_h5
 
 MAP_FORMAT = "lilmaps-map"
+LILMAPS_KIND = "lilmaps"  # the kind of a LiLMaps map; baselines use their registry names
 
 
 @dataclass

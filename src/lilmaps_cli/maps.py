@@ -12,8 +12,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .baselines import BASELINES
 from .errors import InputFormatError
-from .mapheader import MapHeader, map_kind
+from .mapheader import LILMAPS_KIND, MapHeader, map_kind
+from .registry import load_ref
 
 
 @runtime_checkable
@@ -42,18 +44,19 @@ class SemanticMap(Protocol):
 
 
 def load_map(path: str | Path, device: str = "cpu") -> SemanticMap:
-    """Open any map file (LiLMaps or a baseline) behind the :class:`SemanticMap` interface."""
+    """Open any map file (LiLMaps or a registered baseline) behind the
+    :class:`SemanticMap` interface."""
     kind = map_kind(path)
-    if kind == "lilmaps":
+    if kind == LILMAPS_KIND:
         from .mapping.mapfile import load_lilmaps_map
 
         return load_lilmaps_map(path, device=device)
-    if kind == "fusion3d":
-        from .baselines.fusion3d import load_fusion3d_map
+    if kind in BASELINES:
+        return load_ref(BASELINES.get(kind).load)(path, kind)
+    raise InputFormatError(f"unknown map kind {kind!r} ({', '.join(map_kinds())})", path=path,
+                           field="kind")
 
-        return load_fusion3d_map(path)
-    if kind == "vlmaps2d":
-        from .baselines.vlmaps2d import load_vlmaps2d_map
 
-        return load_vlmaps2d_map(path)
-    raise InputFormatError(f"unknown map kind {kind!r}", path=path, field="kind")
+def map_kinds() -> tuple[str, ...]:
+    """Every kind :func:`load_map` opens: ``lilmaps`` and the registered baselines."""
+    return (LILMAPS_KIND, *BASELINES.names())

@@ -9,22 +9,13 @@ its int64 key and count (:meth:`SparseGridMap.nbytes`), reported next to the LiL
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from ..config import BaselineConfig
 from ..datasets.store import Dataset
 from ..progress import ProgressCallback
-from .common import FusionRun, SparseGridMap, fuse_frames, load_grid_map
-
-KIND = "fusion3d"
+from .common import FusionRun, fuse_frames
 
 
 def fuse_fusion3d(dataset: Dataset, cfg: BaselineConfig, *, seed: int = 0,
                   on_progress: ProgressCallback | None = None) -> FusionRun:
     """Fuse the chosen frames of ``dataset`` into 3D voxels (no point filter)."""
     return fuse_frames(dataset, cfg, ndim=3, seed=seed, on_progress=on_progress)
-
-
-def load_fusion3d_map(path: str | Path) -> SparseGridMap:
-    """Open a ``fusion3d`` map file behind the SemanticMap interface."""
-    return load_grid_map(path, KIND)

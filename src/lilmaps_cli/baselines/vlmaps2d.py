@@ -20,17 +20,14 @@ observed.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ..config import BaselineConfig
 from ..datasets.store import Dataset, Frame
 from ..encoders.pointcloud import LanguagePointCloud
 from ..progress import ProgressCallback
-from .common import FusionRun, PointFilter, SparseGridMap, fuse_frames, load_grid_map
+from .common import FusionRun, PointFilter, fuse_frames
 
-KIND = "vlmaps2d"
 CEILING_MARGIN = 0.5  # metres above the camera (VLMaps' map builder)
 
 
@@ -59,8 +56,3 @@ def fuse_vlmaps2d(dataset: Dataset, cfg: BaselineConfig, *, seed: int = 0,
     floor_z = floor_height(dataset) if cfg.max_height is not None else None
     return fuse_frames(dataset, cfg, ndim=2, seed=seed,
                        point_filter=height_filter(cfg, floor_z), on_progress=on_progress)
-
-
-def load_vlmaps2d_map(path: str | Path) -> SparseGridMap:
-    """Open a ``vlmaps2d`` map file behind the SemanticMap interface."""
-    return load_grid_map(path, KIND)

@@ -7,12 +7,13 @@ from typing import Any
 
 import typer
 
+from ..encoders.per_pixel import pixel_usages
 from ..errors import LilmapsError
+from ..mapping.decoders import DECODERS
 from .common import guarded, out, progress_task
 
 INPUTS = ("gt", "sem", "encoder")
 UPDATES = ("ema", "ema-printed", "mean", "none")
-DECODERS = ("full", "simple")
 
 
 def _choice(name: str, value: str | None, choices: tuple[str, ...]) -> None:
@@ -51,7 +52,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     o = {k: v for k, v in options.items() if v is not None}
     _choice("--input", o.get("input"), INPUTS)
     _choice("--update", o.get("update"), UPDATES)
-    _choice("--decoder", o.get("decoder"), DECODERS)
+    _choice("--decoder", o.get("decoder"), DECODERS.names())
     _choice("--precision", o.get("precision"), ("fp32", "bf16"))
     if "decoder" in o:
         cfg.decoder.kind = o["decoder"]
@@ -70,7 +71,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     if "leaf_size" in o:
         cfg.octree.leaf_size = o["leaf_size"]
     if "feature_size" in o:  # m of whichever decoder is used
-        if cfg.decoder.kind == "simple":
+        if DECODERS.get(cfg.decoder.kind).own_encoding:
             cfg.decoder.simple_feature_size = o["feature_size"]
         else:
             cfg.octree.feature_size = o["feature_size"]
@@ -140,11 +141,13 @@ def map_command(
     lr_features: float | None = typer.Option(None, help="Adam lr of corner features and F."),
     lr_decoder: float | None = typer.Option(None, help="Adam lr of Algorithm 1."),
     input: str | None = typer.Option(None, "--input", help="gt | sem | encoder (default gt)."),
-    encoder: str | None = typer.Option(None, help="Per-pixel encoder spec for --input encoder."),
+    encoder: str | None = typer.Option(None, help="Per-pixel encoder for --input encoder: "
+                                       f"{pixel_usages()} (default simulated)."),
     pixel_stride: int | None = typer.Option(None, help="Use every n-th pixel (default 2)."),
     update: str | None = typer.Option(None, help="ema | ema-printed | mean | none "
                                       "(default ema)."),
-    decoder: str | None = typer.Option(None, help="full | simple (default full)."),
+    decoder: str | None = typer.Option(None, help=f"{DECODERS.choices(' | ')} "
+                                       "(default full)."),
     decoder_init: str | None = typer.Option(None, help="adaptive | pretrained | MAP.h5 "
                                             "(default adaptive)."),
     device: str | None = typer.Option(None, help="auto | cpu | cuda (default auto)."),

@@ -28,6 +28,7 @@ import numpy as np
 from ..datasets.store import Dataset, Frame
 from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
+from ..options import options_to_config, parse_options
 from .offline import (
     OPENAI_MEAN,
     OPENAI_STD,
@@ -194,3 +195,15 @@ def make_maskclip_encoder(arch: str, weights: str, dataset: Dataset | None,
                            f"--text-encoder openclip:{arch}:{weights} or a table of that model",
                            path=dataset.path)
     return enc
+
+
+def from_spec(rest: str, spec: str, dataset: Dataset | None, seed: int = 0) -> MaskClipEncoder:
+    """``maskclip:ARCH:WEIGHTS[,key=value,...]`` (the keys are :class:`MaskClipConfig`'s
+    fields; ``seed`` is unused: the model is deterministic)."""
+    arch, _, weights_opts = rest.partition(":")
+    weights, _, opts = weights_opts.partition(",")
+    if not arch or not weights:
+        raise LilmapsError(f"encoder {spec!r}: expected maskclip:ARCH:WEIGHTS, "
+                           "e.g. maskclip:ViT-B-16:openai")
+    cfg = options_to_config(MaskClipConfig, parse_options(opts, spec), spec)
+    return make_maskclip_encoder(arch, weights, dataset, cfg)

@@ -2,7 +2,8 @@
 encoder --encoder SPEC``): a frame in, an ``(h, w, D)`` feature grid out at the encoder's
 own resolution, all-zero cells meaning "no feature here".
 
-Specs:
+Specs (the registry :data:`PIXEL_ENCODERS`; adding an encoder is a module with a
+``from_spec(rest, spec, dataset, seed)`` builder and one ``register`` call here):
 
 - ``simulated[:key=value,...]``: an honest simulation of an LSeg-like encoder built from the
   scene's ground truth, for machines without a real model (:mod:`.simulated`, where the
@@ -13,15 +14,16 @@ Specs:
 
 from __future__ import annotations
 
-from typing import Protocol
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
-import numpy as np
-
-from ..datasets.store import Dataset, Frame
 from ..errors import LilmapsError
-from ..options import options_to_config, parse_options
+from ..registry import Ref, Registry, load_ref
 
-PIXEL_SCHEMES = "simulated[:key=value,...], maskclip:ARCH:WEIGHTS"
+if TYPE_CHECKING:  # this module stays light: the CLI reads the registry's names
+    import numpy as np
+
+    from ..datasets.store import Dataset, Frame
 
 
 class PixelEncoder(Protocol):
@@ -33,23 +35,36 @@ class PixelEncoder(Protocol):
         ...
 
 
-def make_pixel_encoder(spec: str, dataset: Dataset, seed: int = 0) -> PixelEncoder:
+@dataclass(frozen=True)
+class PixelEncoderSpec:
+    name: str  # the scheme: what comes before the first ':' of a spec
+    usage: str  # e.g. "maskclip:ARCH:WEIGHTS[,key=value,...]" (help texts, errors)
+    summary: str
+    #: ``build(rest: str, spec: str, dataset: Dataset | None, seed: int) -> PixelEncoder``;
+    #: ``rest`` is the spec after ``"NAME:"``, ``spec`` the whole spec (for messages)
+    build: Ref
+
+
+PIXEL_ENCODERS: Registry[PixelEncoderSpec] = Registry("per-pixel encoder")
+PIXEL_ENCODERS.register(PixelEncoderSpec(
+    "simulated", "simulated[:key=value,...]",
+    "an LSeg-like encoder simulated from the scene's ground truth",
+    build="lilmaps_cli.encoders.simulated:from_spec"))
+PIXEL_ENCODERS.register(PixelEncoderSpec(
+    "maskclip", "maskclip:ARCH:WEIGHTS[,key=value,...]",
+    "dense CLIP features of the RGB image (open_clip ViT)",
+    build="lilmaps_cli.encoders.maskclip:from_spec"))
+
+
+def pixel_usages() -> str:
+    """Every registered spec form, for help texts: ``"simulated[:key=value,...], ..."``."""
+    return ", ".join(e.usage for e in PIXEL_ENCODERS)
+
+
+def make_pixel_encoder(spec: str, dataset: Dataset | None, seed: int = 0) -> PixelEncoder:
     """The per-pixel encoder named by ``spec`` for frames of ``dataset``."""
     spec = spec.strip()
     scheme, _, rest = spec.partition(":")
-    if scheme == "simulated":
-        from .simulated import SimulatedConfig, SimulatedEncoder
-
-        cfg = options_to_config(SimulatedConfig, parse_options(rest, spec), spec)
-        return SimulatedEncoder(dataset, cfg, seed=seed)
-    if scheme == "maskclip":
-        from .maskclip import MaskClipConfig, make_maskclip_encoder
-
-        arch, _, weights_opts = rest.partition(":")
-        weights, _, opts = weights_opts.partition(",")
-        if not arch or not weights:
-            raise LilmapsError(f"encoder {spec!r}: expected maskclip:ARCH:WEIGHTS, "
-                               "e.g. maskclip:ViT-B-16:openai")
-        cfg = options_to_config(MaskClipConfig, parse_options(opts, spec), spec)
-        return make_maskclip_encoder(arch, weights, dataset, cfg)
-    raise LilmapsError(f"unknown per-pixel encoder {spec!r} (expected {PIXEL_SCHEMES})")
+    if scheme not in PIXEL_ENCODERS:
+        raise LilmapsError(f"unknown per-pixel encoder {spec!r} (expected {pixel_usages()})")
+    return load_ref(PIXEL_ENCODERS.get(scheme).build)(rest, spec, dataset, seed)

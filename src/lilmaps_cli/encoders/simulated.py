@@ -79,6 +79,7 @@ from scipy.special import ndtr, ndtri
 
 from ..datasets.store import Dataset, Frame
 from ..errors import InputFormatError, LilmapsError
+from ..options import options_to_config, parse_options
 from ..segments import dominant_neighbour, label_segments, touches_border
 from ..vectors import normalize_rows
 from .text import normalize_label
@@ -434,3 +435,12 @@ class SimulatedEncoder:
 
     def encode(self, frame: Frame) -> np.ndarray:
         return self.features(self.read(frame), frame.index)
+
+
+def from_spec(rest: str, spec: str, dataset: Dataset | None, seed: int = 0
+              ) -> SimulatedEncoder:
+    """``simulated[:key=value,...]`` (the keys are :class:`SimulatedConfig`'s fields)."""
+    if dataset is None:
+        raise LilmapsError(f"encoder {spec!r} simulates from a dataset's ground truth")
+    cfg = options_to_config(SimulatedConfig, parse_options(rest, spec), spec)
+    return SimulatedEncoder(dataset, cfg, seed=seed)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from ..baselines import BASELINES
 from ..config import BaselineConfig, MappingConfig, to_dict
 from ..encoders.text import is_table_spec
 from ..errors import InputFormatError, LilmapsError
@@ -73,7 +74,7 @@ class GridOptions:
     encoder: str | None = None  # per-pixel encoder spec of the ENC input (None: base's)
     inputs: tuple[str, ...] = ("gt", "sem", "encoder")
     updates: tuple[str, ...] = ("none", "ema", "mean")
-    baselines: tuple[str, ...] = ("fusion3d", "vlmaps2d")
+    baselines: tuple[str, ...] = field(default_factory=BASELINES.names)  # every registered
     sweep_inputs: tuple[str, ...] = ("gt", "encoder")
     # Tau-sweep cells off the default tau only count the stored features: no mapping or
     # decoder iterations and no evaluation. The count is exactly the same as with full

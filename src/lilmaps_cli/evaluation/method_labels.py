@@ -4,6 +4,8 @@ baseline registry (:data:`lilmaps_cli.baselines.BASELINES`)."""
 
 from __future__ import annotations
 
+from ..baselines import BASELINES
+
 INPUT_NAMES = {"gt": "GT", "sem": "SEM", "encoder": "ENC"}
 UPDATE_MARKS = {"none": ("*", ""), "ema": ("", ""), "mean": ("", "mean"),
                 "ema-printed": ("", "printed")}
@@ -19,7 +21,7 @@ def lilmaps_label(update: str, variant: str) -> tuple[str, str]:
 
 
 def baseline_label(kind: str, variant: str) -> tuple[str, str]:
-    name = {"fusion3d": "Fusion3D", "vlmaps2d": "VLMaps2D"}[kind]
+    name = BASELINES.get(kind).label
     sub = INPUT_NAMES[variant]
     return f"{name}_{sub}", f"{name}$_\\textrm{{{sub}}}$"
 

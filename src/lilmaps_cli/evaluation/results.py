@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..baselines import BASELINES
 from ..errors import InputFormatError
 from .grid import RowRef
 from .runs import CellResult
@@ -189,7 +190,7 @@ def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef |
     variant = str((cfg.get("inputs") or {}).get("variant", "gt"))
     scene = Path(str(spec.get("scene", "?"))).stem
     inp = INPUT_NAMES.get(variant, variant)
-    if method in ("fusion3d", "vlmaps2d"):
+    if method in BASELINES:
         text, latex = baseline_label(method, variant)
         return RowRef("", scene, text, latex, res.cell_id, text.split("_")[0], inp)
     update = str(cfg.get("update", ""))

@@ -31,10 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from ..baselines import BASELINES
 from ..errors import InputFormatError, LilmapsError
 from ..progress import ProgressCallback
 
-METHODS = ("lilmaps", "fusion3d", "vlmaps2d", "vocab-decoder")
+
+def methods() -> tuple[str, ...]:
+    """What a cell may build: a LiLMaps map, any registered baseline, a vocabulary decoder."""
+    return ("lilmaps", *BASELINES.names(), "vocab-decoder")
 
 
 @dataclass(frozen=True)
@@ -250,8 +254,8 @@ def run_cell(cell: CellSpec, workdir: str | Path, *, on_progress: ProgressCallba
     wall time, frames/s, peak RSS and map bytes."""
     from ..config import BaselineConfig, MappingConfig, from_dict
 
-    if cell.method not in METHODS:
-        raise LilmapsError(f"unknown cell method {cell.method!r} ({', '.join(METHODS)})")
+    if cell.method not in methods():
+        raise LilmapsError(f"unknown cell method {cell.method!r} ({', '.join(methods())})")
     if threads:
         import torch
 
@@ -274,7 +278,7 @@ def run_cell(cell: CellSpec, workdir: str | Path, *, on_progress: ProgressCallba
     elif cell.method == "vocab-decoder":
         summary = build_vocab_decoder(cell, out, on_progress=on_progress)
     else:
-        from ..baselines import build_baseline
+        from ..baselines.build import build_baseline
 
         bcfg = from_dict(BaselineConfig, cell.config)
         summary = build_baseline(cell.method, cell.scene, out, bcfg,

@@ -150,7 +150,7 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     if len(new) == 0:
         return StepResult(0, None)  # no optimisation if no new features
     device = memory.features.device
-    uses_f = bool(getattr(decoder, "uses_f", True))
+    uses_f = bool(decoder.uses_f)  # set from the decoder's spec by make_decoder
     m = memory.encodings.shape[1]
     n_new = len(new)
 

@@ -14,7 +14,7 @@ import torch
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError
 from . import adaptive
-from .decoder import set_trainable
+from .decoders.common import set_trainable
 from .mapfile import MapState
 from .update import update_targets
 

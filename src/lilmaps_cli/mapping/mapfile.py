@@ -38,20 +38,19 @@ from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
 from ..keys import pack_keys, unpack_keys
-from ..mapheader import MapHeader, read_map_header, write_map_header
+from ..mapheader import LILMAPS_KIND, MapHeader, read_map_header, write_map_header
 from .adaptive import AdaptiveMemory
-from .decoder import (
+from .decoders import encoding_size, f_size
+from .decoders.common import (
     Decoder,
     decoder_arrays,
     decoder_nbytes,
-    encoding_size,
     load_decoder_arrays,
     make_decoder,
     set_trainable,
 )
 from .octree import CORNER_OFFSETS, GrowArray, KeyIndex, SparseOctree
 
-MAP_KIND = "lilmaps"
 VERSION = 1
 
 
@@ -89,12 +88,12 @@ class MapState:
         """A fresh, empty map with a freshly initialised decoder (seeded by ``cfg.seed``)."""
         gen = torch.Generator().manual_seed(int(cfg.seed))
         m = encoding_size(cfg.decoder, cfg.octree.feature_size)
-        f_size = cfg.decoder.f_size if cfg.decoder.kind == "full" else 0
+        fsz = f_size(cfg.decoder)
         decoder = make_decoder(cfg.decoder, m, embedding_dim, gen).to(device)
         set_trainable(decoder, False)
         return cls(cfg=cfg, embedding_dim=embedding_dim,
-                   octree=SparseOctree(cfg.octree, m, f_size, device), decoder=decoder,
-                   memory=AdaptiveMemory.empty(embedding_dim, m, f_size, device),
+                   octree=SparseOctree(cfg.octree, m, fsz, device), decoder=decoder,
+                   memory=AdaptiveMemory.empty(embedding_dim, m, fsz, device),
                    counts=GrowArray(), rng=np.random.default_rng(int(cfg.seed)),
                    torch_gen=gen)
 
@@ -220,7 +219,7 @@ def _open_map(path: Path) -> tuple[h5py.File, MapHeader]:
     f = open_h5(path, "map")
     try:
         kind = read_map_header(f, path, validate=False).kind
-        if kind != MAP_KIND:
+        if kind != LILMAPS_KIND:
             raise InputFormatError(f"is a {shown(kind)} map, not a LiLMaps map", path=path,
                                    field="attrs[kind]")
         header = read_map_header(f, path)
@@ -286,7 +285,7 @@ def load_decoder_from_map(path: str | Path, cfg: MappingConfig, embedding_dim: i
         want = {"kind": cfg.decoder.kind,
                 "feature_size": encoding_size(cfg.decoder, cfg.octree.feature_size),
                 "hidden_size": cfg.decoder.hidden_size,
-                "f_size": cfg.decoder.f_size if cfg.decoder.kind == "full" else 0,
+                "f_size": f_size(cfg.decoder),
                 "out_dim": embedding_dim}
         for k, v in want.items():
             have = dg.attrs.get(k)

@@ -48,7 +48,7 @@ from ..datasets.schedule import frame_schedule
 from ..datasets.store import Dataset
 from ..device import resolve_device
 from ..errors import LilmapsError
-from ..mapheader import MapHeader
+from ..mapheader import LILMAPS_KIND, MapHeader
 from ..progress import ProgressCallback, report
 from . import adaptive
 from .frame import map_frame
@@ -105,7 +105,7 @@ def _initial_state(cfg: MappingConfig, ds: Dataset, device: torch.device) -> Map
 
 
 def _header(ds: Dataset, state: MapState) -> MapHeader:
-    return MapHeader(kind="lilmaps", dataset_source=ds.source,
+    return MapHeader(kind=LILMAPS_KIND, dataset_source=ds.source,
                      dataset_path=str(Path(ds.path).resolve()), text_encoder=ds.text_encoder,
                      prompt=ds.prompt, label_names=list(ds.label_names),
                      label_embeddings=ds.label_embeddings, config=to_dict(state.cfg),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ..config import MappingConfig
 from ..errors import LilmapsError
+from .decoders import DECODERS
 from .update import RULES
 
 
@@ -16,8 +17,8 @@ def validate_config(cfg: MappingConfig) -> None:
         (cfg.batch_size >= 1, f"batch size must be >= 1, got {cfg.batch_size}"),
         (cfg.lr_features > 0 and cfg.lr_decoder > 0, "learning rates must be > 0"),
         (cfg.update in RULES, f"unknown update rule {cfg.update!r} ({', '.join(RULES)})"),
-        (cfg.decoder.kind in ("full", "simple"),
-         f"unknown decoder {cfg.decoder.kind!r} (full, simple)"),
+        (cfg.decoder.kind in DECODERS,
+         f"unknown decoder {cfg.decoder.kind!r} ({DECODERS.choices()})"),
         (cfg.octree.feature_size >= 1 and cfg.decoder.simple_feature_size >= 1,
          "feature sizes must be >= 1"),
         (cfg.decoder.f_size >= 1 and cfg.decoder.hidden_size >= 1,

@@ -14,7 +14,9 @@ How to add a rule or a file kind (nothing else changes):
   ``mapfile.py``);
 - a new array or attribute: one :class:`Array` / :class:`Attr` line in the spec; a size
   that must agree with another array's is the same name in both shapes (``"T"``, ``"K"``);
-- a new map kind: one function in :data:`mapfile.MAP_KINDS`;
+- a new map kind: a baseline's rules come from its registry entry
+  (:class:`lilmaps_cli.baselines.BaselineSpec`: the grid rules of its ``ndim``, or its own
+  ``validate``), see :func:`mapfile.kind_rules`;
 - a new file kind: a module here with its :class:`Spec` and a ``validate_<kind>(f, path)``
   that returns ``Checked(f, path, SPEC)`` (plus any cross-checks), re-exported below.
 
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 from .core import Array, Attr, Checked, Spec, shown
 from .dataset import DATASET, validate_dataset
-from .mapfile import MAP_HEADER, MAP_KINDS, validate_map
+from .mapfile import MAP_HEADER, kind_rules, validate_map
 
-__all__ = ["DATASET", "MAP_HEADER", "MAP_KINDS", "Array", "Attr", "Checked", "Spec", "shown",
+__all__ = ["DATASET", "MAP_HEADER", "kind_rules", "Array", "Attr", "Checked", "Spec", "shown",
            "validate_dataset", "validate_map"]

@@ -15,6 +15,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..baselines import BASELINES
+from ..mapheader import LILMAPS_KIND
+from ..registry import load_ref
 from . import rules as r
 from .core import Array, Attr, Checked, Spec
 
@@ -140,9 +143,20 @@ def _grid(ndim: int) -> Callable[[Checked], None]:
     return check
 
 
-#: map kind -> its rules (called after the header is checked)
-MAP_KINDS: dict[str, Callable[[Checked], None]] = {
-    "lilmaps": _lilmaps, "fusion3d": _grid(3), "vlmaps2d": _grid(2)}
+def kind_rules(kind: str) -> Callable[[Checked], None] | None:
+    """The rules of map kind ``kind`` (called after the header is checked): LiLMaps', or a
+    registered baseline's (its spec's ``validate``, else the grid rules of its ``ndim``);
+    None for an unknown kind."""
+    if kind == LILMAPS_KIND:
+        return _lilmaps
+    if kind in BASELINES:
+        spec = BASELINES.get(kind)
+        return load_ref(spec.validate) if spec.validate is not None else _grid(spec.ndim)
+    return None
+
+
+def map_kinds() -> tuple[str, ...]:
+    return (LILMAPS_KIND, *BASELINES.names())
 
 
 def validate_map(f: Any, path: str | Path, *, values: bool = True) -> Checked:
@@ -150,12 +164,14 @@ def validate_map(f: Any, path: str | Path, *, values: bool = True) -> Checked:
     array's values too (each read once, in chunks)."""
     chk = Checked(f, path, MAP_HEADER)
     kind = chk.value("kind")
-    if kind not in MAP_KINDS:
-        chk.fail(f"unknown map kind {kind!r} (known: {', '.join(MAP_KINDS)})",
+    rules = kind_rules(kind)
+    if rules is None:
+        chk.fail(f"unknown map kind {kind!r} (known: {', '.join(map_kinds())})",
                  field="attrs[kind]")
     if chk.dims["K"] == 0:
         chk.fail("the map has no labels", field="labels/names")
-    MAP_KINDS[kind](chk)
+    assert rules is not None
+    rules(chk)
     if values:
         chk.check_values()
     return chk
