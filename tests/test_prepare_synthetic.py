@@ -14,6 +14,8 @@ from typer.testing import CliRunner
 from lilmaps_cli.cli import app
 from lilmaps_cli.config import PrepareOptions
 from lilmaps_cli.datasets import prepare as prep
+from lilmaps_cli.datasets.source_options import VlmapsOptions
+from lilmaps_cli.datasets.sources import parse_source_spec
 from lilmaps_cli.datasets.store import open_dataset
 from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.geometry import is_rigid
@@ -160,14 +162,18 @@ def test_ctrl_c_during_prepare_leaves_no_file(tmp_path, hash_encoder):
 
 
 def test_source_specs():
-    assert prep.parse_source_spec("synthetic") == ("synthetic", None)
-    assert prep.parse_source_spec("synthetic:large-house") == ("synthetic", "large-house")
-    assert prep.parse_source_spec("vlmaps:/data/seq_1") == ("vlmaps", "/data/seq_1")
-    assert prep.parse_source_spec("mesh:a:b.ply") == ("mesh", "a:b.ply")
+    def parsed(spec: str) -> tuple[str, str | None]:
+        entry, arg = parse_source_spec(spec)
+        return entry.name, arg
+
+    assert parsed("synthetic") == ("synthetic", None)
+    assert parsed("synthetic:large-house") == ("synthetic", "large-house")
+    assert parsed("vlmaps:/data/seq_1") == ("vlmaps", "/data/seq_1")
+    assert parsed("mesh:a:b.ply") == ("mesh", "a:b.ply")
     with pytest.raises(LilmapsError, match=r"synthetic\[:NAME\], vlmaps:DIR, scannet:DIR, mesh:PATH"):
-        prep.parse_source_spec("habitat:/x")
+        parse_source_spec("habitat:/x")
     with pytest.raises(LilmapsError, match="needs a path"):
-        prep.parse_source_spec("scannet")
+        parse_source_spec("scannet")
     with pytest.raises(LilmapsError, match="unknown synthetic scene"):
         prep.load_source("synthetic:castle", TINY)
     with pytest.raises(LilmapsError, match="sem-noise"):
@@ -217,17 +223,29 @@ def test_cli_passes_reader_options(tmp_path, monkeypatch):
     monkeypatch.setattr(prep, "prepare_dataset", fake_prepare)
     res = runner.invoke(app, ["prepare", "vlmaps:/data/seq", "-o", str(tmp_path / "v.h5"),
                               "--mesh", "/m/house.ply", "--category-mapping", "/m/cm.tsv",
-                              "--intrinsics", "540,540,540,360", "--label-names", "/m/n.txt",
+                              "--intrinsics", "540,540,540,360", "--source-option",
+                              "semantic_ids=instance", "--source-option", "camera_height=1.2",
                               "--scannet20", "--render", "--hfov", "70", "--prompt", "a {}"])
     assert res.exit_code == 0, res.output
     opts = captured["opts"]
     assert captured["source"] == "vlmaps:/data/seq"
-    assert opts.extra == {"mesh": "/m/house.ply", "category_mapping": "/m/cm.tsv",
-                          "intrinsics": (540.0, 540.0, 540.0, 360.0),
-                          "label_names": "/m/n.txt"}
+    assert opts.source == VlmapsOptions(mesh="/m/house.ply", category_mapping="/m/cm.tsv",
+                                        semantic_ids="instance", camera_height=1.2)
+    assert opts.intrinsics == (540.0, 540.0, 540.0, 360.0)
     assert opts.label_set == "scannet20"  # --scannet20 is --label-set scannet20
     assert opts.render and opts.hfov_deg == 70.0 and opts.prompt == "a {}"
     assert (opts.width, opts.height) == (640, 480) and opts.with_rgb
+    # a reader flag or option the source does not take is a usage error naming it
+    for args, message in [(["--label-names", "/m/n.txt"], "--label-names does not apply to "
+                                                          "vlmaps sources"),
+                          (["--source-option", "y_up=true"], "unknown option(s) ['y_up']"),
+                          (["--source-option", "camera_height=high"], "is not float")]:
+        res = runner.invoke(app, ["prepare", "vlmaps:/data/seq", "-o", str(tmp_path / "w.h5"),
+                                  *args])
+        assert res.exit_code == 2 and message in res.output, res.output
+    res = runner.invoke(app, ["prepare", "synthetic", "-o", str(tmp_path / "s.h5"),
+                              "--mesh", "/m/house.ply"])
+    assert res.exit_code == 2 and "--mesh does not apply to synthetic sources" in res.output
 
 
 def test_gt_region_observed_keeps_exactly_the_points_some_frame_sees(tmp_path, hash_encoder):

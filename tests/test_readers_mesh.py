@@ -21,6 +21,7 @@ from lilmaps_cli.datasets.meshsource import (
     load_mesh_source,
     read_label_names,
 )
+from lilmaps_cli.datasets.source_options import MeshOptions
 from lilmaps_cli.errors import InputFormatError
 from lilmaps_cli.plyio import read_ply, write_ply
 
@@ -172,10 +173,8 @@ def _room(tmp_path, prop="label", where="face", y_up=False):
                                         ("semantic", "vertex"), ("my_ids", "face")])
 def test_mesh_source_labels_and_frames(tmp_path, prop, where):
     p, names = _room(tmp_path, prop, where)
-    extra = {"label_names": str(names)}
-    if prop == "my_ids":
-        extra["label_property"] = "my_ids"
-    opts = PrepareOptions(frames=3, width=32, height=24, density=100.0, extra=extra)
+    mo = MeshOptions(label_names=str(names), label_property="my_ids" if prop == "my_ids" else None)
+    opts = PrepareOptions(frames=3, width=32, height=24, density=100.0, source=mo)
     src = load_mesh_source(p, opts)
     assert src.label_names == ["wall", "floor"]
     assert src.n_frames == 3 and (src.width, src.height) == (32, 24)
@@ -190,8 +189,8 @@ def test_mesh_source_labels_and_frames(tmp_path, prop, where):
 
 def test_y_up_mesh_is_rotated_to_z_up(tmp_path):
     p, names = _room(tmp_path, y_up=True)
-    mesh = load_labelled_mesh_file(p, PrepareOptions(extra={"label_names": str(names),
-                                                            "y_up": True}))
+    mesh = load_labelled_mesh_file(p, PrepareOptions(source=MeshOptions(label_names=str(names),
+                                                                        y_up=True)))
     np.testing.assert_allclose(mesh.bounds(), [[0, 0, 0], [4, 3, 2.5]], atol=1e-6)
     floor = mesh.vertices[mesh.faces[mesh.face_labels == 1]]
     assert np.allclose(floor[..., 2], 0.0, atol=1e-6)
@@ -215,7 +214,7 @@ def test_glb_scene_parts_are_labels(tmp_path):
 
 def _mesh_error(kind: str, tmp_path: Path):
     p, names = _room(tmp_path)
-    extra = {"label_names": str(names)}
+    extra = MeshOptions(label_names=str(names))
     if kind == "unknown label id":
         names.write_text("unlabeled\nwall\n")  # floor (2) not named
         return p, extra, p, "face.label"
@@ -223,9 +222,9 @@ def _mesh_error(kind: str, tmp_path: Path):
         write_ply(p, TRI, np.zeros((0, 3), int), face_properties={"label": np.zeros(0, np.int32)})
         return p, extra, p, "face"
     if kind == "no names file":
-        return p, {}, p, "label_names"
+        return p, MeshOptions(), p, "label_names"
     if kind == "missing names file":
-        return p, {"label_names": str(tmp_path / "nope.txt")}, tmp_path / "nope.txt", \
+        return p, MeshOptions(label_names=str(tmp_path / "nope.txt")), tmp_path / "nope.txt", \
             "label_names"
     if kind == "no label property":
         write_ply(p, TRI, np.array([[0, 1, 2]]))
@@ -246,7 +245,7 @@ def _mesh_error(kind: str, tmp_path: Path):
 def test_mesh_errors_name_file_and_field(tmp_path, kind):
     p, extra, where, field = _mesh_error(kind, tmp_path)
     with pytest.raises(InputFormatError) as info:
-        load_mesh_source(p, PrepareOptions(frames=1, width=16, height=12, extra=extra))
+        load_mesh_source(p, PrepareOptions(frames=1, width=16, height=12, source=extra))
     assert Path(info.value.path) == where, str(info.value)
     assert info.value.field == field, str(info.value)
 

@@ -22,6 +22,7 @@ from lilmaps_cli.config import PrepareOptions
 from lilmaps_cli.datasets import nyu40
 from lilmaps_cli.datasets.meshsource import vertex_to_face_labels
 from lilmaps_cli.datasets.scannet import load_scannet_mesh, load_scannet_source
+from lilmaps_cli.datasets.source_options import ScannetOptions
 from lilmaps_cli.errors import InputFormatError
 from lilmaps_cli.geometry import backproject, look_at
 
@@ -154,7 +155,7 @@ def test_no_frames_needs_render(tmp_path):
 def test_without_rgb_and_without_rendered_semantic(tmp_path):
     root, *_ = write_scene(tmp_path)
     src = load_scannet_source(root, PrepareOptions(with_rgb=False, density=50.0,
-                                                   extra={"render_semantic": False}))
+                                                   source=ScannetOptions(render_semantic=False)))
     assert not src.has_rgb and not src.has_semantic
     fr = next(iter(src.frames()))
     assert fr.rgb is None and fr.semantic is None

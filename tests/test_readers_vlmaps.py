@@ -27,14 +27,14 @@ from fixtures_readers import (
     write_vlmaps_sequence,
 )
 from lilmaps_cli.config import PrepareOptions
+from lilmaps_cli.datasets.source_options import VlmapsOptions
 from lilmaps_cli.datasets.vlmaps import (
     habitat_base_to_camera_poses,
     load_vlmaps_source,
     read_obj2cls,
-    vlmaps_intrinsics,
 )
-from lilmaps_cli.errors import InputFormatError
-from lilmaps_cli.geometry import backproject
+from lilmaps_cli.errors import InputFormatError, LilmapsError
+from lilmaps_cli.geometry import backproject, camera_matrix
 
 # raw category index -> (raw name, mpcat40 index)
 CATEGORIES = {1: ("wall", 1), 2: ("floor", 2), 3: ("ceiling", 17), 4: ("dining table", 5),
@@ -120,8 +120,8 @@ def write_scene(tmp_path: Path, width=96, height=64, layout="master", semantic="
 
 
 def opts_for(mesh, mapping, **kw) -> PrepareOptions:
-    extra = {"mesh": str(mesh), "category_mapping": str(mapping)} | kw.pop("extra", {})
-    return PrepareOptions(density=400.0, extra=extra, **kw)
+    src = VlmapsOptions(mesh=str(mesh), category_mapping=str(mapping), **kw.pop("source", {}))
+    return PrepareOptions(density=400.0, source=src, **kw)
 
 
 @pytest.mark.parametrize("layout,semantic", [("master", "class"), ("demo", "instance")])
@@ -175,13 +175,18 @@ def test_camera_pose_convention_by_hand():
 
 
 def test_default_intrinsics_and_overrides():
-    np.testing.assert_allclose(vlmaps_intrinsics(1080, 720, PrepareOptions()),
+    np.testing.assert_allclose(camera_matrix(1080, 720),
                                [[540, 0, 540], [0, 540, 360], [0, 0, 1]])
-    np.testing.assert_allclose(vlmaps_intrinsics(640, 480, PrepareOptions())[0, 0], 320)
-    k = vlmaps_intrinsics(640, 480, PrepareOptions(hfov_deg=60.0))
+    np.testing.assert_allclose(camera_matrix(640, 480)[0, 0], 320)
+    k = camera_matrix(640, 480, hfov_deg=60.0)
     assert k[0, 0] == pytest.approx(320 / np.tan(np.deg2rad(30)))
-    k = vlmaps_intrinsics(640, 480, PrepareOptions(extra={"intrinsics": "500,510,320.5,240"}))
+    k = camera_matrix(640, 480, intrinsics=(500, 510, 320.5, 240))
     np.testing.assert_allclose(k, [[500, 0, 320.5], [0, 510, 240], [0, 0, 1]])
+    for bad in [(0, 510, 320, 240), (500, 510, 320)]:
+        with pytest.raises(LilmapsError, match="intrinsics must be fx,fy,cx,cy"):
+            camera_matrix(640, 480, intrinsics=bad)
+    with pytest.raises(LilmapsError, match="--hfov must be within 1..179"):
+        camera_matrix(640, 480, hfov_deg=180.0)
 
 
 def test_obj2cls_format(tmp_path):
@@ -335,7 +340,7 @@ def test_master_layout_ignores_obj2cls_unless_asked(tmp_path):
     assert src.extra["semantic_ids"] == "class"
     with pytest.raises(InputFormatError, match="obj2cls"):
         list(load_vlmaps_source(seq, opts_for(mesh, mapping,
-                                              extra={"semantic_ids": "instance"})).frames())
+                                              source={"semantic_ids": "instance"})).frames())
 
 
 def test_habitat_script_fails_clearly_without_habitat(tmp_path, capsys):

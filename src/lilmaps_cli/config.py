@@ -153,4 +153,18 @@ class PrepareOptions:
     # None: the source's own categories; else a built-in label set (matterport21, scannet20,
     # mpcat40, nyu40) or a TSV file that maps them (datasets/label_sets.py)
     label_set: str | None = None
-    extra: dict[str, Any] = field(default_factory=dict)  # source-specific options
+    # fx, fy, cx, cy of the frames (``--intrinsics``); None: square pixels at ``hfov_deg``
+    intrinsics: tuple[float, float, float, float] | None = None
+    # the source's own typed options (datasets/source_options.py, e.g. VlmapsOptions);
+    # None: that source's defaults
+    source: Any = None
+
+    def source_options(self, cls: type[T]) -> T:
+        """``self.source`` as the options dataclass ``cls`` of the reader asking (its
+        defaults when unset)."""
+        if self.source is None:
+            return cls()
+        if not isinstance(self.source, cls):
+            raise TypeError(f"source options are {type(self.source).__name__}, this source "
+                            f"takes {cls.__name__}")
+        return self.source

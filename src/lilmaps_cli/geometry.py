@@ -8,9 +8,29 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import LilmapsError
+
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 """Rotation taking y-up coordinates (Habitat's world, glTF and most mesh tools) to the
 lilmaps world (z up): ``(x, y, z) -> (x, -z, y)``, +90 deg about x."""
+
+
+def camera_matrix(width: int, height: int, hfov_deg: float = 90.0,
+                  intrinsics: tuple[float, float, float, float] | None = None) -> np.ndarray:
+    """The 3x3 camera matrix of frames: ``intrinsics`` (fx, fy, cx, cy) when given, else
+    square pixels at ``hfov_deg`` about the image centre. Impossible values are a one-line
+    :class:`LilmapsError` (``--intrinsics`` / ``--hfov``)."""
+    if intrinsics is None:
+        if not 1.0 <= hfov_deg <= 179.0:
+            raise LilmapsError(f"--hfov must be within 1..179 degrees, got {hfov_deg}",
+                               field="hfov")
+        return intrinsics_from_hfov(width, height, hfov_deg)
+    vals = [float(v) for v in intrinsics]
+    if len(vals) != 4 or not np.all(np.isfinite(vals)) or vals[0] <= 0 or vals[1] <= 0:
+        raise LilmapsError(f"intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {intrinsics}",
+                           field="intrinsics")
+    fx, fy, cx, cy = vals
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def intrinsics_from_hfov(width: int, height: int, hfov_deg: float = 90.0) -> np.ndarray:

@@ -7,6 +7,7 @@ from typing import Any
 
 import typer
 
+from ..datasets.sources import source_usages
 from ..encoders.text import BUILTIN_TABLES
 from ..errors import LilmapsError
 from .common import guarded, out, progress_task
@@ -61,8 +62,8 @@ def _summary_table(summary: Any) -> Any:
 
 @guarded
 def prepare_command(
-    source: str = typer.Argument(..., help="synthetic[:NAME] (apartment, studio, large-house, "
-                                 "random, random-N), vlmaps:DIR, scannet:DIR or mesh:PATH."),
+    source: str = typer.Argument(..., help=f"{source_usages(' or ')}; synthetic NAME: "
+                                 "apartment, studio, large-house, random, random-N."),
     output: Path = typer.Option(..., "-o", "--out", help="Dataset file (.h5) to write."),
     seed: int = typer.Option(0, help="Random seed (trajectory, GT sampling, semantic noise; "
                              "the layout of synthetic:random)."),
@@ -103,21 +104,22 @@ def prepare_command(
              "file of source_name<TAB>target_name lines (empty target = unlabelled)."),
     scannet20: bool = typer.Option(False, "--scannet20", help="Same as --label-set "
                                    "scannet20 (the ScanNet benchmark's 20 classes)."),
+    source_option: list[str] | None = typer.Option(
+        None, "--source-option", metavar="KEY=VALUE",
+        help="An option of the source's reader (repeatable), e.g. y_up=true (mesh), "
+             "semantic_ids=instance (vlmaps), render_semantic=false (scannet), "
+             "camera_height=1.2."),
 ) -> None:
     """Prepare a scene: ground-truth points, RGB-D(-S) frames and label embeddings."""
     from ..config import PrepareOptions
-    from ..datasets.prepare import parse_source_spec, prepare_dataset
+    from ..datasets.prepare import prepare_dataset
+    from ..datasets.sources import parse_source_spec, source_options
 
     width, height = parse_resolution(resolution)
-    extra: dict[str, Any] = {}
-    if mesh is not None:
-        extra["mesh"] = str(mesh)
-    if category_mapping is not None:
-        extra["category_mapping"] = str(category_mapping)
-    if intrinsics is not None:
-        extra["intrinsics"] = parse_intrinsics(intrinsics)
-    if label_names is not None:
-        extra["label_names"] = str(label_names)
+    entry, _ = parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
+    flags = {"mesh": mesh, "category_mapping": category_mapping, "label_names": label_names}
+    src_opts = source_options(entry, {k: None if v is None else str(v) for k, v in flags.items()},
+                              source_option)
     if scannet20:
         if label_set not in (None, "scannet20"):
             raise LilmapsError(f"--scannet20 is --label-set scannet20; it contradicts "
@@ -127,8 +129,9 @@ def prepare_command(
                           text_encoder=text_encoder, prompt=prompt, density=density,
                           sem_noise=sem_noise, sem_segment_noise=sem_segment_noise,
                           render=render, with_rgb=not no_rgb, gt_region=gt_region,
-                          label_set=label_set, extra=extra)
-    parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
+                          label_set=label_set,
+                          intrinsics=None if intrinsics is None else parse_intrinsics(intrinsics),
+                          source=src_opts)
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)
     out.print(_summary_table(summary))

@@ -2,7 +2,7 @@
 
 Labels are integer ids per face or per vertex:
 
-* PLY: a face or vertex property named ``opts.extra["label_property"]`` or the first of
+* PLY: a face or vertex property named by the ``label_property`` option or the first of
   ``label``, ``category_id``, ``class``, ``semantic``, ``semantic_id``, ``label_id``,
   ``object_id`` that exists (face properties win over vertex properties). Vertex labels
   become face labels by majority of the three corners (the first corner's when all differ).
@@ -10,7 +10,7 @@ Labels are integer ids per face or per vertex:
   ``face_attributes`` / ``vertex_attributes``; or, for a scene of several named parts, the
   part (geometry) names themselves are the label names.
 
-The names file (``--label-names``, ``opts.extra["label_names"]``) is one of
+The names file (``--label-names``) is one of
 
 * one name per line: line i (0-based, blank lines count) names id i;
 * ``id name`` per line (whitespace-separated; the name may contain spaces);
@@ -23,8 +23,9 @@ and the names ``void``, ``unlabeled``, ``unlabelled``, ``unknown``, ``none`` mea
 "unlabelled" (-1). An id that the mesh uses but the file does not name is an error.
 Underscores in names become spaces (natural text for the text encoder).
 
-The mesh is taken as z up, metres; ``opts.extra["y_up"]`` rotates a y-up mesh (glTF, most
-game assets) by ``(x, y, z) -> (x, -z, y)``.
+The mesh is taken as z up, metres; the ``y_up`` option (``--source-option y_up=true``)
+rotates a y-up mesh (glTF, most game assets) by ``(x, y, z) -> (x, -z, y)``. The options are
+:class:`~.source_options.MeshOptions`.
 """
 
 from __future__ import annotations
@@ -36,11 +37,12 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import InputFormatError
-from ..geometry import Y_UP_TO_Z_UP
+from ..geometry import Y_UP_TO_Z_UP, camera_matrix
 from ..labels import natural_name
 from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
 from .source import SceneSource
+from .source_options import CAMERA_HEIGHT, MeshOptions
 from .store import Frame
 
 LABEL_PROPERTIES = ("label", "category_id", "class", "semantic", "semantic_id", "label_id",
@@ -164,8 +166,8 @@ def load_labelled_mesh_file(path: str | Path, opts: PrepareOptions) -> LabelledM
     path = Path(path)
     if not path.is_file():
         raise InputFormatError("no such mesh file", path=path)
-    wanted = opts.extra.get("label_property")
-    names_path = opts.extra.get("label_names")
+    mo = opts.source_options(MeshOptions)
+    wanted, names_path = mo.label_property, mo.label_names
     names = read_label_names(names_path) if names_path else None
     colors = None
     if path.suffix.lower() == ".ply":
@@ -200,7 +202,7 @@ def load_labelled_mesh_file(path: str | Path, opts: PrepareOptions) -> LabelledM
     if not label_names:
         raise InputFormatError("no face carries a named label", path=path, field=field)
     vertices = np.asarray(vertices, np.float64)
-    if opts.extra.get("y_up"):
+    if mo.y_up:
         vertices = vertices @ Y_UP_TO_Z_UP.T
     return LabelledMesh(vertices, faces, labels, label_names, colors)
 
@@ -267,13 +269,6 @@ def _load_with_trimesh(path: Path, wanted: str | None):
 
 # -- rendering a trajectory ----------------------------------------------------------------
 
-def render_intrinsics(opts: PrepareOptions) -> np.ndarray:
-    """Camera matrix for rendered frames: ``opts.extra["intrinsics"]`` or ``opts.hfov_deg``."""
-    from .vlmaps import vlmaps_intrinsics
-
-    return vlmaps_intrinsics(opts.width, opts.height, opts)
-
-
 def rendered_frames(mesh: LabelledMesh, poses: np.ndarray, intrinsics: np.ndarray, width: int,
                     height: int, with_rgb: bool) -> Callable[[], Iterator[Frame]]:
     """A ``SceneSource.frames`` callable that ray-casts each pose when asked (lazy)."""
@@ -292,8 +287,8 @@ def rendered_frames(mesh: LabelledMesh, poses: np.ndarray, intrinsics: np.ndarra
     return frames
 
 
-def rendered_source(spec: str, mesh: LabelledMesh, opts: PrepareOptions,
-                    extra: dict) -> SceneSource:
+def rendered_source(spec: str, mesh: LabelledMesh, opts: PrepareOptions, extra: dict,
+                    camera_height: float = CAMERA_HEIGHT) -> SceneSource:
     """A SceneSource of ``mesh`` rendered along ``generate_trajectory`` (GT sampled on it)."""
     from ..scenes.sampling import sample_surface_points
     from ..scenes.trajectory import generate_trajectory
@@ -301,9 +296,9 @@ def rendered_source(spec: str, mesh: LabelledMesh, opts: PrepareOptions,
     n = int(opts.frames) if opts.frames is not None else DEFAULT_RENDER_FRAMES
     if n <= 0:
         raise InputFormatError("--frames must be positive", field="frames")
-    height = float(opts.extra.get("camera_height", 1.5))
+    height = float(camera_height)
     poses = np.asarray(generate_trajectory(mesh, n, opts.seed, camera_height=height), np.float64)
-    intr = render_intrinsics(opts)
+    intr = camera_matrix(opts.width, opts.height, opts.hfov_deg, opts.intrinsics)
     points, labels = sample_surface_points(mesh, opts.density, opts.seed)
     return SceneSource(
         spec=spec, label_names=list(mesh.label_names),
@@ -318,7 +313,8 @@ def load_mesh_source(path: str | Path, opts: PrepareOptions) -> SceneSource:
     """``mesh:PATH``: a labelled mesh + names file, rendered along a generated trajectory."""
     path = Path(path)
     mesh = load_labelled_mesh_file(path, opts)
-    extra = {"reader": "mesh", "mesh": str(path), "y_up": bool(opts.extra.get("y_up", False))}
-    if opts.extra.get("label_names"):
-        extra["label_names"] = str(opts.extra["label_names"])
-    return rendered_source(f"mesh:{path}", mesh, opts, extra)
+    mo = opts.source_options(MeshOptions)
+    extra = {"reader": "mesh", "mesh": str(path), "y_up": bool(mo.y_up)}
+    if mo.label_names:
+        extra["label_names"] = str(mo.label_names)
+    return rendered_source(f"mesh:{path}", mesh, opts, extra, mo.camera_height)

@@ -30,10 +30,8 @@ from ..progress import ProgressCallback, report
 from .label_sets import apply_label_set, load_label_set
 from .observed import frame_observes
 from .source import SceneSource
+from .sources import load_source, parse_source_spec
 from .store import DatasetHeader, DatasetWriter
-
-SCHEMES = ("synthetic", "vlmaps", "scannet", "mesh")
-SPEC_HELP = "synthetic[:NAME], vlmaps:DIR, scannet:DIR, mesh:PATH"
 
 
 @dataclass
@@ -50,42 +48,6 @@ class PrepareSummary:
     embedding_dim: int = 0
     fps: float = 0.0  # frames per second of rendering/reading + writing
     label_set: str = ""  # the label set the categories were mapped onto ("" = none)
-
-
-def parse_source_spec(spec: str) -> tuple[str, str | None]:
-    """``"vlmaps:/data/x"`` -> ``("vlmaps", "/data/x")``; ``"synthetic"`` -> (..., None)."""
-    spec = spec.strip()
-    scheme, sep, arg = spec.partition(":")
-    scheme = scheme.lower()
-    if scheme not in SCHEMES:
-        raise LilmapsError(f"unknown source {spec!r} (expected {SPEC_HELP})")
-    if scheme == "synthetic":
-        return scheme, (arg or None)
-    if not sep or not arg:
-        raise LilmapsError(f"source {scheme!r} needs a path: {scheme}:"
-                           f"{'PATH' if scheme == 'mesh' else 'DIR'}")
-    return scheme, arg
-
-
-def load_source(spec: str, opts: PrepareOptions) -> SceneSource:
-    """The :class:`SceneSource` named by ``spec`` (readers imported on demand)."""
-    scheme, arg = parse_source_spec(spec)
-    if scheme == "synthetic":
-        from .synthetic import load_synthetic_source
-
-        return load_synthetic_source(arg, opts)
-    assert arg is not None
-    if scheme == "vlmaps":
-        from .vlmaps import load_vlmaps_source
-
-        return load_vlmaps_source(Path(arg), opts)
-    if scheme == "scannet":
-        from .scannet import load_scannet_source
-
-        return load_scannet_source(Path(arg), opts)
-    from .meshsource import load_mesh_source
-
-    return load_mesh_source(Path(arg), opts)
 
 
 def make_encoder(spec: str, prompt: str):

@@ -17,8 +17,8 @@ scannet20`` (alias ``--scannet20``) maps them onto the ScanNet benchmark's 20 cl
 (the first corner's when all three differ).
 
 Semantic images of real frames are rendered from the labelled mesh at each pose
-(:class:`~lilmaps_cli.scenes.render.MeshRenderer`) unless ``opts.extra["render_semantic"]``
-is False. Without exported frames, ``opts.render`` (``--render``) renders a generated
+(:class:`~lilmaps_cli.scenes.render.MeshRenderer`) unless the ``render_semantic`` option
+(:class:`~.source_options.ScannetOptions`) is false. Without exported frames, ``opts.render`` (``--render``) renders a generated
 trajectory from the mesh instead.
 """
 
@@ -46,14 +46,16 @@ from .imageio import (
 )
 from .meshsource import rendered_source, vertex_to_face_labels
 from .source import SceneSource
+from .source_options import ScannetOptions
 from .store import Frame
 
 MESH_SUFFIX = "_vh_clean_2.labels.ply"
 
 
 def find_scannet_mesh(root: Path, opts: PrepareOptions) -> Path:
-    if opts.extra.get("mesh"):
-        mesh = Path(opts.extra["mesh"])
+    given = opts.source_options(ScannetOptions).mesh
+    if given:
+        mesh = Path(given)
         if not mesh.is_file():
             raise InputFormatError("no such mesh file", path=mesh, field="mesh")
         return mesh
@@ -127,7 +129,8 @@ def load_scannet_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
             raise InputFormatError("no exported frames (color/, depth/, pose/): export them with "
                                    "ScanNet's SensReader or pass --render to render a "
                                    "trajectory from the mesh", path=root, field="frames")
-        return rendered_source(f"scannet:{root}", mesh, opts, extra)
+        return rendered_source(f"scannet:{root}", mesh, opts, extra,
+                               opts.source_options(ScannetOptions).camera_height)
 
     lists = {"depth": (root / "depth", indexed_files(root / "depth", (".png",), "depth")),
              "pose": (root / "pose", indexed_files(root / "pose", (".txt",), "pose"))}
@@ -168,7 +171,7 @@ def load_scannet_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
             raise InputFormatError(f"depth image size differs from the first frame's "
                                    f"{width}x{height}", path=p, frame=i, field="depth")
     pose_arr = np.stack(poses)
-    render_sem = opts.extra.get("render_semantic", True) is not False
+    render_sem = opts.source_options(ScannetOptions).render_semantic
     with_rgb = colors is not None
 
     def frames() -> Iterator[Frame]:

@@ -22,30 +22,14 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import LilmapsError
-from ..geometry import intrinsics_from_hfov
+from ..geometry import camera_matrix
 from ..scenes.apartment import SyntheticScene, build_apartment
 from ..scenes.presets import PRESET_NAMES
 from .source import SceneSource
+from .source_options import SyntheticOptions
 from .store import Frame
 
 DEFAULT_FRAMES = 300
-CAMERA_HEIGHT = 1.5
-
-
-def camera_matrix(opts: PrepareOptions) -> np.ndarray:
-    """``opts.extra["intrinsics"]`` (fx, fy, cx, cy) if given, else ``opts.hfov_deg``."""
-    given = opts.extra.get("intrinsics")
-    if given is None:
-        if not 1.0 <= opts.hfov_deg <= 179.0:
-            raise LilmapsError(f"--hfov must be within 1..179 degrees, got {opts.hfov_deg}",
-                               field="hfov")
-        return intrinsics_from_hfov(opts.width, opts.height, opts.hfov_deg)
-    vals = [float(v) for v in (given.split(",") if isinstance(given, str) else given)]
-    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
-        raise LilmapsError(f"intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {given}",
-                           field="intrinsics")
-    fx, fy, cx, cy = vals
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def check_options(opts: PrepareOptions) -> None:
@@ -82,8 +66,8 @@ def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource
     check_options(opts)
     scene = synthetic_scene(name, opts.seed)
     n = int(opts.frames) if opts.frames is not None else DEFAULT_FRAMES
-    height = float(opts.extra.get("camera_height", CAMERA_HEIGHT))
-    intr = camera_matrix(opts)
+    height = float(opts.source_options(SyntheticOptions).camera_height)
+    intr = camera_matrix(opts.width, opts.height, opts.hfov_deg, opts.intrinsics)
     poses = generate_trajectory(scene.mesh, n, opts.seed, camera_height=height,
                                 waypoints=np.array([r.viewpoint for r in scene.rooms]),
                                 start=scene.start)

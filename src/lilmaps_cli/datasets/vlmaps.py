@@ -9,9 +9,9 @@ Two layouts are read (frame order = numeric order of the index at the end of eac
   and one pose per file in ``pose/<scene>_<i>.txt``.
 
 Semantic ids are taken as instance ids in the demo layout when ``obj2cls_dict.txt`` exists,
-as mpcat40 class ids otherwise; ``opts.extra["semantic_ids"]`` (``"class"`` / ``"instance"``)
-overrides, ``opts.extra["obj2cls"]`` names another mapping file and
-``opts.extra["semantic"] = False`` ignores the semantic folder.
+as mpcat40 class ids otherwise; the source options (:class:`~.source_options.VlmapsOptions`)
+``semantic_ids`` (``"class"`` / ``"instance"``) override, ``obj2cls`` names another mapping
+file and ``semantic=false`` ignores the semantic folder.
 
 A pose is ``px py pz qx qy qz qw`` (16 numbers = a row-major 4x4 also accepted): the agent
 BASE in Habitat's world (y up, -z forward, x right), the camera ``camera_height`` (1.5 m)
@@ -34,7 +34,7 @@ So ``T_world_cam = H @ T_hab_base @ Translate(0, h, 0) @ diag(1, -1, -1, 1)`` wi
 
 Intrinsics: square pixels, principal point at the image centre, 90 deg horizontal FOV
 (VLMaps' ``cam_calib_mat`` for 1080x720: fx = fy = 540, cx = 540, cy = 360); ``--hfov`` or
-``--intrinsics fx,fy,cx,cy`` (``opts.extra["intrinsics"]``) override.
+``--intrinsics fx,fy,cx,cy`` (``opts.intrinsics``) override.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import InputFormatError
-from ..geometry import Y_UP_TO_Z_UP, intrinsics_from_hfov, is_rigid
+from ..geometry import Y_UP_TO_Z_UP, camera_matrix, is_rigid
 from .imageio import (
     check_depth,
     check_same_indices,
@@ -60,6 +60,7 @@ from .imageio import (
 )
 from .matterport import N_MPCAT40, MatterportMesh, load_house_segmentation
 from .source import SceneSource
+from .source_options import CAMERA_HEIGHT, VlmapsOptions
 from .store import Frame
 
 HABITAT_TO_WORLD = Y_UP_TO_Z_UP
@@ -68,7 +69,6 @@ HABITAT_TO_WORLD = Y_UP_TO_Z_UP
 HABITAT_CAMERA_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 """Rotation from the OpenCV camera axes to the Habitat camera axes (its own inverse)."""
 
-CAMERA_HEIGHT = 1.5
 QUATERNION_NORM_TOL = 1e-3
 
 
@@ -106,20 +106,6 @@ def pose_vectors_to_matrices(rows: np.ndarray) -> np.ndarray:
     out[:, :3, :3] = quaternion_to_matrix(rows[:, 3:7])
     out[:, :3, 3] = rows[:, :3]
     return out
-
-
-def vlmaps_intrinsics(width: int, height: int, opts: PrepareOptions) -> np.ndarray:
-    """Camera matrix of a VLMaps sequence: ``opts.extra["intrinsics"]`` (fx, fy, cx, cy) if
-    given, else square pixels at ``opts.hfov_deg`` (default 90 deg) about the image centre."""
-    given = opts.extra.get("intrinsics")
-    if given is not None:
-        vals = [float(v) for v in (given.split(",") if isinstance(given, str) else given)]
-        if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
-            raise InputFormatError(f"intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {given}",
-                                   field="intrinsics")
-        fx, fy, cx, cy = vals
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return intrinsics_from_hfov(width, height, opts.hfov_deg)
 
 
 # -- the folder ----------------------------------------------------------------------------
@@ -217,7 +203,8 @@ def scan_vlmaps_dir(root: str | Path, opts: PrepareOptions) -> VlmapsSequence:
     if with_rgb:
         lists["rgb"] = (root / "rgb", indexed_files(root / "rgb", (".png", ".jpg", ".jpeg"),
                                                     "rgb"))
-    has_sem = (root / "semantic").is_dir() and opts.extra.get("semantic", True) is not False
+    vo = opts.source_options(VlmapsOptions)
+    has_sem = (root / "semantic").is_dir() and vo.semantic
     if has_sem:
         lists["semantic"] = (root / "semantic",
                              indexed_files(root / "semantic", (".npy",), "semantic"))
@@ -235,7 +222,7 @@ def scan_vlmaps_dir(root: str | Path, opts: PrepareOptions) -> VlmapsSequence:
     def pick(key: str) -> list[Path] | None:
         return [p for _, p in lists[key][1][:n]] if key in lists else None
 
-    rot = opts.extra.get("rot_type")
+    rot = vo.rot_type
     if layout == "master":
         pose_path = root / "poses.txt"
         lines = [ln.split() for ln in pose_path.read_text().splitlines() if ln.strip()]
@@ -260,12 +247,11 @@ def scan_vlmaps_dir(root: str | Path, opts: PrepareOptions) -> VlmapsSequence:
         scene = stem.rsplit("_", 1)[0] if "_" in stem else root.name.split("_")[0]
 
     obj2cls = None
-    sem_ids = opts.extra.get("semantic_ids")
+    sem_ids = vo.semantic_ids
     if sem_ids not in (None, "class", "instance"):
         raise InputFormatError(f"semantic_ids must be 'class' or 'instance', got {sem_ids!r}",
                                field="semantic_ids")
-    obj_path = (Path(opts.extra["obj2cls"]) if opts.extra.get("obj2cls")
-                else root / "obj2cls_dict.txt")
+    obj_path = Path(vo.obj2cls) if vo.obj2cls else root / "obj2cls_dict.txt"
     instance = sem_ids == "instance" or (sem_ids is None and layout == "demo")
     if has_sem and instance and obj_path.is_file():
         obj2cls = read_obj2cls(obj_path)
@@ -310,8 +296,9 @@ def _size_error(path: Path, frame: int, field: str, w: int, h: int) -> InputForm
 def find_mesh(seq: VlmapsSequence, opts: PrepareOptions) -> tuple[Path, Path]:
     """The house segmentation PLY and ``category_mapping.tsv`` for a sequence."""
     root, scene = seq.root, seq.scene
-    if opts.extra.get("mesh"):
-        mesh = Path(opts.extra["mesh"])
+    vo = opts.source_options(VlmapsOptions)
+    if vo.mesh:
+        mesh = Path(vo.mesh)
         if not mesh.is_file():
             raise InputFormatError("no such mesh file", path=mesh, field="mesh")
     else:
@@ -322,8 +309,8 @@ def find_mesh(seq: VlmapsSequence, opts: PrepareOptions) -> tuple[Path, Path]:
             raise InputFormatError(
                 f"no ground-truth mesh for scene {scene}: pass --mesh "
                 f"<matterport>/{scene}/house_segmentations/{scene}.ply", path=root, field="mesh")
-    if opts.extra.get("category_mapping"):
-        mapping = Path(opts.extra["category_mapping"])
+    if vo.category_mapping:
+        mapping = Path(vo.category_mapping)
         if not mapping.is_file():
             raise InputFormatError("no such category mapping file", path=mapping,
                                    field="category_mapping")
@@ -387,9 +374,9 @@ def load_vlmaps_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
     seq = scan_vlmaps_dir(dir, opts)
     mesh_path, mapping_path = find_mesh(seq, opts)
     gt = load_house_segmentation(mesh_path, mapping_path)
-    camera_height = float(opts.extra.get("camera_height", CAMERA_HEIGHT))
+    camera_height = float(opts.source_options(VlmapsOptions).camera_height)
     poses = habitat_base_to_camera_poses(seq.base_poses, camera_height)
-    intr = vlmaps_intrinsics(seq.width, seq.height, opts)
+    intr = camera_matrix(seq.width, seq.height, opts.hfov_deg, opts.intrinsics)
     points, labels = sample_surface_points(gt.mesh, opts.density, opts.seed)
 
     def frames() -> Iterator[Frame]:
