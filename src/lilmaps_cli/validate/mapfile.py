@@ -17,6 +17,8 @@ from typing import Any
 
 from ..baselines import BASELINES
 from ..mapheader import LILMAPS_KIND
+from ..mapping.decoders import DECODERS, encoding_size
+from ..mapping.decoders import f_size as decoder_f_size
 from ..registry import load_ref
 from . import rules as r
 from .core import Array, Attr, Checked, Spec
@@ -58,9 +60,11 @@ def _lilmaps(chk: Checked) -> None:
     levels = tuple(cfg.octree.levels)
     if not levels:
         chk.fail("the stored config has no octree levels", field="attrs[config]")
-    simple = cfg.decoder.kind == "simple"
-    m = cfg.decoder.simple_feature_size if simple else cfg.octree.feature_size
-    f_size = 0 if simple else cfg.decoder.f_size
+    if cfg.decoder.kind not in DECODERS:
+        chk.fail(f"unknown decoder {cfg.decoder.kind!r} ({DECODERS.choices()})",
+                 field="attrs[config]")
+    m = encoding_size(cfg.decoder, cfg.octree.feature_size)  # as the registry says
+    f_size = decoder_f_size(cfg.decoder)
     fine = max(range(len(levels)), key=lambda i: levels[i])
     coarse = min(range(len(levels)), key=lambda i: levels[i])
     chk.dims.update({"m": m, "L": f_size})
