@@ -99,12 +99,14 @@ class EncoderInput:
         pts, rows, cols = _backproject_frame(frame, self.dataset, self.cfg)
         r = np.minimum((rows * gh) // self.dataset.height, gh - 1)
         c = np.minimum((cols * gw) // self.dataset.width, gw - 1)
-        cell = (r * gw + c).astype(np.int64)
-        palette = feats.reshape(-1, d).astype(np.float32)
+        # the palette holds the cells the frame's pixels use, in cell order (so Algorithm 1
+        # sees its candidates in the same order as with the whole grid)
+        used, cell = np.unique((r * gw + c).astype(np.int64), return_inverse=True)
+        palette = np.asarray(feats.reshape(-1, d)[used], dtype=np.float32)
         norms = np.linalg.norm(palette, axis=1)
         ok = norms[cell] > 1e-8  # cells the encoder left empty carry no feature
         palette = palette / np.maximum(norms, 1e-12)[:, None]
-        return LanguagePointCloud(pts[ok], cell[ok], palette)
+        return LanguagePointCloud(pts[ok], cell[ok].astype(np.int64), palette)
 
 
 def make_input_source(dataset: Dataset, cfg: InputConfig, seed: int = 0) -> InputSource:

@@ -1,6 +1,7 @@
 """Per-pixel vision-language encoders behind one small interface (``lilmaps map --input
 encoder --encoder SPEC``): a frame in, an ``(h, w, D)`` feature grid out at the encoder's
-own resolution, all-zero cells meaning "no feature here".
+own resolution, all-zero cells meaning "no feature here" (the ``encoder`` input variant
+scales the rows to unit length).
 
 Specs (the registry :data:`PIXEL_ENCODERS`; adding an encoder is a module with a
 ``from_spec(rest, spec, dataset, seed)`` builder and one ``register`` call here):
@@ -9,7 +10,9 @@ Specs (the registry :data:`PIXEL_ENCODERS`; adding an encoder is a module with a
   scene's ground truth, for machines without a real model (:mod:`.simulated`, where the
   keys are documented);
 - ``maskclip:ARCH:WEIGHTS[,key=value,...]``: dense CLIP features of the RGB image with an
-  open_clip ViT (:mod:`.maskclip`).
+  open_clip ViT (:mod:`.maskclip`);
+- ``features:PATH``: per-pixel features computed elsewhere, read from a lilmaps features
+  file (:mod:`.features`; ``lilmaps encode`` writes one from the specs above).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ class PixelEncoder(Protocol):
     dim: int
 
     def encode(self, frame: Frame) -> np.ndarray:
-        """(h, w, dim) float32 features of ``frame``; rows are unit length or all zero."""
+        """(h, w, dim) float32 features of ``frame``; all-zero rows carry no feature."""
         ...
 
 
@@ -54,6 +57,10 @@ PIXEL_ENCODERS.register(PixelEncoderSpec(
     "maskclip", "maskclip:ARCH:WEIGHTS[,key=value,...]",
     "dense CLIP features of the RGB image (open_clip ViT)",
     build="lilmaps_cli.encoders.maskclip:from_spec"))
+PIXEL_ENCODERS.register(PixelEncoderSpec(
+    "features", "features:PATH",
+    "per-pixel features computed elsewhere (a lilmaps features file, e.g. `lilmaps encode`)",
+    build="lilmaps_cli.encoders.features:from_spec"))
 
 
 def pixel_usages() -> str:
