@@ -3,6 +3,9 @@
 - ``lint``: ruff over the whole tree.
 - ``tests``: the pytest suite (``nox -s tests -- -k octree`` passes arguments to pytest).
 - ``benchmarks``: the speed and memory benchmarks (JSON + markdown into ``benchmarks/out/``).
+- ``clip`` (not a default session): MaskCLIP end to end on real open_clip ViTs built with
+  random weights (the ``clip``-marked tests); installs torch 2.14.1 + torchvision 0.29.1 +
+  open_clip_torch, several GB (``nox -R -s clip`` reuses the environment).
 
 ``nox -s lint tests`` is the README's test command and what CI runs. Virtual environments are
 reused between runs (``reuse_venv``), so a second run installs nothing new. On a machine
@@ -67,3 +70,18 @@ def benchmarks(session: nox.Session) -> None:
     _install(session)
     for script in ("bench_prepare.py", "bench_mapping.py", "bench_unique.py"):
         session.run("python", f"benchmarks/{script}", *session.posargs)
+
+
+#: the one torch / torchvision pair with which open_clip imports offline here: torchvision
+#: 0.28 (for torch 2.13) is a CUDA build that fails on the CPU torch build with
+#: "operator torchvision::nms does not exist"
+CLIP_STACK = ("torch==2.14.1", "torchvision==0.29.1", "open_clip_torch")
+
+
+@nox.session
+def clip(session: nox.Session) -> None:
+    """The ``clip``-marked tests (MaskCLIP end to end on open_clip ViTs built with random
+    weights). Installs the torch stack above (several GB); reuse the venv with ``nox -R``."""
+    session.install(*CLIP_STACK)
+    session.install("-e", ".", "pytest")
+    session.run("pytest", "-q", "-m", "clip", *session.posargs)

@@ -62,8 +62,10 @@ def check_vit(visual: Any, what: str) -> None:
                            f"(this one lacks {', '.join(missing)}); pick a ViT-* arch")
     if getattr(visual, "attn_pool", None) is not None:
         raise LilmapsError(f"{what}: ViTs with attentional pooling (CoCa) are not supported")
-    if getattr(visual.transformer.resblocks[-1].attn, "in_proj_weight", None) is None:
-        raise LilmapsError(f"{what}: last block has no packed q/k/v projection")
+    attn = visual.transformer.resblocks[-1].attn
+    if (getattr(attn, "in_proj_weight", None) is None
+            and getattr(attn, "v_proj_weight", None) is None):
+        raise LilmapsError(f"{what}: the last block's attention has no value projection")
 
 
 def interpolate_pos_embed(pos: Any, grid: tuple[int, int], new_grid: tuple[int, int]) -> Any:
@@ -90,9 +92,26 @@ def input_size(height: int, width: int, short_side: int, patch: tuple[int, int]
     return int(h), int(w)
 
 
-def dense_clip_features(visual: Any, image: Any) -> Any:
-    """MaskCLIP features of a normalised image batch ``(B, 3, H, W)`` whose sides are
-    multiples of the patch size: ``(B, H/p, W/p, D)`` torch tensor, not yet normalised."""
+def blocks_batch_first(visual: Any) -> bool:
+    """Whether ``visual``'s transformer blocks take ``(B, L, C)`` (else ``(L, B, C)``):
+    the transformer's own ``batch_first`` where it has one (open_clip 2.2x), else that of
+    ``nn.MultiheadAttention`` blocks (older open_clip: sequence-first); open_clip's own
+    ``Attention`` (3.x and later) is always batch-first."""
+    import torch
+
+    flag = getattr(visual.transformer, "batch_first", None)
+    if flag is not None:
+        return bool(flag)
+    attn = visual.transformer.resblocks[0].attn
+    if isinstance(attn, torch.nn.MultiheadAttention):
+        return bool(attn.batch_first)
+    return True
+
+
+def tokens_before_last_block(visual: Any, image: Any) -> tuple[Any, tuple[int, int]]:
+    """The ViT's tokens ``(B, 1 + gh*gw, C)`` (class token first) after every block but the
+    last, for a normalised image batch ``(B, 3, H, W)`` whose sides are multiples of the
+    patch size; and the patch grid ``(gh, gw)``."""
     import torch
 
     patch = _pair(getattr(visual, "patch_size", visual.conv1.kernel_size))
@@ -101,27 +120,52 @@ def dense_clip_features(visual: Any, image: Any) -> Any:
     b, _, h, w = image.shape
     gh, gw = h // patch[0], w // patch[1]
     x = visual.conv1(image.to(visual.conv1.weight.dtype))  # (B, C, gh, gw)
-    x = x.reshape(b, x.shape[1], -1).permute(0, 2, 1)  # (B, gh*gw, C)
+    x = x.reshape(b, x.shape[1], -1).permute(0, 2, 1)  # (B, gh*gw, C), row-major patches
     cls = visual.class_embedding.to(x.dtype).reshape(1, 1, -1).expand(b, 1, -1)
     x = torch.cat([cls, x], dim=1)
     x = x + interpolate_pos_embed(visual.positional_embedding, grid, (gh, gw)).to(x.dtype)
     x = visual.ln_pre(x)
-    blocks = visual.transformer.resblocks
-    batch_first = bool(getattr(visual.transformer, "batch_first", False))
+    batch_first = blocks_batch_first(visual)
     if not batch_first:
-        x = x.transpose(0, 1)  # open_clip versions whose blocks run sequence-first
-    for blk in blocks[:-1]:
+        x = x.transpose(0, 1)
+    for blk in visual.transformer.resblocks[:-1]:
         x = blk(x)
     if not batch_first:
         x = x.transpose(0, 1)
-    last = blocks[-1]
-    attn = last.attn
-    c = x.shape[-1]
-    y = last.ln_1(x)
-    v = torch.nn.functional.linear(y, attn.in_proj_weight[2 * c:],
-                                   None if attn.in_proj_bias is None
-                                   else attn.in_proj_bias[2 * c:])
-    v = attn.out_proj(v)
+    return x, (gh, gw)
+
+
+def _value_path(attn: Any, y: Any) -> Any:
+    """The last block's attention with the query-key weighting skipped: each token's value
+    projection, per-head scale and inner norm where the attention has them, output
+    projection."""
+    import torch.nn.functional as F
+
+    c = y.shape[-1]
+    weight = attn.in_proj_weight[2 * c:] if getattr(attn, "in_proj_weight", None) is not None \
+        else attn.v_proj_weight
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[2 * c:]
+    v = F.linear(y, weight, bias)
+    head_scale = getattr(attn, "head_scale", None)
+    if head_scale is not None:
+        heads = int(attn.num_heads)
+        b, n, _ = v.shape
+        v = (v.reshape(b, n, heads, c // heads) * head_scale.reshape(1, 1, heads, 1)
+             ).reshape(b, n, c)
+    inner = getattr(attn, "ln_inner", None)
+    if inner is not None:
+        v = inner(v)
+    return attn.out_proj(v)
+
+
+def dense_clip_features(visual: Any, image: Any) -> Any:
+    """MaskCLIP features of a normalised image batch ``(B, 3, H, W)`` whose sides are
+    multiples of the patch size: ``(B, H/p, W/p, D)`` torch tensor, not yet normalised;
+    feature ``[b, i, j]`` belongs to the patch of rows ``i*p..(i+1)*p`` and columns
+    ``j*p..(j+1)*p`` of the input."""
+    x, (gh, gw) = tokens_before_last_block(visual, image)
+    last = visual.transformer.resblocks[-1]
+    v = _value_path(last.attn, last.ln_1(x))
     for post in ("ln_attn", "ls_1"):  # what the block applies to its attention output
         if hasattr(last, post):
             v = getattr(last, post)(v)
@@ -129,7 +173,7 @@ def dense_clip_features(visual: Any, image: Any) -> Any:
     proj = getattr(visual, "proj", None)
     if proj is not None:
         tokens = tokens @ proj
-    return tokens.reshape(b, gh, gw, -1)
+    return tokens.reshape(x.shape[0], gh, gw, -1)
 
 
 class MaskClipEncoder:
@@ -164,16 +208,24 @@ class MaskClipEncoder:
         return (img - self._mean) / self._std
 
     def encode(self, frame: Frame) -> np.ndarray:
+        return self.encode_batch([frame])[0]
+
+    def encode_batch(self, frames: list[Frame]) -> list[np.ndarray]:
+        """Features of several frames of one size in one forward pass (what ``lilmaps
+        encode --batch-size`` uses on a GPU); the same as encoding them one by one."""
         import torch
 
-        if frame.rgb is None:
-            raise InputFormatError("the maskclip encoder needs RGB images; this dataset has "
-                                   "none (prepare it with RGB)", frame=frame.index,
-                                   field="frames/rgb")
+        for frame in frames:
+            if frame.rgb is None:
+                raise InputFormatError("the maskclip encoder needs RGB images; this dataset "
+                                       "has none (prepare it with RGB)", frame=frame.index,
+                                       field="frames/rgb")
         with torch.no_grad():
-            feats = dense_clip_features(self.visual, self.preprocess(frame.rgb))[0]
+            images = torch.cat([self.preprocess(fr.rgb) for fr in frames])
+            feats = dense_clip_features(self.visual, images)
             feats = torch.nn.functional.normalize(feats.float(), dim=-1)
-        return feats.cpu().numpy().astype(np.float32)
+        out = feats.cpu().numpy().astype(np.float32)
+        return [out[i] for i in range(len(frames))]
 
 
 def make_maskclip_encoder(arch: str, weights: str, dataset: Dataset | None,
