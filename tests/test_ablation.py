@@ -75,18 +75,33 @@ def test_grid_rows_and_cells(scene: Path) -> None:
     by_label = {r.label: r.cell_id for r in grid.rows}
     assert by_label["LiLMaps_GT"] == by_label["tau=0.02_GT"]
     assert by_label["LiLMaps_ENC"] == by_label["tau=0.02_ENC"]
-    # 15 quality + 4 decoders + 2 vocabulary decoders + 10 sweep - 2 shared
-    assert len(grid.cells) == 29
+    # 15 quality + 4 decoders + 2 vocabulary decoders + 10 sweep - 2 shared + 1 encoder
+    assert len(grid.cells) == 30
     methods = [c.method for c in grid.cells.values()]
-    assert methods[:2] == ["vocab-decoder", "vocab-decoder"]  # prerequisites first
+    assert methods[:3] == ["encode", "vocab-decoder", "vocab-decoder"]  # prerequisites first
     assert methods.count("fusion3d") == 3 and methods.count("vlmaps2d") == 3
     # the dependent cells require their vocabulary decoders
     vocab_ids = [cid for cid, c in grid.cells.items() if c.method == "vocab-decoder"]
-    deps = [c.requires["decoder_init"] for c in grid.cells.values() if c.requires]
+    deps = [c.requires["decoder_init"] for c in grid.cells.values()
+            if "decoder_init" in c.requires]
     assert deps == vocab_ids
+    # every ENC cell (LiLMaps, baselines, sweep) reads the scene's encoder features, computed
+    # once by the encode cell
+    (enc_row,) = grid.rows_of("encoder")
+    assert enc_row.label == "encoder features [simulated]"
+    encode = grid.cells[enc_row.cell_id]
+    assert encode.method == "encode" and encode.config == {
+        "encoder": "simulated", "frame_step": 1, "max_frames": None, "dtype": "float32",
+        "device": "auto"}
+    enc_cells = {r.cell_id for r in grid.rows if r.input == "ENC"}
+    assert len(enc_cells) == 5 + 5 - 1
+    assert {cid for cid, c in grid.cells.items() if "features" in c.requires} == enc_cells
+    assert {c.requires["features"] for cid, c in grid.cells.items() if cid in enc_cells} == {
+        enc_row.cell_id}
     stages = grid.stages()
     assert len(stages) == 2 and set(stages[1]) == {by_label[
-        "LiLMaps^simple_Pretrained[scannet20]"], by_label["LiLMaps^simple_Pretrained[nuscenes16]"]}
+        "LiLMaps^simple_Pretrained[scannet20]"], by_label["LiLMaps^simple_Pretrained[nuscenes16]"],
+        *enc_cells}
     # configs carry the row's settings
     spec = grid.cells[by_label["LiLMaps*_SEM"]]
     assert spec.config["update"] == "none" and spec.config["inputs"]["variant"] == "sem"
@@ -102,7 +117,7 @@ def test_cell_ids_are_stable_and_follow_the_spec(scene: Path) -> None:
     a = build_grid([scene], GridOptions())
     b = build_grid([scene], GridOptions())
     assert list(a.cells) == list(b.cells)
-    assert all(cid.startswith(("lilmaps-", "fusion3d-", "vlmaps2d-", "vocab-"))
+    assert all(cid.startswith(("lilmaps-", "fusion3d-", "vlmaps2d-", "vocab-", "encode-"))
                for cid in a.cells)
     assert "lilmaps-sem-none-full-adaptive-tau0.02-" in " ".join(a.cells)
     # another seed or another dataset state gives other ids
@@ -115,6 +130,50 @@ def test_cell_ids_are_stable_and_follow_the_spec(scene: Path) -> None:
     # the hash covers the spec exactly
     spec = next(iter(a.cells.values()))
     assert cell_id(CellSpec.from_dict(spec.to_dict())) == cell_id(spec)
+
+
+def test_encoder_features_given_as_a_file_are_not_encoded_again(scene: Path) -> None:
+    grid = build_grid([scene], GridOptions(encoder="features:/data/lseg.h5", max_frames=7))
+    assert grid.rows_of("encoder") == []
+    assert not any(c.method == "encode" or c.requires.get("features")
+                   for c in grid.cells.values())
+    enc = grid.cells[next(r.cell_id for r in grid.rows if r.label == "LiLMaps_ENC")]
+    assert enc.config["inputs"]["encoder"] == "features:/data/lseg.h5"
+    # another spec: its encode cell covers the frames the ENC cells map
+    grid = build_grid([scene], GridOptions(encoder="simulated:noise=0", max_frames=7))
+    (row,) = grid.rows_of("encoder")
+    assert grid.cells[row.cell_id].config["encoder"] == "simulated:noise=0"
+    assert grid.cells[row.cell_id].config["max_frames"] == 7
+
+
+def test_enc_cells_from_the_encode_cell_give_the_same_results(tmp_path: Path) -> None:
+    """Real cells: each ENC cell reads the scene's features computed once, and its metrics,
+    map and feature count equal those of the same cell running the encoder itself."""
+    scene = tiny_scene(tmp_path / "tiny.h5")
+    opts = GridOptions(inputs=("encoder",), updates=("ema",), baselines=("fusion3d",),
+                       sweep_inputs=(), decoders=False, map_iters=3, decoder_iters=3)
+    grid = build_grid([scene], opts)
+    assert [c.method for c in grid.cells.values()] == ["encode", "lilmaps", "fusion3d"]
+    out = run_grid(grid, tmp_path / "out", SequentialExecutor(), threads=1)
+    assert out.failed == {}
+    (enc_row,) = grid.rows_of("encoder")
+    assert out.results[enc_row.cell_id].frames == 2
+    for cid, cell in grid.cells.items():
+        if cell.method == "encode":
+            continue
+        cached = out.results[cid]
+        alone = runs.run_cell(CellSpec.from_dict({**cell.to_dict(), "requires": {}}),
+                              tmp_path / "alone", threads=1)
+        a, b = dict(cached.metrics), dict(alone.metrics)
+        # what may differ: the encoder spec in the map's config, the wall time
+        assert a.pop("map_config")["inputs"]["encoder"].startswith("features:")
+        assert b.pop("map_config")["inputs"]["encoder"] == "simulated"
+        sa, sb = a.pop("map_stats", {}), b.pop("map_stats", {})
+        for timing in ("seconds", "fps"):
+            sa.pop(timing, None), sb.pop(timing, None)
+        assert a == b and sa == sb and set(a) >= {"accuracy", "miou", "per_class"}
+        assert cached.map_bytes == alone.map_bytes
+        assert cached.known_features == alone.known_features
 
 
 def test_quick_options_shrink_the_run(scene: Path) -> None:
@@ -181,21 +240,21 @@ def test_run_grid_resumes_without_recomputing(scene: Path, tmp_path: Path,
 
     def counting(cell: CellSpec, workdir: str | Path, **kw: object) -> CellResult:
         calls.append(cell_id(cell))
-        if cell.requires:  # the prerequisite's map exists when a dependant runs
-            assert runs.map_path(workdir, cell.requires["decoder_init"]).exists()
+        for required in cell.requires.values():  # prerequisites' files exist by then
+            assert runs.map_path(workdir, required).exists()
         return fake_result(cell, workdir)
 
     monkeypatch.setattr(runs, "run_cell", counting)
     grid = build_grid([scene], GridOptions())
     out = tmp_path / "out"
     first = run_grid(grid, out, SequentialExecutor())
-    assert sorted(calls) == sorted(grid.cells) and len(calls) == 29
-    assert first.failed == {} and first.skipped == [] and len(first.results) == 29
+    assert sorted(calls) == sorted(grid.cells) and len(calls) == 30
+    assert first.failed == {} and first.skipped == [] and len(first.results) == 30
     stored = json.loads((out / "cells" / f"{calls[0]}.json").read_text())
     assert stored["cell_id"] == calls[0] and stored["spec"] == grid.cells[calls[0]].to_dict()
     calls.clear()
     second = run_grid(build_grid([scene], GridOptions()), out, SequentialExecutor())
-    assert calls == [] and second.computed == [] and len(second.skipped) == 29
+    assert calls == [] and second.computed == [] and len(second.skipped) == 30
     assert {k: v.to_dict() for k, v in second.results.items()} == {
         k: v.to_dict() for k, v in first.results.items()}
 
@@ -204,7 +263,7 @@ def test_failed_cells_are_reported_and_retried(scene: Path, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     grid = build_grid([scene], GridOptions(taus=(0.02,), other_vocabularies=("scannet20",)))
     vocab_id = next(c for c, s in grid.cells.items() if s.method == "vocab-decoder")
-    dependant = next(c for c, s in grid.cells.items() if s.requires)
+    dependant = next(c for c, s in grid.cells.items() if "decoder_init" in s.requires)
     calls: list[str] = []
 
     def flaky(cell: CellSpec, workdir: str | Path, **kw: object) -> CellResult:
@@ -409,8 +468,9 @@ def test_load_results_from_csv_and_from_cells(scene: Path, tmp_path: Path,
     df = load_results(out)
     assert list(df.columns) == list(RESULT_COLUMNS) and len(df) == len(grid.cells)
     assert str(df["miou"].dtype) == "float64" and str(df["known_features"].dtype) == "Int64"
-    # no update rule: 2 baselines x 3 inputs and the vocabulary decoder
-    assert df["update"].tolist().count("") == 7
+    # no update rule: 2 baselines x 3 inputs, the vocabulary decoder, the encoder features
+    assert df["update"].tolist().count("") == 8
+    assert df[df["method"] == "encoder"]["label"].tolist() == ["encoder features [simulated]"]
     quality = df[df["tables"].str.contains("quality")]
     wide = quality.pivot_table(index=["method", "update"], columns="input", values="miou")
     assert wide.shape == (5, 3) and (wide == 0.6).all().all()  # fake_result's mIoU
@@ -543,13 +603,13 @@ def test_eval_ablation_cli_runs_grid_and_resumes(eval_app, scene: Path, tmp_path
     res = CliRunner().invoke(eval_app, args)
     assert res.exit_code == 0, res.output
     text = " ".join(res.output.split())
-    assert "ablation: 21 cells (0 already done)" in text
+    assert "ablation: 22 cells (0 already done)" in text
     assert "Map quality" in text and "Cost per variant" in text
-    assert len(calls) == 21
+    assert len(calls) == 22
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["seed"] == 3 and manifest["options"]["taus"] == [0.02, 0.1]
     assert manifest["options"]["sweep_counts_only"] is True
     calls.clear()
     res = CliRunner().invoke(eval_app, args)
     assert res.exit_code == 0 and calls == []
-    assert "ablation: 21 cells (21 already done)" in " ".join(res.output.split())
+    assert "ablation: 22 cells (22 already done)" in " ".join(res.output.split())

@@ -27,11 +27,11 @@ from lilmaps_cli.datasets.store import (  # noqa: E402
     write_dataset,
 )
 from lilmaps_cli.encoders.features import FeaturesWriter, check_features_file  # noqa: E402
+from lilmaps_cli.encoders.input_variants import make_input_source  # noqa: E402
 from lilmaps_cli.encoders.maskclip import (  # noqa: E402
     MaskClipEncoder,
     tokens_before_last_block,
 )
-from lilmaps_cli.encoders.pixel import make_input_source  # noqa: E402
 from lilmaps_cli.geometry import backproject  # noqa: E402
 
 ARCHS = {"ViT-B-32": 32, "ViT-B-16": 16}

@@ -15,8 +15,8 @@ from lilmaps_cli.config import InputConfig, MappingConfig
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, open_dataset, write_dataset
 from lilmaps_cli.encoders.encode import encode_dataset, spec_with_device
 from lilmaps_cli.encoders.features import FeaturesFile, FeaturesWriter, check_features_file
-from lilmaps_cli.encoders.pixel import make_input_source
-from lilmaps_cli.encoders.pixel_encoders import make_pixel_encoder
+from lilmaps_cli.encoders.input_variants import make_input_source
+from lilmaps_cli.encoders.per_pixel import make_pixel_encoder
 from lilmaps_cli.encoders.simulated import SimulatedEncoder
 from lilmaps_cli.errors import InputFormatError, LilmapsError
 from lilmaps_cli.geometry import backproject
@@ -161,16 +161,17 @@ def test_frames_are_read_one_at_a_time(ds_path: Path, tmp_path: Path, monkeypatc
 # -- checks on open -----------------------------------------------------------------------------
 @pytest.mark.parametrize("case, field, message", [
     ("format", "format", "not a lilmaps features file"),
-    ("version", "version", "unsupported features file version 2"),
-    ("encoder", "encoder", "missing attribute"),
-    ("missing", "features", "missing dataset"),
-    ("ndim", "features", r"expected \(T, h, w, D\)"),
-    ("dtype", "features", "dtype int32, expected float16 or float32"),
-    ("frames", "features", "holds 2 frames, the dataset has 3"),
+    ("version", "attrs[version]", "written by a newer lilmaps"),
+    ("encoder", "encoder", "missing attribute 'encoder'"),
+    ("missing", "features", "missing features file array"),
+    ("ndim", "features", r"expected a \(T, h, w, D\) array"),
+    ("dtype", "features", "expected float values, got int32"),
+    ("float64", "features", "expected float16 or float32 values, got float64"),
+    ("frames", "features", "2 frames, the dataset has 3"),
     ("dim", "features", "features are 5-D, the dataset's label embeddings are 4-D"),
-    ("valid_shape", "valid", r"expected \(3, 3, 2\)"),
-    ("valid_dtype", "valid", "dtype uint8, expected bool"),
-    ("nan", "features", "non-finite value in cell \\(2, 1\\)"),
+    ("valid_shape", "valid", r"2 cell rows \(shape \(3, 2, 3\)\), but features has 3"),
+    ("valid_dtype", "valid", "expected bool values, got float32"),
+    ("nan", "features", r"non-finite feature .* first at index \(2, 1, 0\)"),
 ])
 def test_a_bad_file_is_one_line_naming_file_and_field(ds_path, tmp_path, case, field,
                                                       message) -> None:
@@ -187,6 +188,8 @@ def test_a_bad_file_is_one_line_naming_file_and_field(ds_path, tmp_path, case, f
         f = f[..., 0]
     elif case == "dtype":
         f = f.astype(np.int32)
+    elif case == "float64":
+        f = f.astype(np.float64)
     elif case == "frames":
         f = f[:2]
     elif case == "dim":
@@ -194,7 +197,7 @@ def test_a_bad_file_is_one_line_naming_file_and_field(ds_path, tmp_path, case, f
     elif case == "valid_shape":
         valid = np.ones((T, 2, 3), bool)
     elif case == "valid_dtype":
-        valid = np.ones((T, 3, 2), np.uint8)
+        valid = np.ones((T, 3, 2), np.float32)
     elif case == "nan":
         f[1, 0, 0, 2] = np.inf
         f[1, 2, 1, 0] = np.nan
@@ -372,4 +375,4 @@ def test_encode_command(tmp_path: Path) -> None:
     other = _scene(tmp_path, frames=3, name="other.h5")
     r = runner.invoke(app, ["map", str(other), "-o", str(tmp_path / "m2.h5"), "--input",
                             "encoder", "--encoder", f"features:{out}"])
-    assert r.exit_code == 3 and "holds 2 frames, the dataset has 3" in r.output, r.output
+    assert r.exit_code == 3 and "2 frames, the dataset has 3" in r.output, r.output

@@ -40,7 +40,7 @@ def encode_command(
     t.add_column("value")
     t.add_row("encoder", s.encoder)
     resumed = f" ({s.resumed} from an interrupted run)" if s.resumed else ""
-    t.add_row("frames", f"{s.encoded + s.resumed}{resumed}")
+    t.add_row("frames", f"{s.frames}{resumed}")
     t.add_row("features", f"{s.grid[0]} x {s.grid[1]} x {s.dim} {s.dtype}")
     t.add_row("wall time", f"{s.seconds:.1f} s")
     t.add_row("file", f"{s.path} ({s.file_bytes / 1e6:.1f} MB)")

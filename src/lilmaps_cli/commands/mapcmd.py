@@ -181,7 +181,15 @@ def map_command(
     base = _stored_config(output) if resume and output.exists() else None
     cfg = build_config(options, config_path=config, base=base)
     validate_config(cfg)  # fail before the progress bar appears
-    open_dataset(dataset).close()  # likewise for a missing or malformed dataset
+    with open_dataset(dataset) as ds:  # likewise for a missing or malformed dataset
+        spec = cfg.inputs.encoder.strip()
+        if cfg.inputs.variant == "encoder" and spec.startswith("features:"):
+            from ..encoders.features import FeaturesFile
+
+            # and for a features file that does not fit the dataset (its values are
+            # checked when mapping opens it)
+            FeaturesFile(Path(spec.partition(":")[2].strip()).expanduser(), frames=ds.n_frames,
+                         dim=ds.embedding_dim, check_values=False).close()
     if resume:
         check_resume(output, cfg)
     with progress_task("mapping", unit="frames") as on_progress:

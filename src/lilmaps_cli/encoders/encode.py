@@ -33,9 +33,10 @@ ENCODABLE = "simulated[:key=value,...] or maskclip:ARCH:WEIGHTS[,key=value,...]"
 class EncodeSummary:
     path: str
     encoder: str  # the spec
-    frames: int  # frames in the file (T)
+    frames: int  # frames encoded (by this run and an interrupted one)
     encoded: int  # frames encoded by this run
     resumed: int  # frames an interrupted run had already written
+    dataset_frames: int  # T: frames in the file (frames not encoded carry no feature)
     grid: tuple[int, int]  # (h, w)
     dim: int
     dtype: str
@@ -83,7 +84,7 @@ def encode_dataset(dataset_path: str | Path, spec: str, out_path: str | Path, *,
     """Encode the frames ``frames`` (default: all) of a prepared dataset with the per-pixel
     encoder ``spec`` into the features file ``out_path`` (module doc)."""
     from ..datasets.store import open_dataset
-    from .pixel_encoders import make_pixel_encoder
+    from .per_pixel import make_pixel_encoder
 
     dataset_path, out_path = Path(dataset_path), Path(out_path)
     scheme = spec.strip().partition(":")[0]
@@ -140,6 +141,7 @@ def encode_dataset(dataset_path: str | Path, spec: str, out_path: str | Path, *,
             close = getattr(encoder, "close", None)
             if close is not None:
                 close()
-    return EncodeSummary(path=str(path), encoder=spec, frames=len(done), encoded=len(todo),
-                         resumed=resumed, grid=grid[:2], dim=grid[2], dtype=str(np.dtype(dtype)),
+    return EncodeSummary(path=str(path), encoder=spec, frames=len(todo_frames),
+                         encoded=len(todo), resumed=resumed, dataset_frames=len(done),
+                         grid=grid[:2], dim=grid[2], dtype=str(np.dtype(dtype)),
                          seconds=time.perf_counter() - t0, file_bytes=path.stat().st_size)

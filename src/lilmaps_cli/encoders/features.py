@@ -15,7 +15,8 @@ zero carries no feature. Non-finite values are allowed only in cells masked inva
 
 :func:`check_features_file` validates a file on open (attributes, shapes, dtypes, frame
 count and dimension against the dataset, finite values frame by frame); every mismatch is
-one :class:`~lilmaps_cli.errors.InputFormatError` line naming the file and the field.
+one :class:`~lilmaps_cli.errors.InputFormatError` line naming the file and the field (the
+rules live with the other file kinds' in :mod:`lilmaps_cli.validate.features`).
 :class:`FeaturesFile` reads one frame at a time, so memory stays at one frame whatever T is.
 """
 
@@ -28,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import InputFormatError, LilmapsError
+from ..validate.features import STORED_DTYPES, VERSION
 
 if TYPE_CHECKING:
     import h5py
@@ -35,8 +37,6 @@ if TYPE_CHECKING:
     from ..datasets.store import Dataset, Frame
 
 FORMAT = "lilmaps-features"
-VERSION = 1
-DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
 
 
 @dataclass(frozen=True)
@@ -57,74 +57,18 @@ def _attr_text(value: Any) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def _shown(value: Any) -> str:
-    """An attribute value for a message: ``2``, ``'x'``, ``None`` (not ``np.int64(2)``)."""
-    if isinstance(value, np.generic):
-        value = value.item()
-    return repr(value.decode() if isinstance(value, bytes) else value)
-
-
 def check_features_file(f: h5py.File, path: str | Path, *, frames: int | None = None,
                         dim: int | None = None, check_values: bool = True) -> FeaturesInfo:
     """Validate an open features file against the contract (module doc) and, where given,
-    the dataset's frame count ``frames`` and embedding dimension ``dim``. With
-    ``check_values`` every frame is read once (one at a time) to check that the features are
-    finite wherever they are not masked invalid."""
-    import h5py
+    the dataset's frame count ``frames`` and embedding dimension ``dim``
+    (:func:`lilmaps_cli.validate.validate_features`; with ``check_values`` every frame is
+    read once, one at a time)."""
+    from ..validate import validate_features
 
-    path = Path(path)
-    fmt = f.attrs.get("format")
-    if fmt is None or _attr_text(fmt) != FORMAT:
-        raise InputFormatError(f"not a lilmaps features file (format attribute is {_shown(fmt)}, "
-                               f"expected {FORMAT!r})", path=path, field="format")
-    version = f.attrs.get("version")
-    if version is None or not np.isscalar(version) or int(version) != VERSION:
-        raise InputFormatError(f"unsupported features file version {_shown(version)} (this lilmaps "
-                               f"reads version {VERSION})", path=path, field="version")
-    if "encoder" not in f.attrs:
-        raise InputFormatError("missing attribute (a free-text description of what made the "
-                               "features)", path=path, field="encoder")
-    feats = f.get("features")
-    if not isinstance(feats, h5py.Dataset):
-        raise InputFormatError("missing dataset (T, h, w, D) float16/float32", path=path,
-                               field="features")
-    if feats.ndim != 4:
-        raise InputFormatError(f"has shape {feats.shape}, expected (T, h, w, D)", path=path,
-                               field="features")
-    if feats.dtype not in DTYPES:
-        raise InputFormatError(f"has dtype {feats.dtype}, expected float16 or float32",
-                               path=path, field="features")
-    t, h, w, d = (int(s) for s in feats.shape)
-    if min(h, w, d) < 1:
-        raise InputFormatError(f"has shape {feats.shape}: h, w and D must be >= 1", path=path,
-                               field="features")
-    if frames is not None and t != frames:
-        raise InputFormatError(f"holds {t} frames, the dataset has {frames} (one map per "
-                               "dataset frame, in frame order)", path=path, field="features")
-    if dim is not None and d != dim:
-        raise InputFormatError(f"features are {d}-D, the dataset's label embeddings are "
-                               f"{dim}-D (encode with the matching text encoder)", path=path,
-                               field="features")
-    valid = f.get("valid")
-    if valid is not None:
-        if not isinstance(valid, h5py.Dataset) or tuple(valid.shape) != (t, h, w):
-            shape = getattr(valid, "shape", "a group")
-            raise InputFormatError(f"has shape {shape}, expected {(t, h, w)} like features' "
-                                   "(T, h, w)", path=path, field="valid")
-        if valid.dtype != np.dtype(bool):
-            raise InputFormatError(f"has dtype {valid.dtype}, expected bool", path=path,
-                                   field="valid")
-    if check_values:
-        for i in range(t):
-            ok = np.isfinite(feats[i]).all(axis=-1)
-            if valid is not None:
-                ok |= ~valid[i]
-            if not ok.all():
-                r, c = np.argwhere(~ok)[0]
-                raise InputFormatError(f"non-finite value in cell ({r}, {c}) of a cell not "
-                                       "masked invalid", path=path, frame=i, field="features")
-    return FeaturesInfo(path, _attr_text(f.attrs["encoder"]), t, h, w, d, str(feats.dtype),
-                        valid is not None)
+    chk = validate_features(f, path, frames=frames, dim=dim, check_values=check_values)
+    return FeaturesInfo(Path(path), str(chk.value("encoder")), chk.dims["T"], chk.dims["h"],
+                        chk.dims["w"], chk.dims["D"], str(f["features"].dtype),
+                        chk.has("valid"))
 
 
 class FeaturesFile:
@@ -217,7 +161,7 @@ class FeaturesWriter:
                  dtype: str = "float16", attrs: dict[str, Any] | None = None) -> None:
         import h5py
 
-        if np.dtype(dtype) not in DTYPES:
+        if np.dtype(dtype) not in STORED_DTYPES:
             raise LilmapsError(f"features dtype must be float16 or float32, got {dtype!r}")
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")

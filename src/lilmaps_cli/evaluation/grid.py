@@ -12,6 +12,10 @@ Per scene the grid holds (``build_grid``):
   (the analogue of OpenScene's heads trained on other datasets; a ``vocab-decoder`` cell
   builds that decoder first and the mapping cell loads it frozen).
 - **tau sweep** (the feature-count figure): LiLMaps (ema) on GT and ENC for every tau.
+- **encoder features**: one ``encode`` cell per scene runs the per-pixel encoder once over
+  the frames the ENC cells map and stores its features (float32, so every ENC cell gives
+  exactly the map it gave when it ran the encoder itself); every ENC cell (LiLMaps,
+  baselines, tau sweep) reads them (``features:PATH``) instead of encoding again.
 - **cost**: every cell's wall time, frames/s, peak memory and map bytes.
 
 Cells that coincide (LiLMaps_GT is also the tau sweep's GT cell at the default tau) have the
@@ -59,6 +63,9 @@ BUILTIN_VOCABULARIES: dict[str, tuple[str, ...]] = {
 }
 
 DEFAULT_TAUS = (0.005, 0.01, 0.02, 0.05, 0.1)
+
+#: cells whose output other cells read: a vocabulary decoder, a scene's encoder features
+PREREQUISITES = ("vocab-decoder", "encode")
 
 
 @dataclass
@@ -167,7 +174,7 @@ class Grid:
         first = [cid for cid, c in self.cells.items() if not c.requires]
         second = [cid for cid, c in self.cells.items() if c.requires]
         # prerequisites first inside the first stage, so dependants can start sooner
-        first.sort(key=lambda cid: self.cells[cid].method != "vocab-decoder")
+        first.sort(key=lambda cid: self.cells[cid].method not in PREREQUISITES)
         return [s for s in (first, second) if s]
 
     def rows_of(self, table: str) -> list[RowRef]:
@@ -254,7 +261,8 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                  vocab: dict[str, Any] | None = None, *, evaluate: bool = True,
                  _p: str = path, _s: int = size, _m: int = mtime) -> CellSpec:
             return CellSpec(scene=_p, scene_size=_s, scene_mtime_ns=_m, method=method,
-                            config=to_dict(cfg), requires=dict(requires or {}), vocab=vocab,
+                            config=cfg if isinstance(cfg, dict) else to_dict(cfg),
+                            requires=dict(requires or {}), vocab=vocab,
                             seed=int(opts.seed), evaluate=evaluate)
 
         def usable(variant: str, _name: str = name, _has_sem: bool = has_sem) -> bool:
@@ -265,19 +273,43 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                 return False
             return True
 
+        enc_requires: dict[str, str] | None = None
+
+        def needs(variant: str, _name: str = name) -> dict[str, str]:
+            """What a cell of this input requires: ENC cells read the scene's encoder
+            features, computed once by an ``encode`` cell (none with ``features:PATH``)."""
+            nonlocal enc_requires
+            if variant != "encoder":
+                return {}
+            if enc_requires is None:
+                enc = opts.encoder if opts.encoder is not None else opts.base.inputs.encoder
+                enc_requires = {}
+                if not enc.strip().startswith("features:"):
+                    ecfg = {"encoder": enc.strip(), "frame_step": int(opts.base.frame_step),
+                            "max_frames": opts.max_frames if opts.max_frames is not None
+                            else opts.base.max_frames, "dtype": "float32",
+                            "device": opts.device}
+                    eid = add(spec("encode", ecfg, evaluate=False))
+                    enc_requires = {"features": eid}
+                    label = f"encoder features [{enc.strip().partition(':')[0]}]"
+                    grid.rows.append(RowRef("encoder", _name, label, label, eid, "encoder",
+                                            ""))
+            return dict(enc_requires)
+
         # Table 1: map quality
         for variant in opts.inputs:
             if not usable(variant):
                 continue
             for update in opts.updates:
-                cid = add(spec("lilmaps", opts.mapping_config(variant, update)))
+                cid = add(spec("lilmaps", opts.mapping_config(variant, update),
+                               needs(variant)))
                 text, latex = lilmaps_label(update, variant)
                 grid.rows.append(RowRef("quality", name, text, latex, cid, "LiLMaps",
                                         INPUT_NAMES[variant], update=update,
                                         tau=opts.base.tau, decoder="full",
                                         decoder_init="adaptive"))
             for kind in opts.baselines:
-                cid = add(spec(kind, opts.baseline_config(variant)))
+                cid = add(spec(kind, opts.baseline_config(variant), needs(variant)))
                 text, latex = baseline_label(kind, variant)
                 grid.rows.append(RowRef("quality", name, text, latex, cid,
                                         text.split("_")[0], INPUT_NAMES[variant]))
@@ -310,7 +342,7 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             for tau in opts.taus:
                 sweep = abs(float(tau) - opts.base.tau) > 1e-12
                 cfg = opts.mapping_config(variant, "ema", tau, sweep=sweep)
-                cid = add(spec("lilmaps", cfg,
+                cid = add(spec("lilmaps", cfg, needs(variant),
                                evaluate=not (sweep and opts.sweep_counts_only)))
                 grid.rows.append(RowRef("tau", name, f"tau={tau:g}_{INPUT_NAMES[variant]}",
                                         f"$\\tau={tau:g}$, {INPUT_NAMES[variant]}", cid,
@@ -318,6 +350,6 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                                         tau=float(tau), decoder="full",
                                         decoder_init="adaptive"))
     # prerequisites first
-    order = sorted(grid.cells, key=lambda c: grid.cells[c].method != "vocab-decoder")
+    order = sorted(grid.cells, key=lambda c: grid.cells[c].method not in PREREQUISITES)
     grid.cells = {c: grid.cells[c] for c in order}
     return grid

@@ -202,6 +202,9 @@ def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef |
         label = f"decoder pretraining [{name}]"
         return RowRef("", scene, label, label, res.cell_id, "LiLMaps", inp, decoder=decoder,
                       decoder_init=name)
+    if method == "encode":
+        label = f"encoder features [{str(cfg.get('encoder', '?')).partition(':')[0]}]"
+        return RowRef("", scene, label, label, res.cell_id, "encoder", "")
     if method != "lilmaps":
         return None
     required = (spec.get("requires") or {}).get("decoder_init")

@@ -37,8 +37,9 @@ from ..progress import ProgressCallback
 
 
 def methods() -> tuple[str, ...]:
-    """What a cell may build: a LiLMaps map, any registered baseline, a vocabulary decoder."""
-    return ("lilmaps", *BASELINES.names(), "vocab-decoder")
+    """What a cell may build: a LiLMaps map, any registered baseline, a vocabulary decoder,
+    a scene's encoder features."""
+    return ("lilmaps", *BASELINES.names(), "vocab-decoder", "encode")
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ def _slug(spec: CellSpec) -> str:
     if spec.method == "vocab-decoder":
         name = "".join(c if c.isalnum() else "_" for c in str((spec.vocab or {}).get("name")))
         return f"vocab-{name}"
+    if spec.method == "encode":
+        scheme = str(cfg.get("encoder", "")).partition(":")[0]
+        return f"encode-{''.join(c if c.isalnum() else '_' for c in scheme)}"
     return f"{spec.method}-{variant}"
 
 
@@ -243,6 +247,36 @@ def build_vocab_decoder(spec: CellSpec, out_path: Path,
         return run_mapping(stand_in, out_path, cfg, on_progress=on_progress)
 
 
+def encode_cell(spec: CellSpec, out_path: Path,
+                on_progress: ProgressCallback | None = None) -> Any:
+    """A scene's per-pixel encoder features, computed once for every ENC cell of the grid
+    (``config``: ``encoder``, ``frame_step``, ``max_frames``, ``dtype``, ``device``): the
+    frames those cells map, in a features file they read with ``features:PATH``."""
+    from ..datasets.schedule import frame_schedule
+    from ..datasets.store import open_dataset
+    from ..encoders.encode import encode_dataset
+
+    cfg = spec.config
+    with open_dataset(spec.scene) as ds:
+        n_frames = ds.n_frames
+    frames = frame_schedule(n_frames, frame_step=int(cfg.get("frame_step", 1)),
+                            max_frames=cfg.get("max_frames"))
+    return encode_dataset(spec.scene, str(cfg["encoder"]), out_path, seed=spec.seed,
+                          device=str(cfg.get("device", "auto")), frames=frames,
+                          dtype=str(cfg.get("dtype", "float32")), on_progress=on_progress)
+
+
+def _features_spec(cell: CellSpec, workdir: str | Path, encoder: str) -> str:
+    """``features:PATH`` of the encode cell an ENC cell requires, else ``encoder``."""
+    rid = cell.requires.get("features")
+    if rid is None:
+        return encoder
+    dep = map_path(workdir, rid)
+    if not dep.exists():
+        raise LilmapsError("features file of a required encode cell is missing", path=dep)
+    return f"features:{dep}"
+
+
 def _known_features(summary: Any) -> int | None:
     value = getattr(summary, "known_features", None)
     return None if value is None else int(value)
@@ -274,27 +308,34 @@ def run_cell(cell: CellSpec, workdir: str | Path, *, on_progress: ProgressCallba
             if not dep.exists():
                 raise LilmapsError("decoder map of a required cell is missing", path=dep)
             cfg.decoder_init = str(dep)
+        cfg.inputs.encoder = _features_spec(cell, workdir, cfg.inputs.encoder)
         summary = run_mapping(cell.scene, out, cfg, on_progress=on_progress)
     elif cell.method == "vocab-decoder":
         summary = build_vocab_decoder(cell, out, on_progress=on_progress)
+    elif cell.method == "encode":
+        summary = encode_cell(cell, out, on_progress=on_progress)
     else:
         from ..baselines.build import build_baseline
 
         bcfg = from_dict(BaselineConfig, cell.config)
+        bcfg.inputs.encoder = _features_spec(cell, workdir, bcfg.inputs.encoder)
         summary = build_baseline(cell.method, cell.scene, out, bcfg,
                                  on_progress=on_progress, seed=cell.seed)
     seconds = time.perf_counter() - t0
     metrics: dict[str, Any] | None = None
     t1 = time.perf_counter()
-    from ..maps import load_map
+    if cell.method == "encode":
+        map_bytes = int(out.stat().st_size)  # the features file
+    else:
+        from ..maps import load_map
 
-    semantic_map = load_map(out)
-    map_bytes = int(semantic_map.nbytes())
-    if cell.method != "vocab-decoder" and cell.evaluate:
-        from .metrics import evaluate_map
+        semantic_map = load_map(out)
+        map_bytes = int(semantic_map.nbytes())
+        if cell.method != "vocab-decoder" and cell.evaluate:
+            from .metrics import evaluate_map
 
-        metrics = evaluate_map(semantic_map, cell.scene).to_dict()
-    del semantic_map
+            metrics = evaluate_map(semantic_map, cell.scene).to_dict()
+        del semantic_map
     eval_seconds = time.perf_counter() - t1
     peak, how = _peak_rss_mb(reset_ok)
     frames = int(getattr(summary, "frames", 0) or 0)

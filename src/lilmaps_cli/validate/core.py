@@ -33,7 +33,8 @@ AttrRule = Callable[[Any, "Checked"], "str | None"]
 
 #: what a size name counts, for messages
 DIM_NOUNS = {"T": "frames", "H": "rows", "W": "columns", "K": "labels", "N": "points",
-             "D": "feature dimensions", "M": "entries"}
+             "D": "feature dimensions", "M": "entries", "h": "cell rows",
+             "w": "cell columns"}
 
 DTYPES = ("float", "int", "uint8", "str", "bool")
 
