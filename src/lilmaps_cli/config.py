@@ -62,8 +62,11 @@ class MappingConfig:
     decoder_iters: int = 100  # N_opt
     map_iters: int = 100  # iterations of eq. (1) per frame
     batch_size: int = 384  # points per mapping iteration (>= 1 frame/s on 2 CPU cores)
-    lr_features: float = 1e-2  # corner features and F vectors (eq. 1)
+    lr_features: float = 3e-2  # corner features (and F vectors) in eq. (1); README "Convergence"
     lr_decoder: float = 1e-3  # decoder, new encodings and new F (Algorithm 1)
+    lr_fvectors: float | None = None  # F vectors in eq. (1); None: lr_features
+    encoding_std: float = 1.0  # scale of Algorithm 1's random encodings of new features
+    corner_init: str = "replay"  # new corners: "replay" (mapping/warmstart.py) | "zero"
     update: UpdateRule = "ema"
     decoder_init: str = "adaptive"  # "adaptive" | "pretrained" | path to a MAP.h5
     unique_samples: int = 4096  # features per frame considered by Unique (sampled)

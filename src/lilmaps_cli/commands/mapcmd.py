@@ -54,6 +54,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     _choice("--update", o.get("update"), UPDATES)
     _choice("--decoder", o.get("decoder"), DECODERS.names())
     _choice("--precision", o.get("precision"), ("fp32", "bf16"))
+    _choice("--corner-init", o.get("corner_init"), ("replay", "zero"))
     if "decoder" in o:
         cfg.decoder.kind = o["decoder"]
     simple_fields = {"tau": "tau", "decoder_iters": "decoder_iters", "map_iters": "map_iters",
@@ -62,7 +63,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
                      "decoder_init": "decoder_init", "device": "device", "seed": "seed",
                      "max_frames": "max_frames", "frame_step": "frame_step",
                      "checkpoint_every": "checkpoint_every", "threads": "threads",
-                     "precision": "precision"}
+                     "precision": "precision", "corner_init": "corner_init"}
     for opt, fld in simple_fields.items():
         if opt in o:
             setattr(cfg, fld, o[opt])
@@ -161,6 +162,9 @@ def map_command(
     precision: str | None = typer.Option(None, help="fp32 | bf16: the decoder's arithmetic "
                                          "while mapping (default fp32; bf16 is faster on "
                                          "CPUs with AMX/AVX512-BF16)."),
+    corner_init: str | None = typer.Option(None, help="replay | zero: new corners start at the "
+                                           "replay encoding of the nearest known feature, "
+                                           "or at 0 (default replay)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the map file's last "
                                 "checkpoint (its settings are kept; given options must agree)."),
 ) -> None:
@@ -177,7 +181,7 @@ def map_command(
                    decoder=decoder, decoder_init=decoder_init, device=device, seed=seed,
                    max_frames=max_frames, frame_step=frame_step,
                    checkpoint_every=checkpoint_every, threads=threads,
-                   precision=precision)
+                   precision=precision, corner_init=corner_init)
     base = _stored_config(output) if resume and output.exists() else None
     cfg = build_config(options, config_path=config, base=base)
     validate_config(cfg)  # fail before the progress bar appears

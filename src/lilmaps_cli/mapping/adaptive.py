@@ -125,7 +125,7 @@ def new_features(memory: AdaptiveMemory, in_features: np.ndarray, tau: float) ->
     return uniq[unknown_mask(uniq, memory.features, tau)]
 
 
-def make_adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+def make_adam(params: list[torch.Tensor] | list[dict], lr: float) -> torch.optim.Optimizer:
     """Adam, fused where the build supports it (several times faster on CPU for the
     decoder's ~300k weights; numerically the same algorithm)."""
     try:
@@ -140,7 +140,8 @@ def cosine_loss(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
 
 
 def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.ndarray, *,
-             tau: float, iters: int, lr: float, generator: torch.Generator) -> StepResult:
+             tau: float, iters: int, lr: float, generator: torch.Generator,
+             encoding_std: float = ENCODING_INIT_STD) -> StepResult:
     """Algorithm 1 ``Optimize(inFeatures)``: updates ``decoder`` and ``memory`` in place.
 
     Random numbers (new encodings, first F, the shuffles) come from ``generator`` (CPU), so
@@ -154,7 +155,7 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     m = memory.encodings.shape[1]
     n_new = len(new)
 
-    encodings = (torch.randn((n_new, m), generator=generator) * ENCODING_INIT_STD).to(device)
+    encodings = (torch.randn((n_new, m), generator=generator) * encoding_std).to(device)
     encodings.requires_grad_(True)
     params: list[torch.Tensor] = [encodings]
     if uses_f:

@@ -13,7 +13,7 @@ import torch
 
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError
-from . import adaptive
+from . import adaptive, warmstart
 from .decoders.common import set_trainable
 from .mapfile import MapState
 from .update import update_targets
@@ -138,7 +138,7 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         cands = candidate_features(lpc, cfg.unique_samples, state.rng)
         res = adaptive.optimize(state.decoder, state.memory, cands, tau=cfg.tau,
                                 iters=cfg.decoder_iters, lr=cfg.lr_decoder,
-                                generator=state.torch_gen)
+                                generator=state.torch_gen, encoding_std=cfg.encoding_std)
         new = res.new_features
         if new:
             state.decoder_steps += 1
@@ -146,7 +146,12 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
 
     # 2. allocation (every point) and the frame's sample
     t1 = time.perf_counter()
+    first_new = [len(lv.features) for lv in tree.levels]
     vidx_all, _ = tree.allocate(lpc.points, initial_f(state))
+    if cfg.corner_init == "replay" and len(state.memory):
+        warmstart.init_new_corners(tree, lpc.points, vidx_all, first_new,
+                                   warmstart.point_targets(state.memory, lpc.palette,
+                                                           lpc.index))
     fine_all = vidx_all[:, tree.fine]
     state.counts.append(np.zeros(len(tree.levels[tree.fine].voxels) - len(state.counts),
                                  np.int64))
@@ -179,8 +184,11 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     set_trainable(state.decoder, False)
     corners = tables.corners.requires_grad_(True)
     fv = tables.fvectors
-    params = [corners] + ([fv.requires_grad_(True)] if fv is not None else [])
-    opt = adaptive.make_adam(params, cfg.lr_features)
+    groups = [{"params": [corners], "lr": cfg.lr_features}]
+    if fv is not None:
+        groups.append({"params": [fv.requires_grad_(True)],
+                       "lr": cfg.lr_features if cfg.lr_fvectors is None else cfg.lr_fvectors})
+    opt = adaptive.make_adam(groups, cfg.lr_features)
     bs = min(cfg.batch_size, n_sample)
     last_loss: torch.Tensor | None = None
     for it in range(iters):

@@ -7,7 +7,9 @@ Per frame (:func:`.frame.map_frame`):
    entries its points use; for big palettes those of ``cfg.unique_samples`` random points);
    nothing new -> no decoder step. Skipped when the decoder is frozen (pretrained or loaded);
 3. voxels are allocated on every level where the frame's points fell (new coarse voxels get
-   the mean of the stored F vectors);
+   the mean of the stored F vectors; new corners start so that the frame's points encode to
+   the replay encoding of their nearest known feature, :mod:`.warmstart`, unless
+   ``corner_init="zero"``);
 4. the frame's *sample* is drawn: ``min(N, map_iters * batch_size)`` distinct points in
    random order, consumed batch by batch (each point once when the frame is big enough).
    The measurement update (:mod:`.update`) computes each sampled point's target from its
@@ -15,7 +17,8 @@ Per frame (:func:`.frame.map_frame`):
    computed only on the sample, and only for points whose finest voxel was observed before;
 5. the corner features and F vectors touched by the sample are gathered into small leaf
    tensors, optimised with eq. (1) (negative mean cosine) for ``map_iters`` Adam steps of
-   ``batch_size`` points with the decoder frozen, and scattered back. A fresh Adam per frame
+   ``batch_size`` points with the decoder frozen (lr ``lr_features``, F vectors
+   ``lr_fvectors``), and scattered back. A fresh Adam per frame
    (as in SHINE-style incremental mapping) keeps the cost per frame independent of the map.
 
 Checkpoints (every ``checkpoint_every`` frames and at the end) write the whole state,
@@ -90,7 +93,7 @@ def _initial_state(cfg: MappingConfig, ds: Dataset, device: torch.device) -> Map
         # LiLMaps_pretrained: Algorithm 1 once on the dataset's label embeddings, then frozen
         res = adaptive.optimize(state.decoder, state.memory, ds.label_embeddings, tau=cfg.tau,
                                 iters=cfg.decoder_iters, lr=cfg.lr_decoder,
-                                generator=state.torch_gen)
+                                generator=state.torch_gen, encoding_std=cfg.encoding_std)
         state.decoder_steps += int(res.new_features > 0)
     else:
         path = Path(init)

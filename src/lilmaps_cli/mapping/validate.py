@@ -15,7 +15,11 @@ def validate_config(cfg: MappingConfig) -> None:
         (cfg.decoder_iters >= 0, f"decoder iterations must be >= 0, got {cfg.decoder_iters}"),
         (cfg.map_iters >= 0, f"map iterations must be >= 0, got {cfg.map_iters}"),
         (cfg.batch_size >= 1, f"batch size must be >= 1, got {cfg.batch_size}"),
-        (cfg.lr_features > 0 and cfg.lr_decoder > 0, "learning rates must be > 0"),
+        (cfg.lr_features > 0 and cfg.lr_decoder > 0
+         and (cfg.lr_fvectors is None or cfg.lr_fvectors > 0), "learning rates must be > 0"),
+        (cfg.encoding_std > 0, f"encoding_std must be > 0, got {cfg.encoding_std}"),
+        (cfg.corner_init in ("zero", "replay"),
+         f"corner_init must be zero or replay, got {cfg.corner_init!r}"),
         (cfg.update in RULES, f"unknown update rule {cfg.update!r} ({', '.join(RULES)})"),
         (cfg.decoder.kind in DECODERS,
          f"unknown decoder {cfg.decoder.kind!r} ({DECODERS.choices()})"),
