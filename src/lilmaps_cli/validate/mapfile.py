@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from ..baselines import BASELINES
-from ..mapheader import LILMAPS_KIND
 from ..mapping.decoders import DECODERS, encoding_size
 from ..mapping.decoders import f_size as decoder_f_size
 from ..registry import load_ref
@@ -145,6 +144,10 @@ def _grid(ndim: int) -> Callable[[Checked], None]:
                    rules=(r.finite("cell height"),))))
 
     return check
+
+
+#: mapheader.LILMAPS_KIND, spelled here: mapheader imports this package to validate on read
+LILMAPS_KIND = "lilmaps"
 
 
 def kind_rules(kind: str) -> Callable[[Checked], None] | None:
