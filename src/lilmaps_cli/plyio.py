@@ -60,6 +60,13 @@ class PlyMesh:
                 return cols.astype(np.uint8)
         return None
 
+    def face_colors(self) -> np.ndarray | None:
+        """(F, 3) uint8: the mean of each face's vertex colours, if the vertices have any."""
+        cols = self.vertex_colors()
+        if cols is None:
+            return None
+        return cols[self.faces].astype(np.float32).mean(axis=1).astype(np.uint8)
+
 
 # -- reading ------------------------------------------------------------------------------
 

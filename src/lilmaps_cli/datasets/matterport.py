@@ -131,9 +131,5 @@ def load_house_segmentation(ply_path: str | Path, mapping_path: str | Path) -> M
     if not names:
         raise InputFormatError("no face carries an mpcat40 class (all void/unlabeled)",
                                path=ply_path, field="face.category_id")
-    colors = ply.vertex_colors()
-    face_colors = None
-    if colors is not None:
-        face_colors = colors[ply.faces].astype(np.float32).mean(axis=1).astype(np.uint8)
-    mesh = LabelledMesh(ply.vertices, ply.faces, mp_to_label[face_mp], names, face_colors)
+    mesh = LabelledMesh(ply.vertices, ply.faces, mp_to_label[face_mp], names, ply.face_colors())
     return MatterportMesh(mesh, mp_to_label, face_mp)

@@ -169,7 +169,6 @@ def load_labelled_mesh_file(path: str | Path, opts: PrepareOptions) -> LabelledM
     mo = opts.source_options(MeshOptions)
     wanted, names_path = mo.label_property, mo.label_names
     names = read_label_names(names_path) if names_path else None
-    colors = None
     if path.suffix.lower() == ".ply":
         ply = read_ply(path)
         vertices, faces = ply.vertices, ply.faces
@@ -187,9 +186,7 @@ def load_labelled_mesh_file(path: str | Path, opts: PrepareOptions) -> LabelledM
             field = f"vertex.{key}"
             ids = vertex_to_face_labels(_integer_ids(ply.vertex_properties[key], path, field),
                                         faces)
-        vc = ply.vertex_colors()
-        if vc is not None:
-            colors = vc[faces].astype(np.float32).mean(axis=1).astype(np.uint8)
+        colors = ply.face_colors()
         part_names = None
     else:
         vertices, faces, ids, field, part_names, colors = _load_with_trimesh(path, wanted)

@@ -92,11 +92,7 @@ def load_scannet_mesh(path: Path) -> LabelledMesh:
     if not names:
         raise InputFormatError("no face carries an nyu40 label (all 0 = unannotated)",
                                path=path, field="vertex.label")
-    colors = ply.vertex_colors()
-    face_colors = None
-    if colors is not None:
-        face_colors = colors[ply.faces].astype(np.float32).mean(axis=1).astype(np.uint8)
-    return LabelledMesh(ply.vertices, ply.faces, lut[flab], names, face_colors)
+    return LabelledMesh(ply.vertices, ply.faces, lut[flab], names, ply.face_colors())
 
 
 def _read_intrinsics(path: Path) -> np.ndarray:
