@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from ..encoders.per_pixel import pixel_usages
+from ..encoders.per_pixel import check_pixel_encoder, pixel_usages
 from ..errors import LilmapsError
 from ..mapping.decoders import DECODERS
 from .common import guarded, out, progress_task
@@ -186,14 +186,8 @@ def map_command(
     cfg = build_config(options, config_path=config, base=base)
     validate_config(cfg)  # fail before the progress bar appears
     with open_dataset(dataset) as ds:  # likewise for a missing or malformed dataset
-        spec = cfg.inputs.encoder.strip()
-        if cfg.inputs.variant == "encoder" and spec.startswith("features:"):
-            from ..encoders.features import FeaturesFile
-
-            # and for a features file that does not fit the dataset (its values are
-            # checked when mapping opens it)
-            FeaturesFile(Path(spec.partition(":")[2].strip()).expanduser(), frames=ds.n_frames,
-                         dim=ds.embedding_dim, check_values=False).close()
+        if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it
+            check_pixel_encoder(cfg.inputs.encoder, ds)
     if resume:
         check_resume(output, cfg)
     with progress_task("mapping", unit="frames") as on_progress:

@@ -140,6 +140,16 @@ def from_spec(rest: str, spec: str, dataset: Dataset | None, seed: int = 0
     return FeaturesFileEncoder(Path(rest.strip()).expanduser(), dataset)
 
 
+def check_spec(rest: str, spec: str, dataset: Dataset) -> None:
+    """Before any work: the features file opens and fits ``dataset`` (frames, dimension);
+    its values are checked when mapping reads them."""
+    if not rest.strip():
+        raise LilmapsError(f"encoder {spec!r}: expected features:PATH (a lilmaps features "
+                           "file, e.g. from `lilmaps encode`)")
+    FeaturesFile(Path(rest.strip()).expanduser(), frames=dataset.n_frames,
+                 dim=dataset.embedding_dim, check_values=False).close()
+
+
 # -- writing ------------------------------------------------------------------------------
 
 PARTIAL_FORMAT = "lilmaps-features-partial"

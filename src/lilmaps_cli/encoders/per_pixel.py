@@ -46,6 +46,9 @@ class PixelEncoderSpec:
     #: ``build(rest: str, spec: str, dataset: Dataset | None, seed: int) -> PixelEncoder``;
     #: ``rest`` is the spec after ``"NAME:"``, ``spec`` the whole spec (for messages)
     build: Ref
+    #: ``check(rest, spec, dataset) -> None``: cheap checks run by ``lilmaps map`` before any
+    #: work (None: the spec is checked when the encoder is built)
+    check: Ref | None = None
 
 
 PIXEL_ENCODERS: Registry[PixelEncoderSpec] = Registry("per-pixel encoder")
@@ -60,7 +63,8 @@ PIXEL_ENCODERS.register(PixelEncoderSpec(
 PIXEL_ENCODERS.register(PixelEncoderSpec(
     "features", "features:PATH",
     "per-pixel features computed elsewhere (a lilmaps features file, e.g. `lilmaps encode`)",
-    build="lilmaps_cli.encoders.features:from_spec"))
+    build="lilmaps_cli.encoders.features:from_spec",
+    check="lilmaps_cli.encoders.features:check_spec"))
 
 
 def pixel_usages() -> str:
@@ -68,10 +72,23 @@ def pixel_usages() -> str:
     return ", ".join(e.usage for e in PIXEL_ENCODERS)
 
 
-def make_pixel_encoder(spec: str, dataset: Dataset | None, seed: int = 0) -> PixelEncoder:
-    """The per-pixel encoder named by ``spec`` for frames of ``dataset``."""
+def _entry(spec: str) -> tuple[PixelEncoderSpec, str, str]:
     spec = spec.strip()
     scheme, _, rest = spec.partition(":")
     if scheme not in PIXEL_ENCODERS:
         raise LilmapsError(f"unknown per-pixel encoder {spec!r} (expected {pixel_usages()})")
-    return load_ref(PIXEL_ENCODERS.get(scheme).build)(rest, spec, dataset, seed)
+    return PIXEL_ENCODERS.get(scheme), rest, spec
+
+
+def make_pixel_encoder(spec: str, dataset: Dataset | None, seed: int = 0) -> PixelEncoder:
+    """The per-pixel encoder named by ``spec`` for frames of ``dataset``."""
+    entry, rest, spec = _entry(spec)
+    return load_ref(entry.build)(rest, spec, dataset, seed)
+
+
+def check_pixel_encoder(spec: str, dataset: Dataset) -> None:
+    """Cheap checks of ``spec`` against ``dataset`` before any work (unknown scheme, and
+    the entry's own ``check``)."""
+    entry, rest, spec = _entry(spec)
+    if entry.check is not None:
+        load_ref(entry.check)(rest, spec, dataset)

@@ -403,7 +403,7 @@ class SimulatedEncoder:
                   .standard_normal(self.embeddings.shape, dtype=np.float32) for i in (0, 1))
         g = ((1 - a) * g0 + a * g1) / np.float32(np.hypot(1 - a, a))
         out = self.embeddings + g * np.float32(self.cfg.drift / np.sqrt(self.dim))
-        return out / np.linalg.norm(out, axis=1, keepdims=True)
+        return normalize_rows(out)
 
     def features(self, reading: Reading, frame_index: int) -> np.ndarray:
         """(gh, gw, D) float32 cell features from a reading (step 4)."""
@@ -423,12 +423,12 @@ class SimulatedEncoder:
         total = counts.sum(axis=-1, keepdims=True)
         weights = (counts / np.maximum(total, 1e-300))[occupied].astype(np.float32)
         feats = weights @ self.view_embeddings(frame_index)  # (cells with data, D)
-        feats /= np.maximum(np.linalg.norm(feats, axis=-1, keepdims=True), 1e-12)
+        feats = normalize_rows(feats)
         if cfg.noise > 0:
             rng = np.random.default_rng([self.seed, int(frame_index), 7])
             noise = rng.standard_normal(feats.shape, dtype=np.float32)
             feats += noise * np.float32(cfg.noise / np.sqrt(self.dim))
-            feats /= np.maximum(np.linalg.norm(feats, axis=-1, keepdims=True), 1e-12)
+            feats = normalize_rows(feats)
         out = np.zeros((gh, gw, self.dim), dtype=np.float32)
         out[occupied] = feats
         return out

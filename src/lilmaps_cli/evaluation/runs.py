@@ -34,6 +34,7 @@ import numpy as np
 from ..baselines import BASELINES
 from ..errors import InputFormatError, LilmapsError
 from ..progress import ProgressCallback
+from ..vectors import normalize_rows
 
 
 def methods() -> tuple[str, ...]:
@@ -208,8 +209,7 @@ def load_vocab(spec: CellSpec) -> tuple[list[str], np.ndarray]:
             spec_str, prompt = ds.text_encoder, ds.prompt
         names = [str(x) for x in vocab["labels"]]
         emb = make_text_encoder(spec_str, prompt=prompt).encode(names)
-    emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
-    return names, emb.astype(np.float32)
+    return names, normalize_rows(emb)
 
 
 def build_vocab_decoder(spec: CellSpec, out_path: Path,
