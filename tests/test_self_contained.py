@@ -29,7 +29,9 @@ def test_no_file_of_the_repository_names_the_shared_folder() -> None:
     for top in ("src", "tests", "benchmarks", "data_prep", "docs", ".ci"):
         paths += sorted((REPO / top).rglob("*"))
     for path in paths:
-        if not path.is_file() or {"__pycache__", "out"} & set(path.relative_to(REPO).parts):
+        parts = path.relative_to(REPO).parts
+        if not path.is_file() or {"__pycache__", "out"} & set(parts) \
+                or any(p.endswith(".egg-info") for p in parts):  # pip's build metadata
             continue
         if path.suffix.lower() not in TEXT_SUFFIXES:
             continue
