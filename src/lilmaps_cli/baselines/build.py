@@ -9,8 +9,10 @@ from pathlib import Path
 
 from ..config import BaselineConfig, to_dict
 from ..datasets.store import Dataset
+from ..errors import InputFormatError
 from ..progress import ProgressCallback
 from ..registry import load_ref
+from ..validate.options import check_baseline_config
 from . import BASELINES
 from .common import SparseGridMap, baseline_header, peak_rss_mb
 
@@ -30,8 +32,13 @@ def build_baseline_map(kind: str, dataset: Dataset, cfg: BaselineConfig, *, seed
     """Build a baseline map in memory (no file). ``seed`` seeds the input variant (the
     simulated encoder), as ``MappingConfig.seed`` does for LiLMaps."""
     spec = BASELINES.get(kind)
+    check_baseline_config(cfg)
     run = load_ref(spec.fuse)(dataset, cfg, seed=seed, on_progress=on_progress)
     keys, counts, feats, heights = run.accumulator.finalize()
+    if keys.shape[0] == 0:
+        raise InputFormatError(f"no frame of the {run.frames} used gave a point (every depth "
+                               "pixel 0 or too far, or no label for any): nothing to map",
+                               path=dataset.path, field="frames/depth")
     ndim = spec.ndim
     stats = {"frames": run.frames, "seconds": run.seconds,
              "fps": run.frames / run.seconds if run.seconds > 0 else 0.0,

@@ -19,6 +19,9 @@ from typing import Any
 import typer
 
 from ..errors import LilmapsError
+from ..fileio import check_outputs
+from ..validate.options import integer
+from ..validate.options import seed as opt_seed
 from .common import console, guarded, out
 
 
@@ -108,7 +111,7 @@ def demo_command(
                               ": hours on a CPU."),
     quick: bool = typer.Option(False, "--quick",
                                help="A smaller smoke run (16 frames, 10 iterations)."),
-    jobs: int = typer.Option(2, "--jobs", "-j", min=1,
+    jobs: int = typer.Option(2, "--jobs", "-j",
                              help="Local worker processes (each with cores/jobs threads)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]."),
     seed: int = typer.Option(0, "--seed", help="Seed of the scene and the runs."),
@@ -124,6 +127,9 @@ def demo_command(
     t0 = time.perf_counter()
     if full and quick:
         raise LilmapsError("--full and --quick exclude each other")
+    integer("--jobs", jobs, low=1)
+    opt_seed("--seed", seed)
+    check_outputs({"-o": outdir}, folders=["-o"])
     size = FULL if full else QUICK if quick else REDUCED
     outdir.mkdir(parents=True, exist_ok=True)
     scene = prepare_demo_scene(outdir, size, seed=seed)

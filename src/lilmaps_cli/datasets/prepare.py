@@ -27,6 +27,7 @@ from ..config import PrepareOptions
 from ..errors import InputFormatError, LilmapsError
 from ..labels import natural_name
 from ..progress import ProgressCallback, report
+from ..validate.options import check_prepare_options
 from .label_sets import apply_label_set, load_label_set
 from .observed import frame_observes
 from .source import SceneSource
@@ -79,7 +80,8 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
     """Prepare ``source_spec`` into the dataset file ``out_path`` (atomically)."""
     t0 = time.perf_counter()
     out_path = Path(out_path)
-    parse_source_spec(source_spec)  # bad specs fail before any work
+    parse_source_spec(source_spec)  # bad specs and options fail before any work
+    check_prepare_options(opts)
     label_set = load_label_set(opts.label_set) if opts.label_set is not None else None
     encoder = make_encoder(opts.text_encoder, opts.prompt)
     src = load_source(source_spec, opts)

@@ -4,40 +4,47 @@ from __future__ import annotations
 
 from ..config import MappingConfig
 from ..errors import LilmapsError
+from ..validate.options import check_input_config, check_types, choice, integer, number, seed
 from .decoders import DECODERS
 from .update import RULES
 
 
 def validate_config(cfg: MappingConfig) -> None:
-    """Raise a one-line :class:`LilmapsError` for an impossible configuration."""
-    checks = [
-        (cfg.tau >= 0, f"tau must be >= 0, got {cfg.tau}"),
-        (cfg.decoder_iters >= 0, f"decoder iterations must be >= 0, got {cfg.decoder_iters}"),
-        (cfg.map_iters >= 0, f"map iterations must be >= 0, got {cfg.map_iters}"),
-        (cfg.batch_size >= 1, f"batch size must be >= 1, got {cfg.batch_size}"),
-        (cfg.lr_features > 0 and cfg.lr_decoder > 0
-         and (cfg.lr_fvectors is None or cfg.lr_fvectors > 0), "learning rates must be > 0"),
-        (cfg.encoding_std > 0, f"encoding_std must be > 0, got {cfg.encoding_std}"),
-        (cfg.corner_init in ("zero", "replay"),
-         f"corner_init must be zero or replay, got {cfg.corner_init!r}"),
-        (cfg.update in RULES, f"unknown update rule {cfg.update!r} ({', '.join(RULES)})"),
-        (cfg.decoder.kind in DECODERS,
-         f"unknown decoder {cfg.decoder.kind!r} ({DECODERS.choices()})"),
-        (cfg.octree.feature_size >= 1 and cfg.decoder.simple_feature_size >= 1,
-         "feature sizes must be >= 1"),
-        (cfg.decoder.f_size >= 1 and cfg.decoder.hidden_size >= 1,
-         "F size and hidden size must be >= 1"),
-        (len(cfg.octree.levels) >= 1 and len(set(cfg.octree.levels)) == len(cfg.octree.levels),
-         f"octree levels must be distinct, got {cfg.octree.levels}"),
-        (cfg.octree.leaf_size > 0, f"leaf size must be > 0, got {cfg.octree.leaf_size}"),
-        (cfg.frame_step >= 1, f"frame step must be >= 1, got {cfg.frame_step}"),
-        (cfg.max_frames is None or cfg.max_frames >= 0, "max frames must be >= 0"),
-        (cfg.checkpoint_every >= 0, "checkpoint-every must be >= 0"),
-        (cfg.unique_samples >= 1, "unique_samples must be >= 1"),
-        (cfg.threads >= 0, f"threads must be >= 0, got {cfg.threads}"),
-        (cfg.precision in ("fp32", "bf16"), f"precision must be fp32 or bf16, got "
-                                             f"{cfg.precision!r}"),
-    ]
-    for ok, msg in checks:
-        if not ok:
-            raise LilmapsError(msg)
+    """Raise a one-line :class:`LilmapsError` (exit 2) for an impossible configuration:
+    every field of its type and finite, and in its range (options named as on the
+    command line)."""
+    check_types(cfg)
+    number("--tau", cfg.tau, low=0, high=2, low_open=True)
+    integer("--decoder-iters", cfg.decoder_iters, low=0)
+    integer("--map-iters", cfg.map_iters, low=0)
+    integer("--batch-size", cfg.batch_size, low=1)
+    number("--lr-features", cfg.lr_features, low=0, low_open=True)
+    number("--lr-decoder", cfg.lr_decoder, low=0, low_open=True)
+    number("lr_fvectors", cfg.lr_fvectors, low=0, low_open=True)
+    number("encoding_std", cfg.encoding_std, low=0, low_open=True)
+    choice("--corner-init", cfg.corner_init, ("replay", "zero"))
+    choice("--update", cfg.update, RULES)
+    choice("--decoder", cfg.decoder.kind, DECODERS.names())
+    choice("--precision", cfg.precision, ("fp32", "bf16"))
+    integer("--feature-size", cfg.octree.feature_size, low=1)
+    integer("--feature-size (simple decoder)", cfg.decoder.simple_feature_size, low=1)
+    integer("--f-size", cfg.decoder.f_size, low=1)
+    integer("decoder.hidden_size", cfg.decoder.hidden_size, low=1)
+    levels = tuple(cfg.octree.levels)
+    if not levels:
+        raise LilmapsError("--levels needs at least one level")
+    for lv in levels:
+        integer("--levels", lv, low=0, high=30)
+    if any(b <= a for a, b in zip(levels, levels[1:], strict=False)):
+        raise LilmapsError("--levels must be strictly increasing (finest last), got "
+                           + ",".join(str(v) for v in levels))
+    number("--leaf-size", cfg.octree.leaf_size, low=0, low_open=True)
+    integer("--frame-step", cfg.frame_step, low=1)
+    integer("--max-frames", cfg.max_frames, low=1)
+    integer("--checkpoint-every", cfg.checkpoint_every, low=0)
+    integer("unique_samples", cfg.unique_samples, low=1)
+    integer("--threads", cfg.threads, low=0)
+    seed("--seed", cfg.seed)
+    if not str(cfg.decoder_init).strip():
+        raise LilmapsError("--decoder-init must be adaptive, pretrained or a map file")
+    check_input_config(cfg.inputs)
