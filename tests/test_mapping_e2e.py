@@ -22,6 +22,7 @@ from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.geometry import intrinsics_from_hfov, look_at
 from lilmaps_cli.mapping.mapfile import MapState
 from lilmaps_cli.mapping.mapper import run_mapping
+from lilmaps_cli.mapping.resume import partial_path
 from lilmaps_cli.maps import SemanticMap, load_map
 
 LABELS = ["wall", "floor", "ceiling", "table", "sofa", "cabinet"]
@@ -185,6 +186,7 @@ CHILD = """
 import json, sys
 from lilmaps_cli.config import MappingConfig, from_dict
 from lilmaps_cli.mapping.mapper import run_mapping
+from lilmaps_cli.mapping.resume import partial_path
 cfg = from_dict(MappingConfig, json.loads(sys.argv[3]))
 run_mapping(sys.argv[1], sys.argv[2], cfg,
             on_progress=lambda done, total, stats: print("frame", done, flush=True))
@@ -203,10 +205,15 @@ def test_resume_after_sigkill_matches_uninterrupted(scene, reference, tmp_path):
             break
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    state, _ = MapState.load(out)  # the last checkpoint, intact
+    part = partial_path(out)
+    assert not out.exists()  # checkpoints go to the side file, never to the map's name
+    state, _ = MapState.load(part)  # the last checkpoint, intact
     assert state.frames_done % 2 == 0 and 2 <= state.frames_done < N_FRAMES
+    with pytest.raises(LilmapsError, match="--resume"):  # a fresh run would lose it
+        run_mapping(scene["path"], out, cfg)
     resumed = run_mapping(scene["path"], out, cfg, resume=True)
     assert resumed.resumed_from == state.frames_done
+    assert not part.exists()  # the final rename removed it
     _assert_same_map(out, reference[0])
 
 

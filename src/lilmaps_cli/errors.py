@@ -3,6 +3,11 @@
 Library code raises :class:`LilmapsError` (or a subclass) for bad input: the message is one
 line that names what is wrong and where (file, frame, field). The CLI prints it and exits
 with the error's ``exit_code``; a traceback is shown only with ``--debug``.
+
+Exit codes, the same in every command: 2 bad usage or option value (:class:`LilmapsError`),
+3 bad or missing input file (:class:`InputFormatError`), 4 missing dependency, model or
+device (:class:`DependencyError`), 5 the computation produced a NaN or infinity
+(:class:`NumericalError`), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).
 """
 
 from __future__ import annotations
@@ -37,3 +42,10 @@ class DependencyError(LilmapsError):
     """An optional dependency, model or device is not available here."""
 
     exit_code = 4
+
+
+class NumericalError(LilmapsError):
+    """The computation produced a non-finite value (NaN or inf), e.g. a diverging
+    optimisation: the run stops before anything non-finite is written."""
+
+    exit_code = 5

@@ -8,9 +8,9 @@ from typing import Any
 import typer
 
 from ..encoders.per_pixel import check_pixel_encoder, pixel_usages
-from ..errors import LilmapsError
+from ..errors import InputFormatError, LilmapsError
 from ..mapping.decoders import DECODERS
-from .common import guarded, out, progress_task
+from .common import console, guarded, out, progress_task
 
 INPUTS = ("gt", "sem", "encoder")
 UPDATES = ("ema", "ema-printed", "mean", "none")
@@ -32,6 +32,13 @@ def _parse_levels(text: str) -> tuple[int, ...]:
     return levels
 
 
+def _first_line(e: BaseException) -> str:
+    from ..validate import shown
+
+    lines = str(e).strip().splitlines()
+    return shown(lines[0], 160)[1:-1] if lines else type(e).__name__
+
+
 def build_config(options: dict[str, Any], *, config_path: Path | None = None,
                  base: Any = None) -> Any:
     """A MappingConfig from ``base`` (or the TOML file, or the defaults) with every option
@@ -41,12 +48,17 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     if base is not None:
         cfg = base
     elif config_path is not None:
-        if not config_path.exists():
-            raise LilmapsError("no such config file", path=config_path)
+        if not config_path.is_file():
+            raise InputFormatError("no such config file" if not config_path.exists()
+                                   else "the config is not a file", path=config_path)
         try:
             cfg = load_toml(MappingConfig, config_path)
         except (ValueError, TypeError) as e:
-            raise LilmapsError(f"bad mapping config ({e})", path=config_path) from e
+            raise InputFormatError(f"bad mapping config ({_first_line(e)})",
+                                   path=config_path) from e
+        except OSError as e:
+            raise InputFormatError(f"cannot read the config file ({e.strerror or e})",
+                                   path=config_path) from e
     else:
         cfg = MappingConfig()
     o = {k: v for k, v in options.items() if v is not None}
@@ -85,22 +97,6 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     if "pixel_stride" in o:
         cfg.inputs.pixel_stride = o["pixel_stride"]
     return cfg
-
-
-def _stored_config(path: Path) -> Any:
-    """The MappingConfig stored in an existing map file (for --resume)."""
-    import h5py
-
-    from ..config import MappingConfig, from_dict
-    from ..mapheader import read_map_header
-
-    try:
-        with h5py.File(path, "r") as f:
-            return from_dict(MappingConfig, read_map_header(f, path).config)
-    except OSError as e:
-        raise LilmapsError(f"cannot read the map to resume ({e})", path=path) from e
-    except (ValueError, TypeError) as e:
-        raise LilmapsError(f"the map's stored config is unusable ({e})", path=path) from e
 
 
 def _summary_table(summary: Any) -> Any:
@@ -165,13 +161,18 @@ def map_command(
     corner_init: str | None = typer.Option(None, help="replay | zero: new corners start at the "
                                            "replay encoding of the nearest known feature, "
                                            "or at 0 (default replay)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from the map file's last "
-                                "checkpoint (its settings are kept; given options must agree)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint "
+                                "(MAP.partial, else MAP itself) to the end or a new "
+                                "--max-frames (settings kept; given options must agree)."),
 ) -> None:
     """Build a LiLMaps map frame by frame (Algorithm 1 + octree optimisation)."""
+    from rich.markup import escape
+
+    from ..datasets.schedule import frame_schedule
     from ..datasets.store import open_dataset
+    from ..fileio import check_outputs
     from ..mapping.mapper import run_mapping
-    from ..mapping.resume import check_resume
+    from ..mapping.resume import check_resumable, partial_path, resume_point
     from ..mapping.validate import validate_config
 
     options = dict(tau=tau, levels=levels, leaf_size=leaf_size, feature_size=feature_size,
@@ -182,14 +183,33 @@ def map_command(
                    max_frames=max_frames, frame_step=frame_step,
                    checkpoint_every=checkpoint_every, threads=threads,
                    precision=precision, corner_init=corner_init)
-    base = _stored_config(output) if resume and output.exists() else None
+    point = resume_point(output) if resume else None
+    base = None
+    if point is not None:  # the stored settings; the run goes on to the end (or --max-frames)
+        base = point.config
+        base.max_frames = None
     cfg = build_config(options, config_path=config, base=base)
     validate_config(cfg)  # fail before the progress bar appears
-    with open_dataset(dataset) as ds:  # likewise for a missing or malformed dataset
+    init = cfg.decoder_init if cfg.decoder_init not in ("adaptive", "pretrained") else None
+    if init is not None and not Path(init).is_file():
+        raise InputFormatError("--decoder-init is neither 'adaptive', 'pretrained' nor an "
+                               "existing map file", path=init)
+    check_outputs({"-o": output, "-o's checkpoint": partial_path(output)},
+                  {"the dataset": dataset, "--config": config, "--decoder-init": init})
+    with open_dataset(dataset) as ds:  # a missing or malformed dataset fails here, too
+        n_frames = ds.n_frames
         if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it
             check_pixel_encoder(cfg.inputs.encoder, ds)
-    if resume:
-        check_resume(output, cfg)
+    if point is not None:
+        check_resumable(point.config, cfg, point.path)
+        total = len(frame_schedule(n_frames, cfg.frame_step, cfg.max_frames))
+        if point.frames_done >= total:
+            console.print(f"nothing to resume: {escape(str(point.path))} already holds "
+                          f"{point.frames_done} of {total} frames", highlight=False)
+            return
+        console.print(f"resuming from {escape(str(point.path))}: {point.frames_done} of "
+                      f"{total} frames done, continuing at frame {point.next_frame}",
+                      highlight=False)
     with progress_task("mapping", unit="frames") as on_progress:
         summary = run_mapping(dataset, output, cfg, on_progress=on_progress, resume=resume)
     out.print(_summary_table(summary))

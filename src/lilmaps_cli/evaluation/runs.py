@@ -190,12 +190,9 @@ def load_vocab(spec: CellSpec) -> tuple[list[str], np.ndarray]:
     if "path" in vocab:
         path = Path(vocab["path"])
         if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as d:
-                if "labels" not in d or "embeddings" not in d:
-                    raise InputFormatError("label table needs arrays 'labels' and 'embeddings'",
-                                           path=path)
-                names = [str(x) for x in d["labels"]]
-                emb = d["embeddings"].astype(np.float32)
+            from ..validate.table import read_label_table
+
+            names, emb = read_label_table(path)
         else:
             from ..datasets.store import open_dataset
 
@@ -244,7 +241,7 @@ def build_vocab_decoder(spec: CellSpec, out_path: Path,
     with tempfile.TemporaryDirectory(prefix=".vocab-", dir=out_path.parent) as tmpdir:
         stand_in = Path(tmpdir) / "vocabulary.h5"
         write_dataset(stand_in, header, [frame])
-        return run_mapping(stand_in, out_path, cfg, on_progress=on_progress)
+        return run_mapping(stand_in, out_path, cfg, on_progress=on_progress, allow_empty=True)
 
 
 def encode_cell(spec: CellSpec, out_path: Path,

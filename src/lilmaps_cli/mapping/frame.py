@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..encoders.pointcloud import LanguagePointCloud
-from ..errors import InputFormatError
+from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
 from .decoders.common import set_trainable
 from .mapfile import MapState
@@ -120,6 +120,14 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
     return out.float()
 
 
+def require_finite(stage: str, what: str, *tensors: torch.Tensor) -> None:
+    """One device sync: raise :class:`NumericalError` naming ``stage`` unless every value
+    of ``tensors`` is finite (the run loop adds the frame)."""
+    flags = torch.stack([torch.isfinite(t.detach()).all() for t in tensors])
+    if not bool(flags.all()):
+        raise NumericalError(f"{stage} produced a non-finite {what} (NaN or inf)")
+
+
 def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     """Add one language point cloud to the map (Algorithm 1, allocation, measurement
     update, eq. (1) optimisation). Updates ``state`` in place."""
@@ -130,6 +138,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     if lpc.palette.shape[1] != state.embedding_dim:
         raise InputFormatError(f"input features have dimension {lpc.palette.shape[1]}, the map "
                                f"{state.embedding_dim}", field="palette")
+    if not np.isfinite(lpc.palette).all():
+        raise InputFormatError("the input variant gave a non-finite feature (NaN or inf)",
+                               field="input features")
 
     # 1. adaptive decoder optimisation (Algorithm 1)
     t0 = time.perf_counter()
@@ -142,6 +153,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         new = res.new_features
         if new:
             state.decoder_steps += 1
+            require_finite("Algorithm 1 (decoder optimisation)", "decoder weight or F vector",
+                           *state.decoder.parameters(), state.memory.encodings,
+                           state.memory.fvectors)
     t_dec = time.perf_counter() - t0
 
     # 2. allocation (every point) and the frame's sample
@@ -205,7 +219,10 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         loss.backward()
         opt.step()
         last_loss = loss.detach()
-    loss_v = float(last_loss) if last_loss is not None else float("nan")  # one sync per frame
+    if last_loss is not None:
+        require_finite("eq. (1) (map optimisation)", "loss, corner feature or F vector",
+                       last_loss, corners, *([fv] if fv is not None else []))
+    loss_v = float(last_loss) if last_loss is not None else float("nan")
     t_opt = time.perf_counter() - t2
 
     # 5. scatter the frame's parameters back; count the observation of each finest voxel

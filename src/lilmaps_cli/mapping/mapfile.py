@@ -214,15 +214,12 @@ def _as_points(points: np.ndarray) -> np.ndarray:
 def _open_map(path: Path) -> tuple[h5py.File, MapHeader]:
     """The open map file and its header, after checking that it is a LiLMaps map and
     validating all of it (:func:`lilmaps_cli.validate.validate_map`)."""
-    from ..validate import shown
+    from ..validate import validate_map
 
     f = open_h5(path, "map")
     try:
-        kind = read_map_header(f, path, validate=False).kind
-        if kind != LILMAPS_KIND:
-            raise InputFormatError(f"is a {shown(kind)} map, not a LiLMaps map", path=path,
-                                   field="attrs[kind]")
-        header = read_map_header(f, path)
+        validate_map(f, path, kind=LILMAPS_KIND)
+        header = read_map_header(f, path, validate=False)
     except BaseException:
         f.close()
         raise

@@ -21,9 +21,11 @@ Per frame (:func:`.frame.map_frame`):
    ``lr_fvectors``), and scattered back. A fresh Adam per frame
    (as in SHINE-style incremental mapping) keeps the cost per frame independent of the map.
 
-Checkpoints (every ``checkpoint_every`` frames and at the end) write the whole state,
-including the RNG states and the next frame, atomically to the map file; ``resume=True``
-continues from it and ends with the same map as an uninterrupted run with the same seed
+Checkpoints (every ``checkpoint_every`` frames) write the whole state, including the RNG
+states and the next frame, atomically to the side file ``MAP.h5.partial``; the complete map
+replaces ``MAP.h5`` only at the end, and that rename removes the side file. ``resume=True``
+continues from the side file (else from the map itself, e.g. after ``max_frames``) and ends
+with the same map as an uninterrupted run with the same seed
 (bit for bit on the same machine and thread count). No optimiser state outlives a frame
 (Algorithm 1 and eq. (1) each start a fresh Adam), so none needs saving. Runs are seeded and
 deterministic on CPU: every random draw comes from the state's numpy / torch generators, and
@@ -50,13 +52,13 @@ from ..config import MappingConfig, to_dict
 from ..datasets.schedule import frame_schedule
 from ..datasets.store import Dataset
 from ..device import resolve_device
-from ..errors import LilmapsError
+from ..errors import InputFormatError, LilmapsError, NumericalError
 from ..mapheader import LILMAPS_KIND, MapHeader
 from ..progress import ProgressCallback, report
 from . import adaptive
 from .frame import map_frame
 from .mapfile import MapState, load_decoder_from_map
-from .resume import check_resumable
+from .resume import check_resumable, partial_path, resume_point
 from .validate import validate_config
 
 
@@ -97,9 +99,9 @@ def _initial_state(cfg: MappingConfig, ds: Dataset, device: torch.device) -> Map
         state.decoder_steps += int(res.new_features > 0)
     else:
         path = Path(init)
-        if not path.exists():
-            raise LilmapsError("--decoder-init is neither 'adaptive', 'pretrained' nor an "
-                               "existing map file", path=path)
+        if not path.is_file():
+            raise InputFormatError("--decoder-init is neither 'adaptive', 'pretrained' nor "
+                                   "an existing map file", path=path)
         state.decoder, state.memory = load_decoder_from_map(path, cfg, ds.embedding_dim,
                                                             device)
     state.decoder_frozen = True
@@ -123,43 +125,59 @@ def _stats(state: MapState) -> dict:
 
 
 def run_mapping(dataset_path: str | Path, out_path: str | Path, cfg: MappingConfig, *,
-                on_progress: ProgressCallback | None = None, resume: bool = False
-                ) -> MappingSummary:
+                on_progress: ProgressCallback | None = None, resume: bool = False,
+                allow_empty: bool = False) -> MappingSummary:
     """Map a prepared dataset into a LiLMaps map file at ``out_path``.
 
-    With ``resume=True`` and an existing ``out_path``, continue from its last checkpoint
-    (the algorithm settings must equal the map's; ``max_frames``, ``checkpoint_every``,
-    ``device`` and ``threads`` may differ); without a map file there, start afresh.
+    With ``resume=True``, continue from the last checkpoint (``out_path`` + ``.partial``,
+    else ``out_path`` itself); the algorithm settings must equal the map's
+    (``max_frames``, ``checkpoint_every``, ``device`` and ``threads`` may differ). Nothing
+    to resume is an error. Without it, a checkpoint of an interrupted run at
+    ``out_path.partial`` is an error too (resume it or delete it). A run in which no frame
+    gives a point is an :class:`InputFormatError` unless ``allow_empty``; a non-finite
+    value stops it with a :class:`NumericalError` naming the frame and the stage.
     """
     validate_config(cfg)
     out_path = Path(out_path)
     if out_path.is_dir():
         raise LilmapsError("the output path is a directory; give a map file name",
                            path=out_path)
+    if Path(dataset_path).exists() and out_path.exists() and out_path.samefile(dataset_path):
+        raise LilmapsError("the map would replace the dataset it is made from; choose "
+                           "another output name", path=out_path)
+    part = partial_path(out_path)
+    if not resume and part.exists():
+        raise LilmapsError(f"{part.name} holds the checkpoint of an interrupted run: "
+                           "continue it with --resume, or delete it to start afresh",
+                           path=part)
     device = resolve_device(cfg.device)
     threads_before = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:
-        return _run(dataset_path, out_path, cfg, device, on_progress, resume)
+        return _run(dataset_path, out_path, cfg, device, on_progress, resume, allow_empty)
     finally:
         torch.set_num_threads(threads_before)
 
 
 def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: torch.device,
-         on_progress: ProgressCallback | None, resume: bool) -> MappingSummary:
+         on_progress: ProgressCallback | None, resume: bool, allow_empty: bool
+         ) -> MappingSummary:
+    part = partial_path(out_path)
+    src = out_path
     with Dataset(dataset_path) as ds:
         from ..encoders.input_variants import make_input_source
 
-        if resume and out_path.exists():
-            state, old_header = MapState.load(out_path, device)
-            check_resumable(state.cfg, cfg, out_path)
+        if resume:
+            src = resume_point(out_path).path
+            state, old_header = MapState.load(src, device)
+            check_resumable(state.cfg, cfg, src)
             if (old_header.dataset_source != ds.source
                     or state.embedding_dim != ds.embedding_dim
                     or old_header.label_names != list(ds.label_names)):
                 raise LilmapsError(f"the map was built from another dataset "
                                    f"({old_header.dataset_source!r}), cannot resume it with "
-                                   f"{ds.source!r}", path=out_path)
+                                   f"{ds.source!r}", path=src)
             state.cfg = cfg
         else:
             state = _initial_state(cfg, ds, device)
@@ -174,7 +192,17 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
             t0 = time.perf_counter()
             index = schedule[pos]
             lpc = source(ds.frame(index))
-            st = map_frame(state, lpc)
+            try:
+                st = map_frame(state, lpc)
+            except NumericalError as e:
+                kept = (f"; the last good checkpoint {part.name} is kept" if part.exists()
+                        else "; nothing was written") + " (is a learning rate too high?)"
+                raise NumericalError(e.message + kept, path=ds.path, frame=index) from e
+            except InputFormatError as e:
+                if e.frame is not None:
+                    raise
+                raise InputFormatError(e.message, path=e.path or ds.path, frame=index,
+                                       field=e.field) from e
             state.frames_done = pos + 1
             state.next_frame = schedule[pos + 1] if pos + 1 < total else ds.n_frames
             state.decoder_seconds += st.decoder_seconds
@@ -189,13 +217,20 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
             last = pos + 1 == total
             if cfg.checkpoint_every and state.frames_done % cfg.checkpoint_every == 0 and not last:
                 t_ck = time.perf_counter()
-                state.save(out_path, _header(ds, state))
+                state.save(part, _header(ds, state))
                 state.elapsed_seconds += time.perf_counter() - t_ck
             frame_points.append(st.points)
             report(on_progress, pos + 1, total, loss=st.loss, known=len(state.memory),
                    voxels=len(state.counts),
                    fps=len(frame_seconds) / max(time.perf_counter() - run_start, 1e-9))
-        state.save(out_path, _header(ds, state))
+        if not allow_empty and len(state.counts) == 0:
+            raise InputFormatError(
+                f"no frame of the {total} mapped gave a point (every depth pixel 0 or beyond "
+                f"{cfg.inputs.max_depth:g} m, or no label for any): nothing to map",
+                path=ds.path, field="frames/depth")
+        if frame_seconds or resumed_from == 0 or src != out_path:
+            state.save(out_path, _header(ds, state))  # the complete map, atomically
+        part.unlink(missing_ok=True)
     return MappingSummary(
         frames=state.frames_done, seconds=state.elapsed_seconds,
         fps=state.frames_done / state.elapsed_seconds if state.elapsed_seconds > 0 else 0.0,
