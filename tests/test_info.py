@@ -117,7 +117,7 @@ def test_query_command(scene, tmp_path):
     # the right half of the image: one cluster of 24 voxels
     row = [ln for ln in r.output.splitlines() if ln.count("│") >= 7][0]
     assert row.split("│")[1].strip() == "1" and row.split("│")[2].strip() == "24"
-    # free text needs the dataset's table encoder, which is gone: one clear line, exit 4
+    # free text needs the dataset's table encoder, whose file is gone: one clear line, exit 3
     r = CliRunner().invoke(_app(), ["query", str(mp), "a desk lamp", "-o", str(out)])
-    assert r.exit_code == 4
+    assert r.exit_code == 3
     assert "not one of the map's labels" in r.output and "table:/gone.npz" in r.output

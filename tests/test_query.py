@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lilmaps_cli.baselines.common import SparseGridMap
-from lilmaps_cli.errors import DependencyError, LilmapsError
+from lilmaps_cli.errors import DependencyError, InputFormatError, LilmapsError
 from lilmaps_cli.keys import pack_keys
 from lilmaps_cli.mapheader import MapHeader
 from lilmaps_cli.plyio import read_vertices, write_points
@@ -162,7 +162,7 @@ def test_free_text_through_encoder(tmp_path, monkeypatch):
 
 def test_free_text_without_encoder_is_a_clear_error(tmp_path):
     _map(tmp_path)
-    with pytest.raises(DependencyError) as e:
+    with pytest.raises(InputFormatError) as e:  # its table file is missing: exit 3
         run_query(tmp_path / "map.h5", "a place to sit", tmp_path / "q.ply")
     msg = str(e.value)
     assert "not one of the map's labels" in msg and "table:/nonexistent/labels.npz" in msg

@@ -7,6 +7,7 @@ import os
 import typer
 
 from . import __version__
+from .commands.common import OneLineErrorsGroup
 
 app = typer.Typer(
     name="lilmaps",
@@ -15,6 +16,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=OneLineErrorsGroup,
 )
 
 

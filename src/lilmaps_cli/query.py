@@ -36,11 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from .errors import DependencyError, LilmapsError
-from .fileio import atomic_path
+from .errors import DependencyError, InputFormatError, LilmapsError
+from .fileio import atomic_path, check_outputs
 from .mapheader import MapHeader
 from .maps import SemanticMap, load_map
 from .plyio import write_points
+from .validate.options import integer, number
 from .vectors import normalize_rows
 
 DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not given
@@ -125,8 +126,10 @@ def query_embedding(header: MapHeader, text: str, text_encoder_override: str | N
         encoder = make_text_encoder(spec, header.prompt)
         emb = np.asarray(encoder.encode([text]), dtype=np.float32)[0]
     except (ImportError, OSError, ValueError, RuntimeError, KeyError, LilmapsError) as e:
-        reason = getattr(e, "message", None) or str(e) or type(e).__name__
-        raise DependencyError(
+        reason = str(e) or type(e).__name__
+        # a missing or bad table file is exit 3, as in every command; a missing model 4
+        cls = InputFormatError if isinstance(e, InputFormatError) else DependencyError
+        raise cls(
             f"{text!r} is not one of the map's labels, and the text encoder {spec!r} is not "
             f"available here to embed it ({reason}); query one of the "
             f"{len(header.label_names)} labels (lilmaps info MAP lists them) or pass "
@@ -308,6 +311,12 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
     PNG) and return the clusters of the ``top_k`` best points (default: the top 2 %)."""
     if not text.strip():
         raise LilmapsError("the query text is empty")
+    integer("--top", top_k, low=1)
+    integer("--clusters", max_clusters, low=1)
+    integer("min_cluster_size", min_cluster_size, low=1)
+    number("cluster radius", cluster_radius, low=0, low_open=True)
+    if isinstance(map_path, str | Path):
+        check_outputs({"-o": out_ply, "--png": png}, {"the map": map_path})
     m = (load_map(map_path, device=device) if isinstance(map_path, str | Path)
          else map_path)
     header = m.header
@@ -320,6 +329,8 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
         raise LilmapsError("the map is empty (no occupied points)")
     score, rel, valid = score_points(m, points, q, header.label_embeddings, qlabel,
                                      batch_size=batch_size)
+    if not valid.any():
+        raise LilmapsError("the map decodes no feature at any of its occupied points")
     top = select_top(score, valid, top_k)
     spacing = point_spacing(points)
     radius = cluster_radius if cluster_radius is not None else 1.8 * spacing

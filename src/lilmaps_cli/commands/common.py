@@ -1,16 +1,27 @@
-"""What every command shares: the console, error handling, progress bars, tables."""
+"""What every command shares: the console, error handling, progress bars, tables.
+
+Errors: :func:`guarded` turns a :class:`LilmapsError` into one ``error:`` line and its exit
+code (:mod:`lilmaps_cli.errors`), Ctrl-C into 130 and SIGTERM into 143 (both raise in the
+main thread, so temporary files are removed on the way out); :class:`OneLineErrorsGroup`
+does the same for typer/click's usage errors (exit 2, no usage box). Progress: a rich bar
+on a terminal, plain lines every 10 % (and at least every 30 s) otherwise.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import functools
 import os
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -26,6 +37,11 @@ from rich.text import Text
 
 from ..errors import LilmapsError
 
+try:  # typer >= 0.24 carries its own copy of click
+    from typer._click import exceptions as _click_errors
+except ImportError:  # pragma: no cover - older typer on the real click
+    import click.exceptions as _click_errors
+
 console = Console(stderr=True)
 out = Console()  # results (tables) go to stdout
 
@@ -36,24 +52,74 @@ def debug_enabled() -> bool:
     return os.environ.get("LILMAPS_DEBUG", "") not in ("", "0")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (so every
+    ``except KeyboardInterrupt`` and ``finally`` cleans up the same way)."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
+def print_error(message: str) -> None:
+    """The one ``error:`` line (file text escaped: ``[clip]`` prints as ``[clip]``)."""
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+
+
 def guarded(fn: F) -> F:
     """Turn a :class:`LilmapsError` into one red line and the error's exit code; a traceback
-    only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130."""
+    only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130, SIGTERM 143."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, _on_sigterm)
         try:
             return fn(*args, **kwargs)
         except LilmapsError as e:
             if debug_enabled():
                 console.print_exception()
-            console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+            print_error(str(e))
             raise typer.Exit(e.exit_code) from None
+        except Terminated:
+            console.print("[yellow]terminated[/]")
+            raise typer.Exit(143) from None
         except KeyboardInterrupt:
             console.print("[yellow]interrupted[/]")
             raise typer.Exit(130) from None
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
 
     return wrapper  # type: ignore[return-value]
+
+
+class OneLineErrorsGroup(typer.core.TyperGroup):
+    """The app's group: a usage error (unknown option, a value typer cannot convert, a
+    missing argument) is one ``error:`` line and exit 2, like every other error."""
+
+    def main(self, args: Any = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True,
+             **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, False, **extra)
+        except _click_errors.UsageError as e:
+            if type(e).__name__ == "NoArgsIsHelpError":
+                typer.echo(e.format_message(), err=True)
+                sys.exit(e.exit_code)
+            hint = f" (see {e.ctx.command_path} --help)" if e.ctx is not None else ""
+            print_error(e.format_message() + hint)
+            sys.exit(2)
+        except _click_errors.ClickException as e:
+            print_error(e.format_message())
+            sys.exit(e.exit_code)
+        except typer.Abort:
+            console.print("[yellow]interrupted[/]")
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
 
 
 class RateColumn(ProgressColumn):
@@ -83,12 +149,86 @@ class StatsColumn(ProgressColumn):
         return Text("  ".join(parts), style="dim")
 
 
-def make_progress(unit: str = "frames") -> Progress:
+class PlainProgress:
+    """Progress as plain lines for logs (stderr not a terminal): a task prints when it
+    crosses each 10 % of its total, finishes, or every ``interval`` seconds, e.g.
+    ``mapping: 30/300 frames (10%)  2.10 frames/s  loss -0.95  known 21``. The subset of
+    rich's Progress API the commands use."""
+
+    def __init__(self, unit: str = "frames", interval: float = 30.0,
+                 enabled: bool = True) -> None:
+        self.console = console
+        self.unit, self.interval, self.enabled = unit, interval, enabled
+        self._tasks: dict[int, dict[str, Any]] = {}
+
+    def __enter__(self) -> PlainProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def add_task(self, description: str, total: float | None = None, completed: int = 0,
+                 **fields: Any) -> int:
+        tid = len(self._tasks)
+        self._tasks[tid] = {"description": description, "total": total, "completed": completed,
+                            "fields": fields, "start": time.monotonic(),
+                            "last_time": time.monotonic(), "last_decile": -1}
+        return tid
+
+    def update(self, task: int, *, completed: float | None = None, total: float | None = None,
+               advance: float | None = None, **fields: Any) -> None:
+        t = self._tasks.get(task)
+        if t is None:
+            return
+        if total is not None:
+            t["total"] = total
+        if completed is not None:
+            t["completed"] = completed
+        if advance is not None:
+            t["completed"] += advance
+        t["fields"].update(fields)
+        self._maybe_print(t)
+
+    def advance(self, task: int, advance: float = 1) -> None:
+        self.update(task, advance=advance)
+
+    def remove_task(self, task: int) -> None:
+        self._tasks.pop(task, None)
+
+    def _maybe_print(self, t: dict[str, Any]) -> None:
+        total, done = t["total"], t["completed"]
+        now = time.monotonic()
+        decile = int(10 * done / total) if total else -1
+        if not (decile > t["last_decile"] or now - t["last_time"] >= self.interval):
+            return
+        t["last_decile"], t["last_time"] = max(decile, t["last_decile"]), now
+        if not self.enabled:
+            return
+        unit = t["fields"].get("unit", self.unit)
+        parts = [f"{t['description'].strip()}: {int(done)}"
+                 + (f"/{int(total)} {unit} ({100 * done / total:.0f}%)" if total else f" {unit}")]
+        elapsed = now - t["start"]
+        if done and elapsed > 0:
+            parts.append(f"{done / elapsed:.2f} {unit}/s")
+        stats = t["fields"].get("stats") or {}
+        parts += [f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                  for k, v in stats.items() if not (isinstance(v, float) and v != v)]
+        self.console.print(escape("  ".join(parts)), highlight=False, soft_wrap=True)
+
+
+def progress_enabled() -> bool:
+    return os.environ.get("LILMAPS_PROGRESS") != "0"
+
+
+def make_progress(unit: str = "frames") -> Progress | PlainProgress:
+    """A rich progress bar on a terminal, :class:`PlainProgress` lines otherwise."""
+    if not console.is_terminal:
+        return PlainProgress(unit, enabled=progress_enabled())
     return Progress(
         SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
         MofNCompleteColumn(), RateColumn(unit), TimeElapsedColumn(), TextColumn("eta"),
         TimeRemainingColumn(), StatsColumn(), console=console, transient=False,
-        disable=not sys.stderr.isatty() and os.environ.get("LILMAPS_PROGRESS") == "0",
+        disable=not progress_enabled(),
     )
 
 

@@ -11,8 +11,12 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.markup import escape
 
 from ..errors import LilmapsError
+from ..fileio import check_outputs
+from ..validate.options import integer, number
+from ..validate.options import seed as opt_seed
 from .common import console, guarded, out
 
 # ablation-only options: (parameter name, flag) — refused without --ablation
@@ -35,13 +39,17 @@ def eval_command(
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
     labels: str | None = typer.Option(
         None, "--labels", help="Evaluate on these label names only (comma-separated)."),
+    allow_other_dataset: bool = typer.Option(
+        False, "--allow-other-dataset",
+        help="Evaluate even though the map's stored dataset source or label names differ "
+        "from the dataset's."),
     ablation: bool = typer.Option(False, "--ablation",
                                   help="Run the paper's ablation grid on the given scenes."),
     outdir: Path | None = typer.Option(None, "-o", "--out",
                                        help="[--ablation] Output directory (resumable)."),
     quick: bool = typer.Option(False, "--quick",
                                help="[--ablation] Smoke run: few frames and iterations."),
-    jobs: int | None = typer.Option(None, "--jobs", "-j", min=1,
+    jobs: int | None = typer.Option(None, "--jobs", "-j",
                                     help="[--ablation] Local worker processes [default: 1]."),
     executor: str | None = typer.Option(None, "--executor",
                                         help="[--ablation] local | ray [default: local]."),
@@ -53,11 +61,11 @@ def eval_command(
                                               help="[--ablation] GPUs per Ray task [0]."),
     taus: str | None = typer.Option(
         None, "--taus", help="[--ablation] Tau sweep, e.g. 0.005,0.01,0.02,0.05,0.1."),
-    max_frames: int | None = typer.Option(None, "--max-frames", min=1,
+    max_frames: int | None = typer.Option(None, "--max-frames",
                                           help="[--ablation] Frames per scene."),
-    map_iters: int | None = typer.Option(None, "--map-iters", min=1,
+    map_iters: int | None = typer.Option(None, "--map-iters",
                                          help="[--ablation] Mapping iterations per frame."),
-    decoder_iters: int | None = typer.Option(None, "--decoder-iters", min=1,
+    decoder_iters: int | None = typer.Option(None, "--decoder-iters",
                                              help="[--ablation] Decoder iterations (N_opt)."),
     device: str | None = typer.Option(None, "--device",
                                       help="[--ablation] auto | cpu | cuda[:N] [auto]."),
@@ -87,13 +95,14 @@ def eval_command(
                                if paths else "missing MAP.h5 argument")
         if dataset is None:
             raise LilmapsError("--dataset SCENE.h5 is required to evaluate a map")
+        check_outputs({"--json": json_out}, {"the map": paths[0], "--dataset": dataset})
         evaluate_one(paths[0], dataset, json_out=json_out,
                      labels=[s.strip() for s in labels.split(",") if s.strip()]
-                     if labels else None)
+                     if labels else None, allow_other_dataset=allow_other_dataset)
         return
     for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
-                       ("labels", "--labels")):
-        if args[name] is not None:
+                       ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset")):
+        if _given(args[name]):
             raise LilmapsError(f"{flag} does not apply with --ablation (the scenes are the "
                                "positional arguments; results go to -o OUTDIR)")
     if not paths:
@@ -109,6 +118,14 @@ def eval_command(
     if executor != "ray" and any(v is not None for v in (ray_address, ray_num_cpus,
                                                           ray_num_gpus)):
         raise LilmapsError("--ray-address / --ray-num-cpus / --ray-num-gpus need --executor ray")
+    integer("--jobs", jobs, low=1)
+    integer("--max-frames", max_frames, low=1)
+    integer("--map-iters", map_iters, low=1)
+    integer("--decoder-iters", decoder_iters, low=1)
+    opt_seed("--seed", seed)
+    number("--ray-num-cpus", ray_num_cpus, low=0, low_open=True)
+    number("--ray-num-gpus", ray_num_gpus, low=0)
+    check_outputs({"-o": outdir}, {f"scene {p}": p for p in paths}, folders=["-o"])
     from ..evaluation.grid import GridOptions
 
     opts = GridOptions.quick() if quick else GridOptions()
@@ -123,6 +140,9 @@ def eval_command(
     if other_labels:
         overrides["other_vocabularies"] = tuple(other_labels)
     opts = replace(opts, **overrides)
+    from ..mapping.validate import validate_config
+
+    validate_config(opts.mapping_config("gt", "ema"))  # e.g. a bad --encoder, before work
     run_ablation_cli(paths, outdir, opts, executor=executor or "local", jobs=jobs or 1,
                      ray_address=ray_address, ray_num_cpus=ray_num_cpus or 1.0,
                      ray_num_gpus=ray_num_gpus or 0.0)
@@ -168,19 +188,21 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
 
 
 def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
-                 labels: list[str] | None) -> dict[str, Any]:
+                 labels: list[str] | None, allow_other_dataset: bool = False
+                 ) -> dict[str, Any]:
     from ..evaluation.metrics import evaluate_map
     from ..fileio import write_text_atomic
 
     with console.status(f"evaluating {map_path.name} on {dataset.name}"):
-        result = evaluate_map(map_path, dataset, labels=labels).to_dict()
+        result = evaluate_map(map_path, dataset, labels=labels,
+                              allow_other_dataset=allow_other_dataset).to_dict()
     summary, per = metrics_tables(result, f"{map_path.name} ({result.get('map_kind', '')}) "
                                           f"on {dataset.name}, in %")
     out.print(summary)
     out.print(per)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1, sort_keys=True) + "\n")
-        console.print(f"wrote {json_out}", highlight=False)
+        console.print(escape(f"wrote {json_out}"), highlight=False)
     return result
 
 
@@ -213,13 +235,18 @@ def grid_progress(grid: Any, n_done: int) -> Iterator[Any]:
     )
 
     from ..evaluation.executors import JobEvents
-    from .common import StatsColumn
+    from .common import PlainProgress, StatsColumn, progress_enabled
 
     names = {cid: escape(name) for cid, name in _cell_names(grid).items()}
-    progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
-                        MofNCompleteColumn(), TextColumn("{task.fields[unit]}"),
-                        TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-                        StatsColumn(), console=console, transient=False)
+    progress: Any
+    if not console.is_terminal:  # logs: plain lines, not spinner frames
+        progress = PlainProgress("frames", enabled=progress_enabled())
+    else:
+        progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"),
+                            BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[unit]}"),
+                            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                            StatsColumn(), console=console, transient=False,
+                            disable=not progress_enabled())
     with progress:
         overall = progress.add_task("ablation", total=len(grid.cells), completed=n_done,
                                     unit="cells", stats={})

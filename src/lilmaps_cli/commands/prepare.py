@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,8 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
         vals = tuple(float(v) for v in text.replace(" ", "").split(","))
     except ValueError:
         vals = ()
-    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
+    if (len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0
+            or vals[1] <= 0):
         raise LilmapsError(f"--intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {text!r}",
                            field="intrinsics")
     return vals  # type: ignore[return-value]
@@ -114,9 +116,11 @@ def prepare_command(
     from ..config import PrepareOptions
     from ..datasets.prepare import prepare_dataset
     from ..datasets.sources import parse_source_spec, source_options
+    from ..fileio import check_outputs
+    from ..validate.options import check_prepare_options
 
     width, height = parse_resolution(resolution)
-    entry, _ = parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
+    entry, arg = parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
     flags = {"mesh": mesh, "category_mapping": category_mapping, "label_names": label_names}
     src_opts = source_options(entry, {k: None if v is None else str(v) for k, v in flags.items()},
                               source_option)
@@ -132,6 +136,15 @@ def prepare_command(
                           label_set=label_set,
                           intrinsics=None if intrinsics is None else parse_intrinsics(intrinsics),
                           source=src_opts)
+    check_prepare_options(opts)
+    table = text_encoder.partition(":")[2] if text_encoder.startswith("table:") else None
+    given = {f"--source-option {t}": t.partition("=")[2] for t in (source_option or [])}
+    check_outputs({"-o": output}, {
+        "SOURCE": arg, "--mesh": mesh, "--category-mapping": category_mapping,
+        "--label-names": label_names,
+        "--label-set": label_set if label_set and Path(label_set).exists() else None,
+        "--text-encoder's table": table,
+        **{k: v for k, v in given.items() if v and Path(v).exists()}})
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)
     out.print(_summary_table(summary))

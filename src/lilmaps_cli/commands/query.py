@@ -14,13 +14,13 @@ def query_command(
     map_path: Path = typer.Argument(..., help="Map file (LiLMaps, fusion3d or vlmaps2d)."),
     text: str = typer.Argument(..., help="What to look for, e.g. 'sofa' or 'a place to sit'."),
     output: Path = typer.Option(..., "-o", "--output", help="PLY point cloud coloured by score."),
-    top: int | None = typer.Option(None, "--top", min=1,
+    top: int | None = typer.Option(None, "--top",
                                    help="Number of best points shown in red [default: top 2%]."),
     png: Path | None = typer.Option(None, "--png", help="Also write a top-down PNG."),
     text_encoder: str | None = typer.Option(
         None, "--text-encoder",
         help="Text encoder for text that is not a label name (default: the map's own)."),
-    clusters: int = typer.Option(10, "--clusters", min=1, help="Clusters to list."),
+    clusters: int = typer.Option(10, "--clusters", help="Clusters to list (>= 1)."),
 ) -> None:
     """Score the map's occupied region by similarity to TEXT; write a PLY with the best
     matches in red and list their clusters."""
@@ -29,7 +29,7 @@ def query_command(
 
     from ..query import run_query
 
-    with console.status(f"querying {map_path.name} for {text!r}"):
+    with console.status(escape(f"querying {map_path.name} for {text!r}")):
         res = run_query(map_path, text, output, top_k=top, png=png,
                         text_encoder_override=text_encoder, max_clusters=clusters)
     table = Table(title=escape(f"{text!r} in {map_path.name} ({res.map_kind}): best clusters"),

@@ -225,18 +225,41 @@ def _select_labels(names: list[str], labels: Sequence[str] | None, path: Path) -
     return np.array([index[n] for n in labels], dtype=np.int64)
 
 
+def check_same_dataset(header: Any, ds: Dataset) -> None:
+    """The map was built from ``ds``: same source and label names, else a
+    :class:`LilmapsError` that says how they differ."""
+    names = list(ds.label_names)
+    hint = "; pass --allow-other-dataset to evaluate it anyway"
+    if header.dataset_source and header.dataset_source != ds.source:
+        raise LilmapsError(f"the map was built from {header.dataset_source!r}, this dataset "
+                           f"is {ds.source!r}{hint}", path=ds.path, field="attrs[source]")
+    if header.label_names != names:
+        if len(header.label_names) != len(names):
+            how = f"the map has {len(header.label_names)} labels, the dataset {len(names)}"
+        else:
+            i = next(j for j, (a, b) in enumerate(zip(header.label_names, names, strict=True))
+                     if a != b)
+            how = f"label {i} is {header.label_names[i]!r} in the map, {names[i]!r} here"
+        raise LilmapsError(f"the map's label names differ from the dataset's ({how}){hint}",
+                           path=ds.path, field="labels/names")
+
+
 def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path, *,
-                 labels: Sequence[str] | None = None, batch_size: int = 65536
-                 ) -> EvalResult:
+                 labels: Sequence[str] | None = None, batch_size: int = 65536,
+                 allow_other_dataset: bool = False) -> EvalResult:
     """Evaluate a map (a file any kind, or a SemanticMap object) on a prepared dataset.
 
     ``labels``: evaluate on this subset of the dataset's label names only (classification
     is over the subset; GT points of other labels are ignored). See the module docstring
-    for every definition.
+    for every definition. A map built from another dataset (its stored source or label
+    names differ) is a :class:`LilmapsError` unless ``allow_other_dataset``; a dataset
+    without a labelled GT point (in the chosen labels) is an error, not a 0.
     """
     m = load_map(map_or_path) if isinstance(map_or_path, str | Path) else map_or_path
     dpath = Path(dataset_path)
     with Dataset(dpath) as ds:
+        if not allow_other_dataset:
+            check_same_dataset(m.header, ds)
         names = list(ds.label_names)
         sel = _select_labels(names, labels, dpath)
         emb = ds.label_embeddings[sel]
@@ -251,6 +274,13 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
         gt_all = ds.gt_labels.astype(np.int64)
         keep = gt_all >= 0
         keep[keep] = remap[gt_all[keep]] >= 0
+        if not keep.any():
+            if labels is not None and (gt_all >= 0).any():
+                raise LilmapsError("no GT point has one of the chosen --labels: nothing to "
+                                   "evaluate", path=dpath, field="gt/labels")
+            raise InputFormatError("the dataset has no labelled GT point (every gt/labels "
+                                   "entry is -1): nothing to evaluate", path=dpath,
+                                   field="gt/labels")
         points = ds.gt_points[keep]
         gt = remap[gt_all[keep]]
         source = ds.source
