@@ -171,9 +171,9 @@ def _break(kind: str, root: Path):
     if kind == "missing intrinsics":
         (root / "intrinsic" / "intrinsic_depth.txt").unlink()
         return root / "intrinsic" / "intrinsic_depth.txt", None, "intrinsic"
-    if kind == "frame counts differ":
+    if kind == "frame counts differ":  # the missing frame is named
         (root / "pose" / "2.txt").unlink()
-        return root / "pose", None, "pose"
+        return root / "pose", 2, "pose"
     if kind == "non-rigid pose":
         m = np.loadtxt(root / "pose" / "1.txt")
         m[:3, :3] *= 2.0

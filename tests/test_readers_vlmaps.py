@@ -233,10 +233,10 @@ def _break(kind: str, seq: Path, mesh: Path, mapping: Path) -> tuple[Path | str,
         return seq / "rgb", None, "rgb"
     if kind == "rgb count differs":
         (seq / "rgb" / "000003.png").unlink()
-        return seq / "rgb", None, "rgb"
+        return seq / "rgb", 3, "rgb"  # the missing frame is named
     if kind == "semantic count differs":
         (seq / "semantic" / "000002.npy").unlink()
-        return seq / "semantic", None, "semantic"
+        return seq / "semantic", 2, "semantic"
     if kind == "poses count differs":
         lines = (seq / "poses.txt").read_text().splitlines()
         (seq / "poses.txt").write_text("\n".join(lines[:3]))
@@ -321,9 +321,10 @@ def test_demo_layout_unknown_instance_and_missing_pose(tmp_path):
         list(src.frames())
     assert info.value.frame == 1 and info.value.field == "semantic"
     (seq / "pose" / "5LpN3gDmAk7_2.txt").unlink()
-    with pytest.raises(InputFormatError, match="frame counts disagree") as info:
+    with pytest.raises(InputFormatError) as info:
         load_vlmaps_source(seq, opts_for(mesh, mapping))
-    assert info.value.field == "pose"
+    assert info.value.field == "pose" and info.value.frame == 2
+    assert info.value.message == "pose/5LpN3gDmAk7_2.txt missing (depth/ has 5LpN3gDmAk7_2.npy)"
 
 
 def test_missing_mesh_is_a_clear_error(tmp_path):

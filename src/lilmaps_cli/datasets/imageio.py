@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputFormatError
+from ..fileio import read_text
+from ..validate.core import shown
 
 _INDEX = re.compile(r"(\d+)$")
 
@@ -49,21 +51,26 @@ def indexed_files(folder: Path, suffixes: tuple[str, ...], field: str) -> list[t
 
 
 def check_same_indices(lists: dict[str, tuple[Path, list[tuple[int, Path]]]]) -> None:
-    """All frame-file lists must have the same count and the same indices."""
+    """All frame-file lists must hold the same frame indices; the first frame one folder
+    lacks is named, e.g. ``depth/000003.npy missing (rgb/ has 000003.png)``."""
     items = list(lists.items())
     field0, (folder0, files0) = items[0]
-    idx0 = [i for i, _ in files0]
+    by0 = dict(files0)
     for field, (folder, files) in items[1:]:
-        idx = [i for i, _ in files]
-        if len(idx) != len(idx0):
-            raise InputFormatError(
-                f"frame counts disagree: {len(idx0)} in {field0} ({folder0}), {len(idx)} in "
-                f"{field}", path=folder, field=field)
-        if idx != idx0:
-            k = next(j for j in range(len(idx)) if idx[j] != idx0[j])
-            raise InputFormatError(
-                f"frame indices disagree with {field0}: {idx[k]} here, {idx0[k]} there",
-                path=folder, frame=idx0[k], field=field)
+        by = dict(files)
+        if by.keys() == by0.keys():
+            continue
+        lacking = sorted(set(by0) - set(by))
+        if lacking:  # this folder lacks a frame the first one has
+            i, have, have_folder, short, short_files = lacking[0], by0, folder0, folder, files
+            short_field = field
+        else:
+            i = sorted(set(by) - set(by0))[0]
+            have, have_folder, short, short_files, short_field = by, folder, folder0, files0, \
+                field0
+        suffix = short_files[0][1].suffix if short_files else have[i].suffix
+        raise InputFormatError(f"{short.name}/{have[i].stem}{suffix} missing ({have_folder.name}"
+                               f"/ has {have[i].name})", path=short, frame=i, field=short_field)
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -183,13 +190,12 @@ def check_shape(arr: np.ndarray, width: int, height: int, path: Path, frame: int
 
 def read_numbers(path: Path, frame: int | None, field: str) -> np.ndarray:
     """All whitespace-separated numbers of a small text file, as float64."""
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise InputFormatError(f"cannot read file ({e})", path=path, frame=frame,
-                               field=field) from e
-    try:
-        return np.array([float(t) for t in text.split()], dtype=np.float64)
-    except ValueError as e:
-        raise InputFormatError(f"not a list of numbers ({e})", path=path, frame=frame,
-                               field=field) from e
+    text = read_text(path, field=field, frame=frame)
+    values = []
+    for token in text.split():
+        try:
+            values.append(float(token))
+        except ValueError:
+            raise InputFormatError(f"not a list of numbers ({shown(token)} is not a number)",
+                                   path=path, frame=frame, field=field) from None
+    return np.array(values, dtype=np.float64)

@@ -14,12 +14,14 @@ Habitat's y-up frame maps onto it).
 from __future__ import annotations
 
 import csv
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputFormatError
+from ..fileio import read_text
 from ..labels import MPCAT40, MPCAT40_UNLABELLED, natural_name
 from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
@@ -46,7 +48,7 @@ def read_category_mapping(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputFormatError("no such category mapping file", path=path)
-    with open(path, newline="", encoding="utf-8") as fh:
+    with io.StringIO(read_text(path, field="category_mapping"), newline="") as fh:
         reader = csv.reader(fh, delimiter="\t")
         try:
             header = [h.strip() for h in next(reader)]

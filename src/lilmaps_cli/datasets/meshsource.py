@@ -37,6 +37,7 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import InputFormatError
+from ..fileio import read_text
 from ..geometry import Y_UP_TO_Z_UP, camera_matrix
 from ..labels import natural_name
 from ..plyio import read_ply
@@ -58,7 +59,7 @@ def read_label_names(path: str | Path) -> dict[int, str]:
     path = Path(path)
     if not path.is_file():
         raise InputFormatError("no such label names file", path=path, field="label_names")
-    lines = path.read_text(encoding="utf-8").splitlines()
+    lines = read_text(path, field="label_names").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:

@@ -47,7 +47,9 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import InputFormatError
+from ..fileio import read_text
 from ..geometry import Y_UP_TO_Z_UP, camera_matrix, is_rigid
+from ..validate.core import shown
 from .imageio import (
     check_depth,
     check_same_indices,
@@ -131,7 +133,7 @@ class VlmapsSequence:
 def read_obj2cls(path: Path) -> dict[int, tuple[int, str]]:
     """VLMaps ``obj2cls_dict.txt``: lines ``instance_id: class_id, class_name``."""
     out: dict[int, tuple[int, str]] = {}
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path, field="obj2cls").splitlines(), start=1):
         if not line.strip():
             continue
         head, sep, rest = line.partition(":")
@@ -142,7 +144,8 @@ def read_obj2cls(path: Path) -> dict[int, tuple[int, str]]:
             out[int(head)] = (int(cls), name.strip())
         except ValueError:
             raise InputFormatError(f"line {lineno}: expected 'instance_id: class_id, name', got "
-                                   f"{line.strip()!r}", path=path, field="obj2cls") from None
+                                   f"{shown(line.strip())}", path=path, field="obj2cls"
+                                   ) from None
     return out
 
 
@@ -225,7 +228,8 @@ def scan_vlmaps_dir(root: str | Path, opts: PrepareOptions) -> VlmapsSequence:
     rot = vo.rot_type
     if layout == "master":
         pose_path = root / "poses.txt"
-        lines = [ln.split() for ln in pose_path.read_text().splitlines() if ln.strip()]
+        lines = [ln.split() for ln in read_text(pose_path, field="poses").splitlines()
+                 if ln.strip()]
         total = len(lists["depth"][1])
         if len(lines) != total:
             raise InputFormatError(f"frame counts disagree: {len(lines)} poses, {total} frames in "
@@ -238,7 +242,7 @@ def scan_vlmaps_dir(root: str | Path, opts: PrepareOptions) -> VlmapsSequence:
         pose_files = pick("pose") or []
         rows = []
         for i, p in zip(indices, pose_files, strict=True):
-            vals = p.read_text().split()
+            vals = read_text(p, field="pose", frame=i).split()
             if not vals:
                 raise InputFormatError("empty pose file", path=p, frame=i, field="pose")
             rows.append(vals)

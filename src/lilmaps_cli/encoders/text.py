@@ -32,7 +32,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..errors import DependencyError, InputFormatError, LilmapsError
+from ..errors import DependencyError, LilmapsError
 from ..resources import package_file
 from ..vectors import normalize_rows
 from .offline import (
@@ -180,25 +180,9 @@ class TableTextEncoder:
             raise LilmapsError(f"a prompt ({self.prompt!r}) cannot be applied to a fixed "
                                "embedding table (it was made from raw names); use "
                                "--prompt '{}' or a model encoder", path=self.path)
-        if not self.path.is_file():
-            raise InputFormatError("no such embedding table", path=self.path)
-        try:
-            with np.load(self.path, allow_pickle=False) as d:
-                missing = [k for k in ("labels", "embeddings") if k not in d.files]
-                if missing:
-                    raise InputFormatError(f"table lacks array(s) {missing}", path=self.path,
-                                           field=missing[0])
-                labels = [str(x) for x in d["labels"]]
-                emb = np.asarray(d["embeddings"], dtype=np.float32)
-        except (ValueError, OSError) as e:  # not an npz, or object arrays (pickle)
-            raise InputFormatError(f"not a readable .npz embedding table ({e})",
-                                   path=self.path) from e
-        if emb.ndim != 2 or emb.shape[0] != len(labels):
-            raise InputFormatError(f"embeddings {emb.shape} do not match {len(labels)} labels",
-                                   path=self.path, field="embeddings")
-        if not np.all(np.isfinite(emb)) or np.any(np.linalg.norm(emb, axis=1) == 0):
-            raise InputFormatError("embeddings hold zero or non-finite rows", path=self.path,
-                                   field="embeddings")
+        from ..validate.table import read_label_table
+
+        labels, emb = read_label_table(self.path)
         self.labels, self._emb, self.dim = labels, normalize_rows(emb), int(emb.shape[1])
         self._exact = {name: i for i, name in reversed(list(enumerate(labels)))}
         self._loose = {normalize_label(name): i for i, name in reversed(list(enumerate(labels)))}

@@ -20,7 +20,7 @@ from ..mapping.decoders import DECODERS, encoding_size
 from ..mapping.decoders import f_size as decoder_f_size
 from ..registry import load_ref
 from . import rules as r
-from .core import Array, Attr, Checked, Spec
+from .core import Array, Attr, Checked, Spec, shown
 
 MAP_HEADER = Spec(
     what="map",
@@ -166,15 +166,28 @@ def map_kinds() -> tuple[str, ...]:
     return (LILMAPS_KIND, *BASELINES.names())
 
 
-def validate_map(f: Any, path: str | Path, *, values: bool = True) -> Checked:
+def kind_name(kind: str) -> str:
+    """How messages name a map kind: "LiLMaps", a baseline's label ("Fusion3D")."""
+    if kind == LILMAPS_KIND:
+        return "LiLMaps"
+    return BASELINES.get(kind).label if kind in BASELINES else kind
+
+
+def validate_map(f: Any, path: str | Path, *, values: bool = True, kind: str | None = None
+                 ) -> Checked:
     """Check an open map file: the header, then its kind's arrays; with ``values`` every
-    array's values too (each read once, in chunks)."""
+    array's values too (each read once, in chunks). ``kind``: the kind the caller needs
+    (another is an error saying what the file is)."""
     chk = Checked(f, path, MAP_HEADER)
-    kind = chk.value("kind")
-    rules = kind_rules(kind)
+    have = chk.value("kind")
+    rules = kind_rules(have)
     if rules is None:
-        chk.fail(f"unknown map kind {kind!r} (known: {', '.join(map_kinds())})",
+        chk.fail(f"unknown map kind {shown(have)} (known: {', '.join(map_kinds())})",
                  field="attrs[kind]")
+    if kind is not None and have != kind:
+        chk.fail(f"is a {kind_name(have)} map, not a {kind_name(kind)} map",
+                 field="attrs[kind]")
+    kind = have
     if chk.dims["K"] == 0:
         chk.fail("the map has no labels", field="labels/names")
     assert rules is not None
