@@ -1,0 +1,90 @@
+"""Fuzz suite, signals (issue 9): SIGTERM and SIGINT in the middle of ``lilmaps map`` (a
+subprocess) leave every existing file byte-identical and no temporary file; SIGTERM exits
+143 and SIGINT 130, and the run's last checkpoint (MAP.h5.partial) resumes to the same map
+as an uninterrupted run."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fuzz_fixtures import MAP_ARGS, make_dataset, make_lilmaps_map, snapshot
+
+SLOW = [a if a != "3" or MAP_ARGS[i - 1] != "--map-iters" else "400"
+        for i, a in enumerate(MAP_ARGS)]  # seconds per frame, so a signal lands mid-run
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("signals")
+    make_lilmaps_map(make_dataset(d / "ds.h5"), d / "old.h5")
+    return d
+
+
+def _interrupt(d: Path, sig: int) -> tuple[int, str]:
+    """Start `lilmaps map` over the existing old.h5 and send ``sig`` once frame 1 is done."""
+    env = {**os.environ, "LILMAPS_PROGRESS": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lilmaps_cli", "map", str(d / "ds.h5"), "-o", str(d / "old.h5"),
+         *SLOW, "--checkpoint-every", "1"],
+        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+    assert proc.stderr is not None
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if line.startswith("mapping: 1/3"):
+            proc.send_signal(sig)
+            break
+    rest = proc.stderr.read()
+    proc.wait(timeout=120)
+    return proc.returncode, "".join(lines) + rest
+
+
+@pytest.mark.parametrize(("sig", "code", "word"), [(signal.SIGTERM, 143, "terminated"),
+                                                   (signal.SIGINT, 130, "interrupted")])
+def test_signal_mid_run_loses_nothing(files: Path, tmp_path: Path, sig: int, code: int,
+                                      word: str) -> None:
+    d = tmp_path / "case"
+    d.mkdir()
+    for name in ("ds.h5", "old.h5"):
+        shutil.copyfile(files / name, d / name)
+    before = snapshot(d)
+    rc, err = _interrupt(d, sig)
+    assert rc == code, err
+    assert word in err and "Traceback" not in err, err
+    after = snapshot(d)
+    # the existing map and the dataset are untouched; the only new file is the checkpoint
+    assert {k: v for k, v in after.items() if k in before} == before
+    assert set(after) - set(before) <= {"old.h5.partial"}, sorted(after)
+    assert not [p for p in d.iterdir() if p.name.startswith(".")], sorted(os.listdir(d))
+
+
+def test_sigterm_checkpoint_resumes_to_the_uninterrupted_map(files: Path, tmp_path: Path
+                                                             ) -> None:
+    d = tmp_path / "case"
+    d.mkdir()
+    for name in ("ds.h5", "old.h5"):
+        shutil.copyfile(files / name, d / name)
+    rc, err = _interrupt(d, signal.SIGTERM)
+    assert rc == 143 and (d / "old.h5.partial").exists(), err
+    res = subprocess.run([sys.executable, "-m", "lilmaps_cli", "map", str(d / "ds.h5"), "-o",
+                          str(d / "old.h5"), "--resume"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "resuming from" in res.stderr and "old.h5.partial" in res.stderr
+    assert not (d / "old.h5.partial").exists()
+    ref = tmp_path / "ref.h5"
+    subprocess.run([sys.executable, "-m", "lilmaps_cli", "map", str(d / "ds.h5"), "-o",
+                    str(ref), *SLOW], check=True, capture_output=True, timeout=300)
+    from lilmaps_cli.maps import load_map
+
+    a, b = load_map(d / "old.h5"), load_map(ref)
+    pts = a.occupied_points()
+    assert (pts == b.occupied_points()).all()
+    assert (a.decode(pts) == b.decode(pts)).all()
