@@ -75,6 +75,9 @@ def read_map_header(f: h5py.File, path: str | Path = "", *, validate: bool = Tru
 
 
 def map_kind(path: str | Path) -> str:
-    """The ``kind`` of a map file (its header checked, not its arrays)."""
+    """The ``kind`` of a map file (a known one; its header and layout checked, not its
+    values)."""
+    from .validate import validate_map
+
     with open_h5(path, "map") as f:
-        return read_map_header(f, path, validate=False).kind
+        return str(validate_map(f, path, values=False).value("kind"))

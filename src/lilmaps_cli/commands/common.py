@@ -42,7 +42,7 @@ try:  # typer >= 0.24 carries its own copy of click
 except ImportError:  # pragma: no cover - older typer on the real click
     import click.exceptions as _click_errors
 
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # messages never wrap inside a path
 out = Console()  # results (tables) go to stdout
 
 F = TypeVar("F", bound=Callable[..., Any])

@@ -10,6 +10,7 @@ from typing import Any
 import typer
 
 from ..errors import InputFormatError
+from ..validate import shown
 from .common import guarded, out
 
 
@@ -28,8 +29,9 @@ def file_format(path: Path) -> str:
         raise InputFormatError("not a lilmaps dataset or map (not an HDF5 file)",
                                path=path) from None
     if fmt not in ("lilmaps-dataset", "lilmaps-map"):
-        raise InputFormatError(f"not a lilmaps dataset or map (format attribute is {fmt!r})",
-                               path=path, field="format")
+        raise InputFormatError(f"not a lilmaps dataset or map (format attribute is "
+                               f"{shown(fmt) if fmt is not None else 'missing'})", path=path,
+                               field="format")
     return str(fmt)
 
 

@@ -223,6 +223,14 @@ def _vocab_specs(entries: Sequence[str], text_encoder: str, notes: list[str], sc
         if path.suffix not in (".npz", ".h5", ".hdf5"):
             raise InputFormatError("--other-labels takes a label table (.npz with 'labels' "
                                    "and 'embeddings') or a prepared dataset (.h5)", path=path)
+        if path.suffix == ".npz":  # checked now, before any cell runs
+            from ..validate.table import read_label_table
+
+            read_label_table(path)
+        else:
+            from ..datasets.store import open_dataset
+
+            open_dataset(path).close()
         out.append({"name": path.stem, "path": str(path), "sha256": _file_sha256(path)})
     return out
 

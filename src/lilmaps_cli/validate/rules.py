@@ -171,7 +171,7 @@ def one_of(choices: tuple[str, ...], noun: str) -> AttrRule:
 
 def equals(expected: Any, noun: str) -> AttrRule:
     def rule(value: Any, chk: Checked) -> str | None:
-        return None if value == expected else (f"{noun} is {shown(value)}, the config says "
-                                               f"{shown(expected)}")
+        return None if value == expected else f"{noun} is {shown(value)}, expected " \
+                                              f"{shown(expected)}"
 
     return rule

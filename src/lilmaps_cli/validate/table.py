@@ -53,7 +53,10 @@ def read_label_table(path: str | Path) -> tuple[list[str], np.ndarray]:
                                f"of shape {labels_raw.shape}", path=p, field="labels")
     labels = [x.decode("utf-8", "replace") if isinstance(x, bytes) else str(x)
               for x in labels_raw.tolist()]
-    if emb_raw.dtype.kind not in "fiu" or emb_raw.ndim != 2 or emb_raw.shape[0] != len(labels):
+    if emb_raw.dtype.kind not in "fiu":
+        raise InputFormatError(f"expected numbers, got {emb_raw.dtype}", path=p,
+                               field="embeddings")
+    if emb_raw.ndim != 2 or emb_raw.shape[0] != len(labels):
         raise InputFormatError(f"embeddings ({emb_raw.dtype}, shape {emb_raw.shape}) do not "
                                f"match the {len(labels)} labels: expected ({len(labels)}, D) "
                                "numbers", path=p, field="embeddings")
