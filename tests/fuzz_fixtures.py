@@ -13,8 +13,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from lilmaps_cli.datasets.store import DatasetHeader, Frame, normalize_rows, write_dataset
+from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
 from lilmaps_cli.geometry import intrinsics_from_hfov, look_at
+from lilmaps_cli.vectors import normalize_rows
 
 W, H, D = 16, 12, 8
 NAMES = ["floor", "wall", "table"]
@@ -65,7 +66,7 @@ def make_lilmaps_map(dataset: Path, out: Path) -> Path:
 
 
 def make_baseline_map(dataset: Path, out: Path, kind: str) -> Path:
-    from lilmaps_cli.baselines import build_baseline
+    from lilmaps_cli.baselines.build import build_baseline
     from lilmaps_cli.config import BaselineConfig, InputConfig
 
     build_baseline(kind, dataset, out, BaselineConfig(inputs=InputConfig("sem", pixel_stride=1)))

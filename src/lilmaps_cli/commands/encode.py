@@ -21,7 +21,7 @@ def encode_command(
                                "encoder always runs on the CPU)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated encoder."),
     dtype: str = typer.Option("float16", "--dtype", help="float16 | float32 storage."),
-    batch_size: int = typer.Option(1, "--batch-size", min=1,
+    batch_size: int = typer.Option(1, "--batch-size",
                                    help="Frames per forward pass (maskclip; larger is faster "
                                    "on a GPU)."),
 ) -> None:
@@ -31,7 +31,14 @@ def encode_command(
     from rich.table import Table
 
     from ..encoders.encode import encode_dataset
+    from ..fileio import check_outputs
+    from ..validate.options import choice, integer
+    from ..validate.options import seed as check_seed
 
+    integer("--batch-size", batch_size, low=1)
+    check_seed("--seed", seed)
+    choice("--dtype", dtype, ("float16", "float32"))
+    check_outputs({"-o": output}, {"the dataset": dataset})
     with progress_task("encoding", unit="frames") as on_progress:
         s = encode_dataset(dataset, encoder, output, seed=seed, device=device, dtype=dtype,
                            batch_size=batch_size, on_progress=on_progress)

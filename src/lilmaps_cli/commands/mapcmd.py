@@ -194,8 +194,12 @@ def map_command(
     if init is not None and not Path(init).is_file():
         raise InputFormatError("--decoder-init is neither 'adaptive', 'pretrained' nor an "
                                "existing map file", path=init)
+    spec = cfg.inputs.encoder.strip()
+    features = (spec.partition(":")[2].strip() or None
+                if cfg.inputs.variant == "encoder" and spec.startswith("features:") else None)
     check_outputs({"-o": output, "-o's checkpoint": partial_path(output)},
-                  {"the dataset": dataset, "--config": config, "--decoder-init": init})
+                  {"the dataset": dataset, "--config": config, "--decoder-init": init,
+                   "--encoder's features file": features})
     with open_dataset(dataset) as ds:  # a missing or malformed dataset fails here, too
         n_frames = ds.n_frames
         if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it

@@ -2,7 +2,7 @@
 
 Every map (:mod:`lilmaps_cli.maps`): ``format`` "lilmaps-map", a known ``kind``, text
 attributes, ``config`` and ``stats`` JSON objects, ``labels/names`` (K,) and
-``labels/embeddings`` (K, D) finite and non-zero. Per kind (:data:`MAP_KINDS`, one function
+``labels/embeddings`` (K, D) finite and non-zero. Per kind (:func:`kind_rules`, one function
 each): the config parses as that kind's config, every array is present, shaped as the
 config and the other arrays say, and finite; the decoder's attributes match the config.
 :func:`validate_map` reads every array once (in chunks), so ``eval`` and ``query`` never
