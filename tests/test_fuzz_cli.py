@@ -231,7 +231,7 @@ for _id, _fn, _field, _frame in DATASET_BAD:
         _names = ("bad.h5", _field) + ((f"frame {_frame}",) if _frame is not None else ())
         case(f"dataset-{_id}-{_cmd}", _args, 3, _names, make=_ds_edit(_fn))
 
-for _cmd in ("map", "eval"):  # GT points are read by the commands that use them
+for _cmd in ("info", "map", "eval"):  # GT points: checked when read (info reads their extent)
     _args = dict(DATASET_COMMANDS)[_cmd]
     case(f"dataset-gt-point-nan-{_cmd}", _args, 3, ("bad.h5", "gt/points", "row 3"),
          make=_ds_edit(set_values("gt/points", (3, 1), np.nan)))
@@ -727,3 +727,22 @@ def test_nan_mid_run_keeps_the_last_good_checkpoint(base: Path, tmp_path: Path,
         "map.h5.partial"}
     state, _ = MapState.load(d / "map.h5.partial")
     assert state.frames_done == 2
+
+
+def test_missing_dependencies_exit_4_with_the_hint_intact(base: Path, tmp_path: Path) -> None:
+    """A missing model or device is exit 4, its install hint printed verbatim (rich markup
+    escaped: ``[clip]`` survives)."""
+    import importlib.util
+
+    cases = []
+    if importlib.util.find_spec("open_clip") is None:
+        cases.append(Case("no-open-clip", ["prepare", "synthetic", "-o", "{d}/p.h5",
+                                           "--text-encoder", "openclip:ViT-B-32:openai"], 4,
+                          ("pip install 'lilmaps-cli[clip]'",)))
+    if not torch.cuda.is_available():
+        cases.append(Case("no-cuda", [*MAP, *MAP_ARGS[:-4], "--device", "cuda"], 4, ("cuda",)))
+    if not cases:
+        pytest.skip("open_clip and CUDA are both available here")
+    for i, c in enumerate(cases):
+        (tmp_path / str(i)).mkdir()
+        run_case(c, base, tmp_path / str(i))

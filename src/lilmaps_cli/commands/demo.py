@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.markup import escape
 
 from ..errors import LilmapsError
 from ..fileio import check_outputs
@@ -80,7 +81,7 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
 
     path = outdir / f"scene_{size.name}_s{seed}" / "apartment.h5"
     if path.exists():
-        console.print(f"scene: reusing {path}", highlight=False)
+        console.print(escape(f"scene: reusing {path}"), highlight=False)
         return path
     opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width, height=size.height,
                           density=size.density, gt_region="observed")
@@ -158,7 +159,7 @@ def demo_command(
             with console.status(f"querying the {label} map for {QUERY_TEXT!r}"):
                 res = run_query(results_dir / rel, QUERY_TEXT, ply, png=png)
         except LilmapsError as e:
-            console.print(f"[yellow]query example skipped:[/] {e}", highlight=False)
+            console.print(f"[yellow]query example skipped:[/] {escape(str(e))}", highlight=False)
         else:
             query_files = [ply, png]
             best = res.clusters[0] if res.clusters else None
@@ -178,7 +179,7 @@ def demo_command(
     lines += [("query example", p) for p in query_files]
     for what, path in lines:
         if path is not None:
-            console.print(f"  {what:<26} {path}", highlight=False)
+            console.print(escape(f"  {what:<26} {path}"), highlight=False)
     console.print(f"  try: lilmaps query {results_dir / rel if picked else 'MAP.h5'} "
                   f"\"a place to sleep\" -o bed.ply --png bed.png", highlight=False)
     failed = [c for c in checks if not c.passed]

@@ -28,16 +28,16 @@ def encode_command(
     """Run a per-pixel encoder over a dataset once and store its features (resumable: a
     rerun continues from FEATURES.h5.partial). Map them with
     `lilmaps map --input encoder --encoder features:FEATURES.h5`."""
+    from rich.markup import escape
     from rich.table import Table
 
     from ..encoders.encode import encode_dataset
     from ..fileio import check_outputs
-    from ..validate.options import choice, integer
+    from ..validate.options import integer
     from ..validate.options import seed as check_seed
 
     integer("--batch-size", batch_size, low=1)
     check_seed("--seed", seed)
-    choice("--dtype", dtype, ("float16", "float32"))
     check_outputs({"-o": output}, {"the dataset": dataset})
     with progress_task("encoding", unit="frames") as on_progress:
         s = encode_dataset(dataset, encoder, output, seed=seed, device=device, dtype=dtype,
@@ -45,10 +45,10 @@ def encode_command(
     t = Table(title="lilmaps encode", show_header=False, title_justify="left")
     t.add_column("what", style="bold")
     t.add_column("value")
-    t.add_row("encoder", s.encoder)
+    t.add_row("encoder", escape(s.encoder))
     resumed = f" ({s.resumed} from an interrupted run)" if s.resumed else ""
     t.add_row("frames", f"{s.frames}{resumed}")
     t.add_row("features", f"{s.grid[0]} x {s.grid[1]} x {s.dim} {s.dtype}")
     t.add_row("wall time", f"{s.seconds:.1f} s")
-    t.add_row("file", f"{s.path} ({s.file_bytes / 1e6:.1f} MB)")
+    t.add_row("file", escape(f"{s.path} ({s.file_bytes / 1e6:.1f} MB)"))
     out.print(t)

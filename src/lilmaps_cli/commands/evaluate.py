@@ -182,7 +182,7 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
     for name, m in result["per_class"].items():
         if int(m.get("support", 0)) == 0 and int(m.get("predicted", 0)) == 0:
             continue
-        per.add_row(name, *(f"{100 * m[k]:.1f}" for k in ("recall", "precision", "iou", "f1")),
+        per.add_row(escape(name), *(f"{100 * m[k]:.1f}" for k in ("recall", "precision", "iou", "f1")),
                     str(int(m["support"])))
     return summary, per
 
@@ -296,13 +296,13 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
 
     grid = build_grid([str(p) for p in scenes], opts)
     for note in grid.notes:
-        console.print(f"[yellow]note:[/] {note}", highlight=False)
+        console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
     ex = make_executor(executor, jobs=jobs, ray_address=ray_address, ray_num_cpus=ray_num_cpus,
                        ray_num_gpus=ray_num_gpus, debug=debug_enabled())
     n_done = len(ResultStore(outdir).load_grid(grid))
     console.print(f"ablation: {len(grid.cells)} cells ({n_done} already done) on "
                   f"{len(grid.scenes)} scene(s), executor {ex.name}"
-                  + (f" x{jobs}" if ex.name == "processes" else "") + f" -> {outdir}",
+                  + (f" x{jobs}" if ex.name == "processes" else "") + f" -> {escape(str(outdir))}",
                   highlight=False)
     with grid_progress(grid, n_done) as events:
         outcome = run_grid(grid, outdir, ex, events=events)
@@ -313,7 +313,8 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
     if print_tables:
         for t in report.tables:
             out.print(to_rich(t))
-    console.print(f"wrote {outdir}/: " + ", ".join(sorted(p.name for p in report.files.values())),
+    console.print(escape(f"wrote {outdir}/: "
+                         + ", ".join(sorted(p.name for p in report.files.values()))),
                   highlight=False)
     if outcome.failed:
         raise LilmapsError(f"{len(outcome.failed)} of {len(grid.cells)} cells failed (see "

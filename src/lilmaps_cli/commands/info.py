@@ -35,6 +35,12 @@ def file_format(path: Path) -> str:
     return str(fmt)
 
 
+def _bounds(points: Any) -> list[list[float]] | None:
+    if not len(points):
+        return None
+    return [[float(v) for v in points.min(axis=0)], [float(v) for v in points.max(axis=0)]]
+
+
 def describe_dataset(path: Path) -> dict[str, Any]:
     """Source, frames, resolution, labels with GT point counts, encoder, ... of a dataset."""
     import numpy as np
@@ -50,6 +56,8 @@ def describe_dataset(path: Path) -> dict[str, Any]:
             "frames": ds.n_frames, "width": ds.width, "height": ds.height,
             "hfov_deg": float(np.degrees(2 * np.arctan(ds.width / (2 * k[0, 0])))),
             "gt_points": int(labels.shape[0]), "gt_unlabelled": int((labels < 0).sum()),
+            # reading the points checks them too (finite), as map and eval would
+            "gt_bounds": _bounds(ds.gt_points),
             "labels": {n: int(c) for n, c in zip(ds.label_names, counts, strict=True)},
             "label_set": ds.label_set,
             "text_encoder": ds.text_encoder, "prompt": ds.prompt,
@@ -108,6 +116,10 @@ def _print_dataset(d: dict[str, Any]) -> None:
     _row(t, "frames", f"{d['frames']} at {d['width']} x {d['height']} "
               f"(hfov {d['hfov_deg']:.1f} deg)")
     _row(t, "GT points", f"{d['gt_points']} ({d['gt_unlabelled']} unlabelled)")
+    if d["gt_bounds"] is not None:
+        lo, hi = d["gt_bounds"]
+        _row(t, "GT extent", " x ".join(f"{b - a:.2f}" for a, b in zip(lo, hi, strict=True))
+             + " m")
     _row(t, "labels", str(len(d["labels"])))
     _row(t, "label set", d["label_set"] or "none (the source's own categories)")
     _row(t, "text encoder", f"{d['text_encoder']} (dim {d['embedding_dim']}, "

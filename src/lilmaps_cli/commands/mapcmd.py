@@ -100,6 +100,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
 
 
 def _summary_table(summary: Any) -> Any:
+    from rich.markup import escape
     from rich.table import Table
 
     t = Table(title="LiLMaps mapping", show_header=False, title_justify="left")
@@ -115,7 +116,7 @@ def _summary_table(summary: Any) -> Any:
     t.add_row("map size", f"{summary.map_bytes / 1e6:.2f} MB")
     t.add_row("final loss", f"{summary.final_loss:.4f}")
     t.add_row("peak memory", f"{summary.peak_rss_mb:.0f} MB")
-    t.add_row("map file", summary.path)
+    t.add_row("map file", escape(summary.path))
     return t
 
 

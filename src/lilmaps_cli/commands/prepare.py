@@ -44,21 +44,22 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
 
 
 def _summary_table(summary: Any) -> Any:
+    from rich.markup import escape
     from rich.table import Table
 
     t = Table(title="Prepared dataset", show_header=False, title_justify="left")
     t.add_column("what", style="bold")
     t.add_column("value")
-    t.add_row("source", summary.source)
+    t.add_row("source", escape(summary.source))
     t.add_row("frames", f"{summary.frames} at {summary.width}x{summary.height}")
     t.add_row("frames/s", f"{summary.fps:.2f}")
     t.add_row("GT points", f"{summary.n_gt_points:,}")
-    t.add_row("labels", f"{len(summary.labels)}: {', '.join(summary.labels)}")
+    t.add_row("labels", escape(f"{len(summary.labels)}: {', '.join(summary.labels)}"))
     if summary.label_set:
-        t.add_row("label set", summary.label_set)
-    t.add_row("text encoder", f"{summary.text_encoder} ({summary.embedding_dim}-D)")
+        t.add_row("label set", escape(summary.label_set))
+    t.add_row("text encoder", escape(f"{summary.text_encoder} ({summary.embedding_dim}-D)"))
     t.add_row("wall time", f"{summary.seconds:.1f} s")
-    t.add_row("file", str(summary.path))
+    t.add_row("file", escape(str(summary.path)))
     return t
 
 

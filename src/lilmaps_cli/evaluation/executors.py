@@ -19,6 +19,7 @@ stops the others; the caller decides what a failure means.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import queue as queue_mod
 import time
@@ -172,6 +173,11 @@ class ProcessExecutor:
             except BaseException:
                 for fut in pending:
                     fut.cancel()
+                # Ctrl-C reaches the workers too (same process group), SIGTERM only this
+                # process: stop them, so leaving the pool does not wait for running cells
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    with contextlib.suppress(Exception):
+                        proc.terminate()
                 raise
         q.close()
 
