@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from ..encoders.per_pixel import check_pixel_encoder, pixel_usages
+from ..encoders.per_pixel import check_pixel_encoder, features_file, pixel_usages
 from ..errors import InputFormatError, LilmapsError
 from ..mapping.decoders import DECODERS
 from .common import console, guarded, out, progress_task
@@ -195,9 +195,8 @@ def map_command(
     if init is not None and not Path(init).is_file():
         raise InputFormatError("--decoder-init is neither 'adaptive', 'pretrained' nor an "
                                "existing map file", path=init)
-    spec = cfg.inputs.encoder.strip()
-    features = (spec.partition(":")[2].strip() or None
-                if cfg.inputs.variant == "encoder" and spec.startswith("features:") else None)
+    features = (features_file(cfg.inputs.encoder) or None) if cfg.inputs.variant == "encoder" \
+        else None
     check_outputs({"-o": output, "-o's checkpoint": partial_path(output)},
                   {"the dataset": dataset, "--config": config, "--decoder-init": init,
                    "--encoder's features file": features})

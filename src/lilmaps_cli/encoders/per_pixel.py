@@ -49,6 +49,9 @@ class PixelEncoderSpec:
     #: ``check(rest, spec, dataset) -> None``: cheap checks run by ``lilmaps map`` before any
     #: work (None: the spec is checked when the encoder is built)
     check: Ref | None = None
+    #: the spec after ``"NAME:"`` is a file of features computed elsewhere: ``lilmaps map``
+    #: checks it as an input, the ablation computes no features for this encoder
+    reads_file: bool = False
 
 
 PIXEL_ENCODERS: Registry[PixelEncoderSpec] = Registry("per-pixel encoder")
@@ -64,7 +67,7 @@ PIXEL_ENCODERS.register(PixelEncoderSpec(
     "features", "features:PATH",
     "per-pixel features computed elsewhere (a lilmaps features file, e.g. `lilmaps encode`)",
     build="lilmaps_cli.encoders.features:from_spec",
-    check="lilmaps_cli.encoders.features:check_spec"))
+    check="lilmaps_cli.encoders.features:check_spec", reads_file=True))
 
 
 def pixel_usages() -> str:
@@ -84,6 +87,15 @@ def make_pixel_encoder(spec: str, dataset: Dataset | None, seed: int = 0) -> Pix
     """The per-pixel encoder named by ``spec`` for frames of ``dataset``."""
     entry, rest, spec = _entry(spec)
     return load_ref(entry.build)(rest, spec, dataset, seed)
+
+
+def features_file(spec: str) -> str | None:
+    """The file a ``reads_file`` encoder spec reads (``features:PATH`` -> ``"PATH"``, ``""``
+    when it names none); None for an encoder that computes its features or an unknown one."""
+    scheme, _, rest = spec.strip().partition(":")
+    if scheme not in PIXEL_ENCODERS or not PIXEL_ENCODERS.get(scheme).reads_file:
+        return None
+    return rest.strip()
 
 
 def check_pixel_encoder(spec: str, dataset: Dataset) -> None:

@@ -35,6 +35,7 @@ from typing import Any
 
 from ..baselines import BASELINES
 from ..config import BaselineConfig, MappingConfig, to_dict
+from ..encoders.per_pixel import features_file
 from ..encoders.text import is_table_spec
 from ..errors import InputFormatError, LilmapsError
 from .method_labels import (
@@ -292,7 +293,7 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             if enc_requires is None:
                 enc = opts.encoder if opts.encoder is not None else opts.base.inputs.encoder
                 enc_requires = {}
-                if not enc.strip().startswith("features:"):
+                if features_file(enc) is None:  # the encoder computes its features
                     ecfg = {"encoder": enc.strip(), "frame_step": int(opts.base.frame_step),
                             "max_frames": opts.max_frames if opts.max_frames is not None
                             else opts.base.max_frames, "dtype": "float32",
