@@ -17,7 +17,7 @@ CLIP's), because the decoder's last layer (512 x D) dominates the cost and the p
 CLIP; ``--dim 0`` keeps the dataset's own (minilm, D = 384).
 
 Usage: ``python benchmarks/bench_mapping.py [--frames 150] [--batch-size N] [--dim 512]
-[--threads N] [--precision fp32|bf16]``. The 2 vCPUs of the reference machine are shared
+[--threads N] [--precision auto|fp32|bf16]``. The 2 vCPUs of the reference machine are shared
 with other jobs at times: with 2 torch threads a busy neighbour slows the many small parallel
 regions of the loop by 2-10x, so the JSON records the 1-minute load average of the run.
 Writes ``benchmarks/out/mapping.{json,md}``; the prepared apartment is cached in
@@ -118,7 +118,8 @@ def main() -> None:
     ap.add_argument("--map-iters", type=int, default=100)
     ap.add_argument("--dim", type=int, default=512, choices=(0, 512))
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
-    ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                    help="auto: bf16 where the CPU has AMX/AVX512-BF16 (MappingConfig's default)")
     ap.add_argument("--name", default="mapping")
     args = ap.parse_args()
 
@@ -126,6 +127,7 @@ def main() -> None:
 
     from lilmaps_cli.config import MappingConfig
     from lilmaps_cli.datasets.store import Dataset
+    from lilmaps_cli.device import resolve_precision
     from lilmaps_cli.mapping.mapfile import load_lilmaps_map
     from lilmaps_cli.mapping.mapper import run_mapping
 
@@ -187,6 +189,7 @@ def main() -> None:
         "pixel_stride": cfg.inputs.pixel_stride, "embedding_dim": int(emb.shape[1]),
         "labels": n_labels, "labels_with_real_clip": real_clip,
         "batch_size": cfg.batch_size, "map_iters": cfg.map_iters, "precision": cfg.precision,
+        "precision_resolved": resolve_precision(cfg.precision, torch.device("cpu")),
         "decoder_iters": cfg.decoder_iters, "hidden_size": cfg.decoder.hidden_size,
         "mean_points_per_frame": float(points.mean()),
         "seconds": summary.seconds, "frames_per_s": summary.fps,

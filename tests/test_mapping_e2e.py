@@ -254,14 +254,17 @@ def test_simple_decoder_maps_without_f_vectors(scene, tmp_path):
     assert acc > 0.8
 
 
-def test_bf16_precision_and_thread_option(scene, tmp_path):
+def test_bf16_and_fp32_reach_the_same_accuracy_and_thread_option(scene, tmp_path):
     before = torch.get_num_threads()
-    summary = run_mapping(scene["path"], tmp_path / "bf16.h5",
-                          _cfg(max_frames=3, precision="bf16", threads=1))
-    assert torch.get_num_threads() == before  # restored
-    assert summary.frames == 3
-    acc, _ = _accuracy(load_map(tmp_path / "bf16.h5"), scene)
-    assert acc >= 0.95, acc
+    acc = {}
+    for precision in ("bf16", "fp32"):
+        summary = run_mapping(scene["path"], tmp_path / f"{precision}.h5",
+                              _cfg(max_frames=3, precision=precision, threads=1))
+        assert torch.get_num_threads() == before  # restored
+        assert summary.frames == 3
+        acc[precision], _ = _accuracy(load_map(tmp_path / f"{precision}.h5"), scene)
+    assert min(acc.values()) >= 0.95, acc
+    assert abs(acc["bf16"] - acc["fp32"]) <= 0.01, acc  # autocast costs no accuracy
     with pytest.raises(LilmapsError, match="precision"):
         run_mapping(scene["path"], tmp_path / "x.h5", _cfg(precision="fp8"))
 

@@ -76,7 +76,9 @@ class MappingConfig:
     frame_step: int = 1
     checkpoint_every: int = 0  # frames; 0 = only at the end
     threads: int = 0  # torch CPU threads while mapping; 0 = torch's default (all cores)
-    precision: str = "fp32"  # decoder arithmetic in the eq. (1) loop: "fp32" | "bf16" (autocast)
+    # decoder arithmetic while mapping: "auto" (bf16 where the CPU has AMX/AVX512-BF16 or the
+    # GPU supports it, else fp32) | "fp32" | "bf16" (autocast); device.resolve_precision
+    precision: str = "auto"
 
 
 @dataclass

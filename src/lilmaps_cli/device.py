@@ -1,8 +1,11 @@
 """Which torch device a run uses: the one place ``--device auto|cpu|cuda[:N]`` is resolved
-(mapping, map loading and the maskclip encoder)."""
+(mapping, map loading and the maskclip encoder), and the one place ``--precision auto``
+is resolved (bf16 where the hardware runs it fast, fp32 elsewhere)."""
 
 from __future__ import annotations
 
+from functools import cache
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import DependencyError, LilmapsError
@@ -24,3 +27,51 @@ def resolve_device(device: str) -> torch.device:
         return torch.device(device)
     except RuntimeError as e:
         raise LilmapsError(f"unknown device {device!r} (auto, cpu, cuda)") from e
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+#: /proc/cpuinfo flags of CPUs with native bfloat16 matrix products
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty where it is not readable)."""
+    try:
+        text = Path(cpuinfo).read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.partition(":")[2].split())
+    return set()
+
+
+@cache
+def cpu_has_fast_bf16() -> bool:
+    """True where the CPU has AMX-BF16 or AVX512-BF16 (``/proc/cpuinfo``; elsewhere torch's
+    own check, which is private API and so only a fallback)."""
+    if cpu_flags() & set(BF16_CPU_FLAGS):
+        return True
+    try:
+        import torch
+
+        return bool(torch.cpu._is_avx512_bf16_supported())  # type: ignore[attr-defined]
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` -> ``bf16`` on a CPU with native bf16 products or a CUDA device that supports
+    bf16, ``fp32`` elsewhere; ``fp32`` and ``bf16`` are kept as given."""
+    if precision not in PRECISIONS:
+        raise LilmapsError(f"precision must be one of {', '.join(PRECISIONS)}, got "
+                           f"{precision!r}")
+    if precision != "auto":
+        return precision
+    if device.type == "cpu":
+        return "bf16" if cpu_has_fast_bf16() else "fp32"
+    if device.type == "cuda":
+        import torch
+
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "fp32"

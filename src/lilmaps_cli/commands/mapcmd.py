@@ -65,7 +65,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     _choice("--input", o.get("input"), INPUTS)
     _choice("--update", o.get("update"), UPDATES)
     _choice("--decoder", o.get("decoder"), DECODERS.names())
-    _choice("--precision", o.get("precision"), ("fp32", "bf16"))
+    _choice("--precision", o.get("precision"), ("auto", "fp32", "bf16"))
     _choice("--corner-init", o.get("corner_init"), ("replay", "zero"))
     if "decoder" in o:
         cfg.decoder.kind = o["decoder"]
@@ -156,9 +156,10 @@ def map_command(
                                                 "(default 0: at the end only)."),
     threads: int | None = typer.Option(None, help="Torch CPU threads (default 0: all cores; "
                                        "1 is much faster when other jobs share the CPUs)."),
-    precision: str | None = typer.Option(None, help="fp32 | bf16: the decoder's arithmetic "
-                                         "while mapping (default fp32; bf16 is faster on "
-                                         "CPUs with AMX/AVX512-BF16)."),
+    precision: str | None = typer.Option(None, help="auto | fp32 | bf16: the decoder's "
+                                         "arithmetic while mapping (default auto: bf16 on "
+                                         "CPUs with AMX/AVX512-BF16 and bf16 GPUs, else "
+                                         "fp32)."),
     corner_init: str | None = typer.Option(None, help="replay | zero: new corners start at the "
                                            "replay encoding of the nearest known feature, "
                                            "or at 0 (default replay)."),

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..device import resolve_precision
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
@@ -162,10 +163,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     t1 = time.perf_counter()
     first_new = [len(lv.features) for lv in tree.levels]
     vidx_all, _ = tree.allocate(lpc.points, initial_f(state))
-    if cfg.corner_init == "replay" and len(state.memory):
-        warmstart.init_new_corners(tree, lpc.points, vidx_all, first_new,
-                                   warmstart.point_targets(state.memory, lpc.palette,
-                                                           lpc.index))
+    if cfg.corner_init == "replay":
+        warmstart.warm_start(tree, state.memory, lpc.points, lpc.palette, lpc.index, vidx_all,
+                             first_new)
     fine_all = vidx_all[:, tree.fine]
     state.counts.append(np.zeros(len(tree.levels[tree.fine].voxels) - len(state.counts),
                                  np.int64))
@@ -175,7 +175,7 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     vidx = vidx_all[sample]
     n_obs_np = state.counts.data[vidx[:, tree.fine]] + 1  # observation number, this frame incl.
     tables = frame_tables(state, lpc.points[sample], vidx)
-    bf16 = cfg.precision == "bf16"
+    bf16 = resolve_precision(cfg.precision, dev) == "bf16"
 
     # 3. measurement update: the map's prediction before this frame's optimisation, on the
     #    sampled points whose finest voxel was observed before (targets are mixed per batch)

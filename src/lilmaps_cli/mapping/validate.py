@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..config import MappingConfig
+from ..device import PRECISIONS
 from ..errors import LilmapsError
 from ..validate.options import check_input_config, check_types, choice, integer, number, seed
 from .decoders import DECODERS
@@ -25,7 +26,7 @@ def validate_config(cfg: MappingConfig) -> None:
     choice("--corner-init", cfg.corner_init, ("replay", "zero"))
     choice("--update", cfg.update, RULES)
     choice("--decoder", cfg.decoder.kind, DECODERS.names())
-    choice("--precision", cfg.precision, ("fp32", "bf16"))
+    choice("--precision", cfg.precision, PRECISIONS)
     integer("--feature-size", cfg.octree.feature_size, low=1)
     integer("--feature-size (simple decoder)", cfg.decoder.simple_feature_size, low=1)
     integer("--f-size", cfg.decoder.f_size, low=1)

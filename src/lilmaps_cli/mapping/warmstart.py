@@ -27,6 +27,11 @@ import torch
 from .adaptive import AdaptiveMemory
 from .octree import SparseOctree
 
+#: points per frame that set the new corners (every k-th of those touching one): the cost
+#: stays a small part of a frame's; a corner no chosen point touches starts at zero
+MAX_POINTS = 20000
+#: points per block of the computation
+_CHUNK = 8192
 #: palette rows compared with the memory per block (bounds the cosine block's size)
 _BLOCK = 4096
 
@@ -52,6 +57,32 @@ def point_targets(memory: AdaptiveMemory, palette: np.ndarray, index: np.ndarray
     return enc[torch.from_numpy(k[inv.reshape(-1)])]
 
 
+def touches_new(tree: SparseOctree, vidx: np.ndarray, first_new: list[int]) -> np.ndarray:
+    """(N,) bool: the point's voxel has a corner allocated for this frame on some level."""
+    out = np.zeros(len(vidx), bool)
+    for li, lv in enumerate(tree.levels):
+        out |= (lv.voxel_corners.data[vidx[:, li]] >= first_new[li]).any(axis=1)
+    return out
+
+
+def warm_start(tree: SparseOctree, memory: AdaptiveMemory, points: np.ndarray,
+               palette: np.ndarray, index: np.ndarray, vidx: np.ndarray,
+               first_new: list[int], max_points: int = MAX_POINTS) -> int:
+    """Warm-start the corners allocated for this frame from the frame's points (palette
+    entries ``palette[index]``); only the points that touch a new corner take part (in
+    later frames: the newly seen surface), at most about ``max_points`` of them. Returns the
+    number of corners set."""
+    if len(memory) == 0:
+        return 0
+    keep = np.flatnonzero(touches_new(tree, vidx, first_new))
+    if len(keep) == 0:
+        return 0
+    if len(keep) > max_points:  # every k-th in image order: spread over the new surface
+        keep = keep[:: -(-len(keep) // max_points)]
+    return init_new_corners(tree, points[keep], vidx[keep], first_new,
+                            point_targets(memory, palette, index[keep]))
+
+
 def init_new_corners(tree: SparseOctree, points: np.ndarray, vidx: np.ndarray,
                      first_new: list[int], targets: torch.Tensor) -> int:
     """Set the features of every level's corners with row >= ``first_new[level]`` (the
@@ -59,37 +90,44 @@ def init_new_corners(tree: SparseOctree, points: np.ndarray, vidx: np.ndarray,
     level allocated) start near ``targets`` (N, m), coarse level first: each new corner
     takes the trilinear-weighted mean, over the points around it, of what the levels set so
     far (and the old corners) leave of the target. Returns the number of corners set."""
-    n, dev = len(points), tree.device
+    n, dev, m = len(points), tree.device, tree.feature_size
     if n == 0:
         return 0
+    chunks = [slice(s, s + _CHUNK) for s in range(0, n, _CHUNK)]  # keeps the tensors in cache
     rows = [torch.from_numpy(lv.voxel_corners.data[vidx[:, li]]).to(dev)
             for li, lv in enumerate(tree.levels)]
     weights = [torch.from_numpy(lv.trilinear_weights(points)).to(dev) for lv in tree.levels]
 
-    def contribution(li: int, mask: torch.Tensor | None = None) -> torch.Tensor:
-        w = weights[li] if mask is None else weights[li] * mask
-        feats = tree.levels[li].features.data
-        return (feats.index_select(0, rows[li].reshape(-1)).view(n, 8, -1)
-                * w[..., None]).sum(dim=1)
+    def encode(li: int, table: torch.Tensor, idx: torch.Tensor, c: slice) -> torch.Tensor:
+        return (table.index_select(0, idx[c].reshape(-1)).view(-1, 8, m)
+                * weights[li][c][..., None]).sum(dim=1)
 
     # the new corners are still zero: this is what the old corners give
-    residual = targets.to(dev, torch.float32) - sum(contribution(li)
-                                                    for li in range(len(tree.levels)))
+    residual = targets.to(dev, torch.float32).clone()
+    for li, lv in enumerate(tree.levels):
+        if first_new[li] > 0:
+            for c in chunks:
+                residual[c] -= encode(li, lv.features.data, rows[li], c)
     total = 0
     for li in np.argsort(tree.cfg.levels):  # coarse first
         lv, base = tree.levels[li], first_new[li]
-        new = rows[li] >= base
-        if not bool(new.any()):
-            continue
-        local = rows[li][new] - base
-        w = weights[li][new]
-        point = new.nonzero()[:, 0]
         n_new = len(lv.features) - base
-        acc = torch.zeros((n_new, tree.feature_size), device=dev).index_add_(
-            0, local, residual[point] * w[:, None])
-        wsum = torch.zeros(n_new, device=dev).index_add_(0, local, w)
+        if n_new == 0:
+            continue
+        # local rows of the new corners; old corners -> the spare row n_new (weight 0)
+        local = torch.where(rows[li] >= base, rows[li] - base, n_new)
+        w_new = weights[li] * (rows[li] >= base)
+        acc = torch.zeros((n_new + 1, m), device=dev)
+        wsum = torch.zeros(n_new + 1, device=dev)
+        for c in chunks:
+            acc.index_add_(0, local[c].reshape(-1),
+                           (residual[c][:, None, :] * w_new[c][..., None]).reshape(-1, m))
+            wsum.index_add_(0, local[c].reshape(-1), w_new[c].reshape(-1))
         hit = wsum > 0
-        lv.features.data[base + hit.nonzero()[:, 0]] = acc[hit] / wsum[hit][:, None]
-        residual = residual - contribution(li, new.float())
+        hit[n_new] = False
+        value = torch.where(hit[:, None], acc / wsum.clamp_min(1e-30)[:, None], 0.0)
+        lv.features.data[base:] = value[:n_new]
+        for c in chunks:
+            residual[c] -= encode(li, value, local, c)
         total += int(hit.sum())
     return total
