@@ -123,9 +123,13 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
 
 def require_finite(stage: str, what: str, *tensors: torch.Tensor) -> None:
     """One device sync: raise :class:`NumericalError` naming ``stage`` unless every value
-    of ``tensors`` is finite (the run loop adds the frame)."""
-    flags = torch.stack([torch.isfinite(t.detach()).all() for t in tensors])
-    if not bool(flags.all()):
+    of ``tensors`` is finite (the run loop adds the frame). A NaN or inf makes its tensor's
+    sum non-finite, so the sums are checked (memory-bound, no mask); only a sum that
+    overflowed from finite values is looked at element by element."""
+    sums = torch.stack([t.detach().sum(dtype=torch.float32) for t in tensors])
+    if bool(torch.isfinite(sums).all()):
+        return
+    if not all(bool(torch.isfinite(t.detach()).all()) for t in tensors):
         raise NumericalError(f"{stage} produced a non-finite {what} (NaN or inf)")
 
 

@@ -90,8 +90,7 @@ def shown(value: Any, limit: int = 40) -> str:
     if isinstance(value, bytes | bytearray | np.bytes_):
         return f"<{len(value)} bytes>"
     text = value if isinstance(value, str) else str(value)
-    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
-    return repr(text[:limit] + "..." if len(text) > limit else text)
+    return repr(text[:limit] + "..." if len(text) > limit else text)  # repr escapes \x1b etc.
 
 
 def _dtype_ok(dtype: np.dtype, want: str) -> bool:
