@@ -214,3 +214,52 @@ def test_evaluate_map_dimension_mismatch(tmp_path):
     _write(ds)
     with pytest.raises(LilmapsError, match="dimension"):
         evaluate_map(FakeMap(d=16), ds)
+
+
+class FineFakeMap(FakeMap):
+    """FakeMap whose observed finest voxels hold only the points with x > 0."""
+
+    def observed(self, points):
+        return self.inside(points) & (points[:, 0] > 0)
+
+
+class NarrowMap(FakeMap):
+    """Another map that answers only for x >= 0.55 (it predicts like FakeMap there)."""
+
+    def inside(self, points):
+        return (points[:, 2] < 5) & (points[:, 0] >= 0.55)
+
+
+def test_region_fine_counts_only_the_observed_finest_voxels(tmp_path):
+    ds = tmp_path / "scene.h5"
+    _write(ds)
+    res = evaluate_map(FineFakeMap(), ds, region="fine")
+    # the two inside floor points (x < 0) are no longer inside: unmapped
+    np.testing.assert_array_equal(res.confusion, [[0, 0, 0, 3], [1, 0, 1, 0], [0, 0, 2, 1]])
+    d = res.to_dict()
+    assert d["region"] == "fine" and d["coverage"] == pytest.approx(4 / 8)
+    assert d["accuracy"] == pytest.approx(2 / 8)
+    # a map without an observed region (a baseline) keeps its inside
+    same = evaluate_map(FakeMap(), ds, region="fine")
+    np.testing.assert_array_equal(same.confusion, evaluate_map(FakeMap(), ds).confusion)
+    with pytest.raises(LilmapsError, match="region"):
+        evaluate_map(FakeMap(), ds, region="coarse")
+
+
+def test_common_support_scores_only_where_both_maps_answer(tmp_path):
+    ds = tmp_path / "scene.h5"
+    _write(ds)
+    res = evaluate_map(FakeMap(), ds, common_with=[NarrowMap()], keep_points=True)
+    c = res.to_dict()["common"]
+    # common support: the wall point at 0.6 (predicted chair: wrong) and the two inside
+    # chair points (right): 3 of the 8 labelled points
+    assert c["common_coverage"] == pytest.approx(3 / 8) and c["n_points"] == 3
+    assert c["accuracy"] == pytest.approx(2 / 3)
+    # classes present there: wall (IoU 0), chair (tp 2, support 2, predicted 3: 2/3)
+    assert c["miou"] == pytest.approx((0 + 2 / 3) / 2)
+    assert res.to_dict()["accuracy"] == pytest.approx(4 / 8)  # the plain numbers stay
+    p = res.points
+    assert p is not None
+    np.testing.assert_array_equal(p.gt, [0, 0, 0, 1, 1, 2, 2, 2])
+    np.testing.assert_array_equal(p.pred, [0, 0, -1, 0, 2, 2, 2, -1])
+    np.testing.assert_array_equal(p.inside, [1, 1, 0, 1, 1, 1, 1, 0])

@@ -15,7 +15,7 @@ from rich.markup import escape
 
 from ..errors import LilmapsError
 from ..fileio import check_outputs
-from ..validate.options import integer, number
+from ..validate.options import choice, integer, number
 from ..validate.options import seed as opt_seed
 from .common import console, guarded, out
 
@@ -43,6 +43,15 @@ def eval_command(
         False, "--allow-other-dataset",
         help="Evaluate even though the map's stored dataset source or label names differ "
         "from the dataset's."),
+    region: str = typer.Option(
+        "support", "--region",
+        help="What counts as inside a LiLMaps map: support (its coarse voxels, where it "
+        "decodes) | fine (its observed finest voxels). With --ablation: in the "
+        "common-support columns."),
+    common_with: list[Path] | None = typer.Option(
+        None, "--common-with",
+        help="Also report A / mIoU on the GT points inside the map AND this map "
+        "(repeatable): the common support."),
     ablation: bool = typer.Option(False, "--ablation",
                                   help="Run the paper's ablation grid on the given scenes."),
     outdir: Path | None = typer.Option(None, "-o", "--out",
@@ -85,6 +94,7 @@ def eval_command(
     """Evaluate MAP.h5 on its dataset (A, mR, mP, mIoU, coverage, per-class metrics), or
     with --ablation run the paper's tables, the tau sweep and the cost table."""
     args = dict(locals())
+    choice("--region", region, ("support", "fine"))
     paths = list(paths or [])
     if not ablation:
         given = [flag for name, flag in _ABLATION_ONLY if _given(args[name])]
@@ -98,8 +108,12 @@ def eval_command(
         check_outputs({"--json": json_out}, {"the map": paths[0], "--dataset": dataset})
         evaluate_one(paths[0], dataset, json_out=json_out,
                      labels=[s.strip() for s in labels.split(",") if s.strip()]
-                     if labels else None, allow_other_dataset=allow_other_dataset)
+                     if labels else None, allow_other_dataset=allow_other_dataset,
+                     region=region, common_with=list(common_with or []))
         return
+    if common_with:
+        raise LilmapsError("--common-with does not apply with --ablation (the ablation "
+                           "computes the common support of each input's maps itself)")
     for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
                        ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset")):
         if _given(args[name]):
@@ -139,6 +153,7 @@ def eval_command(
             overrides[name] = value
     if other_labels:
         overrides["other_vocabularies"] = tuple(other_labels)
+    overrides["region"] = region
     opts = replace(opts, **overrides)
     from ..mapping.validate import validate_config
 
@@ -188,17 +203,27 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
 
 
 def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
-                 labels: list[str] | None, allow_other_dataset: bool = False
+                 labels: list[str] | None, allow_other_dataset: bool = False,
+                 region: str = "support", common_with: list[Path] | None = None
                  ) -> dict[str, Any]:
     from ..evaluation.metrics import evaluate_map
     from ..fileio import write_text_atomic
 
     with console.status(f"evaluating {map_path.name} on {dataset.name}"):
         result = evaluate_map(map_path, dataset, labels=labels,
-                              allow_other_dataset=allow_other_dataset).to_dict()
+                              allow_other_dataset=allow_other_dataset, region=region,
+                              common_with=list(common_with or [])).to_dict()
+    where = "" if region == "support" else ", inside = observed finest voxels"
     summary, per = metrics_tables(result, f"{map_path.name} ({result.get('map_kind', '')}) "
-                                          f"on {dataset.name}, in %")
+                                          f"on {dataset.name}{where}, in %")
     out.print(summary)
+    if "common" in result:
+        c = result["common"]
+        out.print(escape(
+            f"common support with {', '.join(p.name for p in common_with or [])}: "
+            f"{100 * c['common_coverage']:.1f} % of the GT points; there A "
+            f"{100 * c['accuracy']:.1f}, mR {100 * c['mean_recall']:.1f}, mP "
+            f"{100 * c['mean_precision']:.1f}, mIoU {100 * c['miou']:.1f}"))
     out.print(per)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1, sort_keys=True) + "\n")
@@ -309,7 +334,7 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
     manifest = make_manifest(grid, opts, executor=ex.name, argv=sys.argv,
                              failed=outcome.failed)
     report = write_report(outdir, grid, outcome.results, manifest=manifest,
-                          failed=outcome.failed)
+                          failed=outcome.failed, region=getattr(opts, "region", "support"))
     if print_tables:
         for t in report.tables:
             out.print(to_rich(t))

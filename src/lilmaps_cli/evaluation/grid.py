@@ -90,6 +90,9 @@ class GridOptions:
     # ones, never with decoder outputs, and the random draws that pick the candidates do
     # not depend on the iteration counts.
     sweep_counts_only: bool = False
+    # what counts as LiLMaps' inside in the common-support columns: "support" (its coarse
+    # voxels) or "fine" (its observed finest voxels); the report's choice, cell ids keep
+    region: str = "support"
     decoders: bool = True
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")  # names or file paths
     base: MappingConfig = field(default_factory=MappingConfig)

@@ -9,6 +9,14 @@ the confusion matrix ``cm`` (K GT classes x K predicted classes + 1 "unmapped" c
   accuracy and in its class's recall, but as a prediction of no class (it adds to no
   class's false positives). ``coverage`` = fraction of labelled GT points inside the
   mapped region.
+- ``region``: which points count as inside. ``support`` (default): each map's own
+  ``inside`` (LiLMaps: its coarse 0.2 m voxels, where the implicit map decodes; the
+  baselines: their observed 0.05 m cells or columns). ``fine``: LiLMaps counts a point as
+  inside only where its finest voxel was observed (the baselines' region is unchanged), so
+  both kinds of map answer only at the resolution they observed.
+- ``common`` (``common_with=`` other maps): the same metrics on the GT points inside this
+  map AND every other one ("common support"): coverage no longer counts, only what each
+  map says where all of them answer. ``common_coverage`` = fraction of the GT points there.
 - Unlabelled GT points (label -1), and with ``labels=`` GT points whose label is not in
   the chosen subset, are ignored entirely.
 - ``accuracy`` = correct points / all (considered) labelled GT points.
@@ -161,6 +169,48 @@ def classify(features: np.ndarray, label_embeddings: np.ndarray) -> np.ndarray:
     return pred
 
 
+REGIONS = ("support", "fine")
+
+
+def map_region(m: SemanticMap, points: np.ndarray, region: str = "support") -> np.ndarray:
+    """(N,) bool: the points a map answers for under ``region`` (module docstring)."""
+    if region not in REGIONS:
+        raise LilmapsError(f"region must be one of {', '.join(REGIONS)}, got {region!r}")
+    observed = getattr(m, "observed", None)
+    if region == "fine" and observed is not None:
+        return np.asarray(observed(points), dtype=bool)
+    return np.asarray(m.inside(points), dtype=bool)
+
+
+def subset_summary(gt: np.ndarray, pred: np.ndarray, n_classes: int, mask: np.ndarray
+                   ) -> dict[str, float]:
+    """Accuracy, mR, mP, mIoU of the points in ``mask`` (classes present there), and the
+    fraction of the points ``mask`` holds (``common_coverage``)."""
+    cm = confusion_matrix(gt[mask], pred[mask], n_classes)
+    s = summary_metrics(cm)
+    out = {k: s[k] for k in ("accuracy", "mean_recall", "mean_precision", "miou")}
+    out["common_coverage"] = float(mask.mean()) if len(mask) else 0.0
+    out["n_points"] = int(mask.sum())
+    return out
+
+
+@dataclass
+class PointResults:
+    """Per evaluated GT point: its class, the map's prediction (-1 where the map is not
+    inside its support), and whether the point is in the map's support and its observed
+    (finest-level) region. Kept to compute common-support metrics across maps."""
+
+    gt: np.ndarray  # (N,) int16
+    pred: np.ndarray  # (N,) int16
+    inside: np.ndarray  # (N,) bool, region "support"
+    observed: np.ndarray  # (N,) bool, region "fine"
+
+    def region(self, region: str) -> np.ndarray:
+        if region not in REGIONS:
+            raise LilmapsError(f"region must be one of {', '.join(REGIONS)}, got {region!r}")
+        return self.inside if region == "support" else self.observed
+
+
 @dataclass
 class EvalResult:
     """Metrics of one map on one dataset (fractions in [0, 1])."""
@@ -174,6 +224,9 @@ class EvalResult:
     map_stats: dict[str, Any] = field(default_factory=dict)
     dataset_source: str = ""
     map_bytes: int = 0
+    region: str = "support"
+    common: dict[str, float] | None = None  # metrics on the common support (common_with)
+    points: PointResults | None = None  # per-point results (keep_points=True)
 
     def summary(self) -> dict[str, float]:
         return summary_metrics(self.confusion)
@@ -208,6 +261,9 @@ class EvalResult:
         d["map_stats"] = self.map_stats
         d["map_bytes"] = int(self.map_bytes)
         d["dataset_source"] = self.dataset_source
+        d["region"] = self.region
+        if self.common is not None:
+            d["common"] = dict(self.common)
         return d
 
 
@@ -246,7 +302,9 @@ def check_same_dataset(header: Any, ds: Dataset) -> None:
 
 def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path, *,
                  labels: Sequence[str] | None = None, batch_size: int = 65536,
-                 allow_other_dataset: bool = False) -> EvalResult:
+                 allow_other_dataset: bool = False, region: str = "support",
+                 common_with: Sequence[SemanticMap | str | Path] = (),
+                 keep_points: bool = False) -> EvalResult:
     """Evaluate a map (a file any kind, or a SemanticMap object) on a prepared dataset.
 
     ``labels``: evaluate on this subset of the dataset's label names only (classification
@@ -254,7 +312,13 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
     for every definition. A map built from another dataset (its stored source or label
     names differ) is a :class:`LilmapsError` unless ``allow_other_dataset``; a dataset
     without a labelled GT point (in the chosen labels) is an error, not a 0.
+    ``region``: ``support`` or ``fine`` (what counts as inside); ``common_with``: other
+    maps whose region, with this map's, makes the common support of
+    ``EvalResult.common``; ``keep_points``: keep the per-point results
+    (``EvalResult.points``).
     """
+    if region not in REGIONS:
+        raise LilmapsError(f"region must be one of {', '.join(REGIONS)}, got {region!r}")
     m = load_map(map_or_path) if isinstance(map_or_path, str | Path) else map_or_path
     dpath = Path(dataset_path)
     with Dataset(dpath) as ds:
@@ -286,20 +350,37 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
         source = ds.source
 
     k = sel.shape[0]
-    cm = np.zeros((k, k + 1), dtype=np.int64)
-    n_inside = 0
+    n = int(points.shape[0])
+    pred_all = np.full(n, UNMAPPED, np.int64)
+    inside_all = np.zeros(n, bool)
+    observed_all = np.zeros(n, bool)
     step = max(1, int(batch_size))
-    for s in range(0, points.shape[0], step):
+    for s in range(0, n, step):
         p = points[s:s + step]
         inside = np.asarray(m.inside(p), dtype=bool)
         pred = classify(m.decode(p, batch_size=step), emb)
         pred[~inside] = UNMAPPED
-        n_inside += int(inside.sum())
-        cm += confusion_matrix(gt[s:s + step], pred, k)
-    n = int(points.shape[0])
+        pred_all[s:s + step] = pred
+        inside_all[s:s + step] = inside
+        observed_all[s:s + step] = map_region(m, p, "fine") & inside
+    answered = inside_all if region == "support" else observed_all
+    pred_region = np.where(answered, pred_all, UNMAPPED)
+    cm = confusion_matrix(gt, pred_region, k)
+    common = None
+    if common_with:
+        mask = answered.copy()
+        for other in common_with:
+            om = load_map(other) if isinstance(other, str | Path) else other
+            mask &= map_region(om, points, region)
+        common = subset_summary(gt, pred_region, k, mask)
     header = m.header
+    kept = None
+    if keep_points:
+        kept = PointResults(gt=gt.astype(np.int16), pred=pred_all.astype(np.int16),
+                            inside=inside_all, observed=observed_all)
     return EvalResult(
         label_names=[names[i] for i in sel], confusion=cm,
-        coverage=n_inside / n if n else 0.0, n_points=n, map_kind=header.kind,
+        coverage=float(answered.mean()) if n else 0.0, n_points=n, map_kind=header.kind,
         map_config=dict(header.config), map_stats=dict(header.stats),
-        dataset_source=source, map_bytes=int(m.nbytes()))
+        dataset_source=source, map_bytes=int(m.nbytes()), region=region, common=common,
+        points=kept)

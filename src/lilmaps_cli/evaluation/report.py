@@ -21,7 +21,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..fileio import write_text_atomic
+from .common_support import with_common_support
 from .grid import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
 from .results import results_csv
@@ -45,6 +48,7 @@ class AblationReport:
     tables: list[Table]
     files: dict[str, Path] = field(default_factory=dict)  # what -> path
     notes: list[str] = field(default_factory=list)
+    results: Mapping[str, CellResult] = field(default_factory=dict)  # with common support
 
 
 @dataclass
@@ -57,51 +61,114 @@ class Check:
 
 
 COMPARABLE_ACCURACY = 0.05  # "comparable accuracy": within 5 points of Fusion3D's
+GT_ACCURACY = 0.95  # LiLMaps_GT's accuracy (the paper: 95-98)
+UPDATE_GAIN = 0.04  # the measurement update's gain in A on SEM (the paper: +4 to +7)
+_KEYS = (("accuracy", "A"), ("mean_recall", "mR"), ("mean_precision", "mP"), ("miou", "mIoU"))
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
 
 
 def expected_checks(grid: Grid, results: Mapping[str, CellResult]) -> list[Check]:
-    """The expected results on a scene (issue 4): LiLMaps_GT A >= 90 %; LiLMaps_SEM beats
-    LiLMaps*_SEM in mIoU; LiLMaps beats VLMaps2D on A, mR, mP and mIoU (same input); the
-    LiLMaps map needs >= 10x fewer bytes than Fusion3D's at comparable accuracy (same input,
-    accuracy at most 5 points lower). Checks whose cells are missing are left out."""
+    """The paper's claims on a scene, each with its numbers (issue 11, §4):
+
+    - LiLMaps_GT accuracy >= 95 %;
+    - the measurement update: LiLMaps_SEM >= LiLMaps*_SEM + 4 A, and better in mIoU;
+    - LiLMaps beats VLMaps2D on A, mR, mP and mIoU, for every input;
+    - the adaptive decoder >= every decoder pretrained on another vocabulary (A and mIoU);
+    - the tau sweep's shape: stored features never grow with tau, and GT input stores at
+      most its classes;
+    - the LiLMaps map needs >= 10x fewer bytes than Fusion3D's at comparable accuracy (at
+      most 5 points lower; on the common support where it was computed, else plain A).
+
+    Checks whose cells are missing are left out; a check that misses is reported."""
     checks: list[Check] = []
-    keys = (("accuracy", "A"), ("mean_recall", "mR"), ("mean_precision", "mP"),
-            ("miou", "mIoU"))
     for scene in grid.scenes:
         cell: dict[str, CellResult] = {}
-        for r in grid.rows_of("quality"):
-            if r.scene == scene and r.cell_id in results and results[r.cell_id].metrics:
-                cell[r.label] = results[r.cell_id]
+        for r in grid.rows:
+            if (r.scene == scene and r.table in ("quality", "decoders")
+                    and r.cell_id in results and results[r.cell_id].metrics):
+                cell.setdefault(r.label, results[r.cell_id])
         pre = f"{scene}: " if len(grid.scenes) > 1 else ""
 
         def m(label: str, key: str, _cell: dict[str, CellResult] = cell) -> float:
-            return float(_cell[label].metrics[key])  # type: ignore[index]
+            return float(_cell[label].metrics.get(key, float("nan")))  # type: ignore[union-attr]
 
         if "LiLMaps_GT" in cell:
             a = m("LiLMaps_GT", "accuracy")
-            checks.append(Check(f"{pre}LiLMaps_GT accuracy >= 90 %", a >= 0.9,
-                                f"A {100 * a:.1f}"))
+            checks.append(Check(f"{pre}LiLMaps_GT accuracy >= {100 * GT_ACCURACY:.0f} %",
+                                a >= GT_ACCURACY, f"A {_pct(a)}"))
         if "LiLMaps_SEM" in cell and "LiLMaps*_SEM" in cell:
+            da = m("LiLMaps_SEM", "accuracy") - m("LiLMaps*_SEM", "accuracy")
+            checks.append(Check(
+                f"{pre}measurement update >= +{100 * UPDATE_GAIN:.0f} A on SEM "
+                "(LiLMaps_SEM vs LiLMaps*_SEM)", da >= UPDATE_GAIN,
+                f"A {_pct(m('LiLMaps_SEM', 'accuracy'))} vs {_pct(m('LiLMaps*_SEM', 'accuracy'))}"
+                f" ({100 * da:+.1f})"))
             a, b = m("LiLMaps_SEM", "miou"), m("LiLMaps*_SEM", "miou")
             checks.append(Check(f"{pre}LiLMaps_SEM beats LiLMaps*_SEM in mIoU", a > b,
-                                f"mIoU {100 * a:.1f} vs {100 * b:.1f}"))
+                                f"mIoU {_pct(a)} vs {_pct(b)}"))
         for inp in ("GT", "SEM", "ENC"):
-            ours, vl, fu = f"LiLMaps_{inp}", f"VLMaps2D_{inp}", f"Fusion3D_{inp}"
+            ours, vl = f"LiLMaps_{inp}", f"VLMaps2D_{inp}"
             if ours in cell and vl in cell:
-                worse = [n for k, n in keys if m(ours, k) <= m(vl, k)]
-                detail = ", ".join(f"{n} {100 * m(ours, k):.1f} vs {100 * m(vl, k):.1f}"
-                                   for k, n in keys)
+                worse = [n for k, n in _KEYS if m(ours, k) <= m(vl, k)]
+                detail = ", ".join(f"{n} {_pct(m(ours, k))} vs {_pct(m(vl, k))}"
+                                   for k, n in _KEYS)
                 checks.append(Check(f"{pre}{ours} beats {vl} on every metric", not worse,
                                     detail))
+        adaptive = "LiLMaps^simple_Adaptive"
+        others = [r.label for r in grid.rows_of("decoders") if r.scene == scene
+                  and r.decoder_init not in ("adaptive", "pretrained") and r.label in cell]
+        if adaptive in cell and others:
+            worse = [o for o in others for k in ("accuracy", "miou") if m(o, k) > m(adaptive, k)]
+            detail = "; ".join(f"{o.split('_', 1)[1]} A {_pct(m(o, 'accuracy'))} mIoU "
+                               f"{_pct(m(o, 'miou'))}" for o in others)
+            checks.append(Check(
+                f"{pre}adaptive decoder >= decoders pretrained on other vocabularies",
+                not worse, f"Adaptive A {_pct(m(adaptive, 'accuracy'))} mIoU "
+                           f"{_pct(m(adaptive, 'miou'))}; {detail}"))
+        checks += _tau_checks(grid, results, scene, pre)
+        for inp in ("GT", "SEM", "ENC"):
+            ours, fu = f"LiLMaps_{inp}", f"Fusion3D_{inp}"
             if ours in cell and fu in cell:
                 ratio = cell[fu].map_bytes / max(1, cell[ours].map_bytes)
-                da = m(fu, "accuracy") - m(ours, "accuracy")
+                common = all(not np.isnan(m(x, "accuracy_common")) for x in (ours, fu))
+                key = "accuracy_common" if common else "accuracy"
+                da = m(fu, key) - m(ours, key)
                 ok = ratio >= 10 and da <= COMPARABLE_ACCURACY
                 checks.append(Check(
                     f"{pre}{ours} map >= 10x smaller than {fu} at comparable accuracy", ok,
-                    f"{ratio:.1f}x smaller; A {100 * m(ours, 'accuracy'):.1f} vs "
-                    f"{100 * m(fu, 'accuracy'):.1f}"))
+                    f"{ratio:.1f}x smaller; A{' (common support)' if common else ''} "
+                    f"{_pct(m(ours, key))} vs {_pct(m(fu, key))}"))
     return checks
+
+
+def _tau_checks(grid: Grid, results: Mapping[str, CellResult], scene: str, pre: str
+                ) -> list[Check]:
+    """The tau sweep's shape per input: counts never grow with tau; GT <= its classes."""
+    per_input: dict[str, list[tuple[float, int]]] = {}
+    for r in grid.rows_of("tau"):
+        res = results.get(r.cell_id)
+        if r.scene == scene and res is not None and res.known_features is not None \
+                and r.tau is not None:
+            per_input.setdefault(r.input, []).append((float(r.tau), int(res.known_features)))
+    if not per_input or all(len(v) < 2 for v in per_input.values()):
+        return []
+    bad, parts = [], []
+    n_classes = grid.n_classes.get(scene)
+    for inp, pairs in per_input.items():
+        counts = [c for _, c in sorted(pairs)]
+        parts.append(f"{inp} {' / '.join(str(c) for c in counts)}")
+        if any(b > a for a, b in zip(counts, counts[1:], strict=False)):
+            bad.append(inp)
+        if inp == "GT" and n_classes is not None and max(counts) > n_classes:
+            bad.append("GT > classes")
+    taus = sorted({t for pairs in per_input.values() for t, _ in pairs})
+    detail = (f"tau {' / '.join(f'{t:g}' for t in taus)}: " + "; ".join(parts)
+              + (f" (GT classes {n_classes})" if n_classes is not None else ""))
+    return [Check(f"{pre}tau sweep: features fall as tau grows, GT stores its classes",
+                  not bad, detail)]
 
 
 def versions() -> dict[str, str]:
@@ -141,13 +208,16 @@ def build_tables(grid: Grid, results: Mapping[str, CellResult]) -> list[Table]:
 
 
 def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResult], *,
-                 manifest: Mapping[str, Any], failed: Mapping[str, str] | None = None
-                 ) -> AblationReport:
+                 manifest: Mapping[str, Any], failed: Mapping[str, str] | None = None,
+                 region: str = "support") -> AblationReport:
     """Render every table and figure from the results at hand (missing cells show as
-    ``-``) and write them to ``outdir``."""
+    ``-``) and write them to ``outdir``. The quality cells get their common-support
+    metrics (:mod:`.common_support`, LiLMaps inside at ``region``) from the per-point
+    results in ``outdir/cells``; ``AblationReport.results`` holds them."""
     out = Path(outdir)
+    results = with_common_support(grid, results, out, region=region)
     tables = build_tables(grid, results)
-    report = AblationReport(tables=tables, notes=list(grid.notes))
+    report = AblationReport(tables=tables, notes=list(grid.notes), results=results)
     for t in tables:
         report.files[f"{t.name}.csv"] = out / f"{t.name}.csv"
         write_text_atomic(out / f"{t.name}.csv", to_csv(t))

@@ -7,7 +7,9 @@ result, the long ``results.csv`` and :func:`load_results` for a notebook.
 - :func:`results_frame`: the long format, one line per finished cell (its first row's
   label; ``tables`` lists every table it fills), typed columns :data:`RESULT_COLUMNS`.
   Metrics are fractions in [0, 1] as in ``eval --json``; ``accuracy_mapped`` is the accuracy
-  over the GT points inside the mapped region.
+  over the GT points inside the mapped region; ``accuracy_common``, ``miou_common`` and
+  ``common_coverage`` are on the common support of the scene's and input's compared maps
+  (:mod:`.common_support`; empty where not computed).
 - :func:`load_results`: that frame back from ``OUTDIR/results.csv``, or from
   ``OUTDIR/cells/*.json`` when the report has not been written yet.
 """
@@ -29,30 +31,34 @@ from .grid import RowRef
 from .runs import CellResult
 
 QUALITY_KEYS = ("accuracy", "mean_recall", "mean_precision", "miou", "coverage")
+#: on the common support of the scene's and input's compared maps (.common_support); NaN
+#: where not computed
+COMMON_KEYS = ("accuracy_common", "miou_common", "common_coverage")
 
 RESULT_COLUMNS = ("scene", "method", "input", "update", "accuracy", "mean_recall",
                   "mean_precision", "miou", "coverage", "seconds", "map_bytes", "label",
                   "accuracy_mapped",
                   "tables", "decoder", "decoder_init", "tau", "known_features", "frames",
-                  "fps", "peak_rss_mb", "eval_seconds", "cell_id")
+                  "fps", "peak_rss_mb", "eval_seconds", "cell_id", *COMMON_KEYS)
 
 #: column -> pandas dtype of :func:`results_frame` / :func:`load_results`
 RESULT_DTYPES: dict[str, str] = {
     **{c: "string" for c in ("scene", "method", "input", "update", "label", "tables",
                              "decoder", "decoder_init", "cell_id")},
-    **{c: "float64" for c in (*QUALITY_KEYS, "seconds", "accuracy_mapped", "tau", "fps",
+    **{c: "float64" for c in (*QUALITY_KEYS, *COMMON_KEYS, "seconds", "accuracy_mapped",
+                              "tau", "fps",
                               "peak_rss_mb", "eval_seconds")},
     "map_bytes": "int64", "frames": "int64", "known_features": "Int64",
 }
 
 #: how results.csv writes each numeric column (missing values: empty)
 _CSV_FORMATS: dict[str, str] = {
-    **{c: "{:.6f}" for c in (*QUALITY_KEYS, "accuracy_mapped")},
+    **{c: "{:.6f}" for c in (*QUALITY_KEYS, *COMMON_KEYS, "accuracy_mapped")},
     "seconds": "{:.3f}", "fps": "{:.3f}", "eval_seconds": "{:.3f}", "peak_rss_mb": "{:.1f}",
     "tau": "{:g}", "map_bytes": "{:d}", "frames": "{:d}", "known_features": "{:d}",
 }
 
-_CELL_COLUMNS = ("cell_id", *QUALITY_KEYS, "accuracy_mapped", "per_class", "seconds",
+_CELL_COLUMNS = ("cell_id", *QUALITY_KEYS, *COMMON_KEYS, "accuracy_mapped", "per_class", "seconds",
                  "map_bytes", "known_features", "frames", "fps", "peak_rss_mb", "eval_seconds")
 
 
@@ -73,7 +79,7 @@ def cells_frame(results: Mapping[str, CellResult]) -> pd.DataFrame:
         m = res.metrics or {}
         lines.append({
             "cell_id": cid,
-            **{k: float(m[k]) if k in m else np.nan for k in QUALITY_KEYS},
+            **{k: float(m[k]) if k in m else np.nan for k in (*QUALITY_KEYS, *COMMON_KEYS)},
             "accuracy_mapped": _mapped_accuracy(m),
             "per_class": m.get("per_class") if res.metrics else None,
             "seconds": float(res.seconds), "map_bytes": int(res.map_bytes),

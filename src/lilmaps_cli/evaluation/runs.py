@@ -331,7 +331,12 @@ def run_cell(cell: CellSpec, workdir: str | Path, *, on_progress: ProgressCallba
         if cell.method != "vocab-decoder" and cell.evaluate:
             from .metrics import evaluate_map
 
-            metrics = evaluate_map(semantic_map, cell.scene).to_dict()
+            evaluated = evaluate_map(semantic_map, cell.scene, keep_points=True)
+            metrics = evaluated.to_dict()
+            if evaluated.points is not None:
+                from .common_support import points_path, save_points
+
+                save_points(points_path(workdir, cid), evaluated.points)
         del semantic_map
     eval_seconds = time.perf_counter() - t1
     peak, how = _peak_rss_mb(reset_ok)

@@ -22,7 +22,7 @@ from typing import Any
 import pandas as pd
 
 from .grid import RowRef
-from .results import QUALITY_KEYS, grid_frame
+from .results import COMMON_KEYS, QUALITY_KEYS, grid_frame
 from .runs import CellResult
 
 Value = str | int | float | None
@@ -34,6 +34,9 @@ F1_BINS: tuple[tuple[float, float, str], ...] = (
     (0.0, 0.5, "50-0"))
 NAME_BELOW = 0.8
 QUALITY_METRICS = tuple(zip(QUALITY_KEYS, ("A", "mR", "mP", "mIoU", "Cov"), strict=True))
+#: the common-support columns (shown when some row has them)
+COMMON_METRICS = tuple(zip(COMMON_KEYS, ("A (common)", "mIoU (common)", "Cov (common)"),
+                           strict=True))
 
 
 @dataclass
@@ -241,23 +244,30 @@ def _first_seen(values: Any) -> list[Any]:
 
 def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
     """Table 1: one line per method/input, A / mR / mP / mIoU in % per scene, and the
-    coverage (Cov: GT points inside the mapped region; the others count as wrong in A)."""
+    coverage (Cov: GT points inside the mapped region; the others count as wrong in A);
+    where computed, A and mIoU on the common support of the input's maps and its share of
+    the GT points (:mod:`.common_support`)."""
     g = grid_frame(rows, results)
     q = g[g["table"] == "quality"]
     scenes, labels = _first_seen(q["scene"]), _first_seen(q["label"])
-    keys = [k for k, _ in QUALITY_METRICS]
+    metrics = QUALITY_METRICS + (COMMON_METRICS if q["accuracy_common"].notna().any()
+                                 else ())
+    keys = [k for k, _ in metrics]
     if q.empty:
         return Table(name="map_quality", title="Map quality", formats=["str"],
                      frame=pd.DataFrame(columns=pd.MultiIndex.from_tuples([("", "Method")])))
     wide = (q.pivot(index="label", columns="scene", values=keys).swaplevel(axis=1)
             .reindex(index=labels, columns=pd.MultiIndex.from_product([scenes, keys])))
-    wide.columns = pd.MultiIndex.from_tuples([(s, dict(QUALITY_METRICS)[k])
+    wide.columns = pd.MultiIndex.from_tuples([(s, dict(metrics)[k])
                                               for s, k in wide.columns])
     wide.insert(0, ("", "Method"), labels)
     first = q.drop_duplicates("label").set_index("label")
     inputs = list(first.loc[labels, "input"])
     breaks = [i for i, inp in enumerate(inputs) if i == 0 or inp != inputs[i - 1]]
+    notes = (["(common): on the GT points every map of the same input answers for; the "
+              "plain A also counts each map's coverage."] if len(metrics) > 5 else [])
     return Table(name="map_quality", title="Map quality (A / mR / mP / mIoU / coverage in %)",
+                 notes=notes,
                  frame=wide.reset_index(drop=True),
                  formats=["str"] + ["pct"] * (wide.shape[1] - 1),
                  latex_columns={0: list(first.loc[labels, "latex"])}, breaks=breaks)

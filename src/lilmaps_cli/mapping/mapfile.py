@@ -328,6 +328,10 @@ class LiLMap:
         voxel, its finer levels adding detail where they were observed)."""
         return self.state.octree.in_support(_as_points(points))
 
+    def observed(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: the point's finest-level voxel was observed (``eval --region fine``)."""
+        return self.state.octree.inside(_as_points(points))
+
     def occupied_points(self) -> np.ndarray:
         """(M, 3) float32 centres of the observed finest-level voxels."""
         return self.state.octree.fine_voxel_centres()
