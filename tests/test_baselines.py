@@ -212,6 +212,24 @@ def test_fusion3d_two_views_mean_and_file(tmp_path):
     assert res["per_class"]["ceiling"]["recall"] == 1.0
 
 
+def test_fp16_storage_halves_the_feature_bytes(tmp_path):
+    import h5py
+
+    ds = tmp_path / "tiny.h5"
+    pts = _write_scene(ds)
+    summary = build_baseline("fusion3d", ds, tmp_path / "h.h5", _cfg(storage="fp16"))
+    with h5py.File(tmp_path / "h.h5", "r") as f:
+        assert f["grid/features"].dtype == np.float16
+    m = load_map(tmp_path / "h.h5")
+    assert summary.map_bytes == m.nbytes() == len(m) * (8 + 8 + 2 * D)
+    # (floor + rug) / 2 and the ceiling, decoded from half precision: within its rounding
+    build_baseline("fusion3d", ds, tmp_path / "f.h5", _cfg())
+    full = load_map(tmp_path / "f.h5")
+    np.testing.assert_allclose(m.decode(pts["floor"]), full.decode(pts["floor"]), atol=2e-3)
+    with pytest.raises(LilmapsError, match="storage"):
+        build_baseline("fusion3d", ds, tmp_path / "x.h5", _cfg(storage="int8"))
+
+
 def test_vlmaps2d_drops_ceiling_and_decodes_columns(tmp_path):
     ds = tmp_path / "tiny.h5"
     pts = _write_scene(ds)

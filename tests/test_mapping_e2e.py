@@ -269,6 +269,28 @@ def test_bf16_and_fp32_reach_the_same_accuracy_and_thread_option(scene, tmp_path
         run_mapping(scene["path"], tmp_path / "x.h5", _cfg(precision="fp8"))
 
 
+def test_fp16_storage_halves_the_values_and_keeps_the_accuracy(scene, reference, tmp_path):
+    import h5py
+
+    path, summary = reference
+    out = tmp_path / "fp16.h5"
+    half = run_mapping(scene["path"], out, _cfg(storage="fp16"))
+    with h5py.File(out, "r") as f:
+        assert f["octree/level_0/corner_features"].dtype == np.float16
+        assert f["octree/fvectors"].dtype == np.float16
+        assert f["decoder/fc3.weight"].dtype == np.float16
+        assert f["memory/encodings"].dtype == np.float32  # the replay memory stays
+    full_map, half_map = load_map(path), load_map(out)
+    n_values = sum(lv.features.data.numel() for lv in full_map.state.octree.levels)
+    n_values += full_map.state.octree.fvectors.data.numel()
+    n_values += sum(p.numel() for p in full_map.state.decoder.parameters())
+    # same run (storage changes only the file): 2 bytes less for every stored value
+    assert half.map_bytes == half_map.nbytes() == summary.map_bytes - 2 * n_values
+    acc_full, _ = _accuracy(full_map, scene)
+    acc_half, _ = _accuracy(half_map, scene)
+    assert abs(acc_full - acc_half) <= 0.005, (acc_full, acc_half)
+
+
 def _cli_app():
     try:
         from lilmaps_cli.cli import app

@@ -16,6 +16,8 @@ import tomllib
 
 InputVariant = Literal["gt", "sem", "encoder"]
 UpdateRule = Literal["ema", "ema-printed", "mean", "none"]
+#: storage precisions of map files (``--storage``), and the bytes per stored value
+STORAGE_BYTES = {"fp32": 4, "fp16": 2}
 
 
 @dataclass
@@ -79,6 +81,9 @@ class MappingConfig:
     # decoder arithmetic while mapping: "auto" (bf16 where the CPU has AMX/AVX512-BF16 or the
     # GPU supports it, else fp32) | "fp32" | "bf16" (autocast); device.resolve_precision
     precision: str = "auto"
+    # precision of the stored corner features, F vectors and decoder weights: "fp32" | "fp16"
+    # (the map is decoded from what is stored; Algorithm 1's replay memory stays fp32)
+    storage: str = "fp32"
 
 
 @dataclass
@@ -91,6 +96,7 @@ class BaselineConfig:
     max_height: float | None = None
     max_frames: int | None = None
     frame_step: int = 1
+    storage: str = "fp32"  # precision of the stored cell features: "fp32" | "fp16"
 
 
 T = TypeVar("T")

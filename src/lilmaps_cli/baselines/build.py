@@ -7,6 +7,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..config import BaselineConfig, to_dict
 from ..datasets.store import Dataset
 from ..errors import InputFormatError
@@ -35,6 +37,8 @@ def build_baseline_map(kind: str, dataset: Dataset, cfg: BaselineConfig, *, seed
     check_baseline_config(cfg)
     run = load_ref(spec.fuse)(dataset, cfg, seed=seed, on_progress=on_progress)
     keys, counts, feats, heights = run.accumulator.finalize()
+    if cfg.storage == "fp16":  # stored, decoded and counted at half precision
+        feats = feats.astype(np.float16)
     if keys.shape[0] == 0:
         raise InputFormatError(f"no frame of the {run.frames} used gave a point (every depth "
                                "pixel 0 or too far, or no label for any): nothing to map",

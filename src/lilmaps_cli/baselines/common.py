@@ -170,7 +170,7 @@ class SparseGridMap:
     ndim: int
     keys: np.ndarray  # (M,) int64, sorted
     counts: np.ndarray  # (M,) int64 points fused into the cell
-    features: np.ndarray  # (M, D) float32 mean features (not renormalised)
+    features: np.ndarray  # (M, D) mean features (not renormalised), float32 or float16
     heights: np.ndarray | None = None  # (M,) float32 for ndim 2
 
     @property
@@ -228,6 +228,11 @@ class SparseGridMap:
                 g.create_dataset("heights", data=self.heights)
 
 
+def _stored_float(a: np.ndarray) -> np.ndarray:
+    """Features as stored when float16 or float32 (``--storage``), else float32."""
+    return a if a.dtype in (np.float16, np.float32) else a.astype(np.float32)
+
+
 def load_grid_map(path: str | Path, kind: str) -> SparseGridMap:
     """Read a baseline map file of ``kind`` (``fusion3d`` / ``vlmaps2d``)."""
     p = Path(path)
@@ -245,7 +250,7 @@ def load_grid_map(path: str | Path, kind: str) -> SparseGridMap:
         return SparseGridMap(header=header, cell_size=float(g.attrs["cell_size"]), ndim=ndim,
                              keys=g["keys"][()].astype(np.int64),
                              counts=g["counts"][()].astype(np.int64),
-                             features=g["features"][()].astype(np.float32), heights=heights)
+                             features=_stored_float(g["features"][()]), heights=heights)
 
 
 # -- the frame loop ---------------------------------------------------------------------

@@ -26,7 +26,8 @@ _ABLATION_ONLY = (("outdir", "-o/--out"), ("quick", "--quick"), ("jobs", "--jobs
                   ("taus", "--taus"), ("max_frames", "--max-frames"),
                   ("map_iters", "--map-iters"), ("decoder_iters", "--decoder-iters"),
                   ("device", "--device"), ("seed", "--seed"), ("other_labels", "--other-labels"),
-                  ("encoder", "--encoder"), ("sweep_counts_only", "--sweep-counts-only"))
+                  ("encoder", "--encoder"), ("sweep_counts_only", "--sweep-counts-only"),
+                  ("storage", "--storage"))
 
 
 @guarded
@@ -48,6 +49,9 @@ def eval_command(
         help="What counts as inside a LiLMaps map: support (its coarse voxels, where it "
         "decodes) | fine (its observed finest voxels). With --ablation: in the "
         "common-support columns."),
+    storage: str | None = typer.Option(
+        None, "--storage", help="[--ablation] fp32 | fp16: storage precision of every map "
+        "(LiLMaps and the baselines alike) [fp32]."),
     common_with: list[Path] | None = typer.Option(
         None, "--common-with",
         help="Also report A / mIoU on the GT points inside the map AND this map "
@@ -154,6 +158,9 @@ def eval_command(
     if other_labels:
         overrides["other_vocabularies"] = tuple(other_labels)
     overrides["region"] = region
+    if storage is not None:
+        choice("--storage", storage, ("fp32", "fp16"))
+        overrides["storage"] = storage
     opts = replace(opts, **overrides)
     from ..mapping.validate import validate_config
 

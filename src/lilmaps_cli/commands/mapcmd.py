@@ -67,6 +67,7 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
     _choice("--decoder", o.get("decoder"), DECODERS.names())
     _choice("--precision", o.get("precision"), ("auto", "fp32", "bf16"))
     _choice("--corner-init", o.get("corner_init"), ("replay", "zero"))
+    _choice("--storage", o.get("storage"), ("fp32", "fp16"))
     if "decoder" in o:
         cfg.decoder.kind = o["decoder"]
     simple_fields = {"tau": "tau", "decoder_iters": "decoder_iters", "map_iters": "map_iters",
@@ -75,7 +76,8 @@ def build_config(options: dict[str, Any], *, config_path: Path | None = None,
                      "decoder_init": "decoder_init", "device": "device", "seed": "seed",
                      "max_frames": "max_frames", "frame_step": "frame_step",
                      "checkpoint_every": "checkpoint_every", "threads": "threads",
-                     "precision": "precision", "corner_init": "corner_init"}
+                     "precision": "precision", "corner_init": "corner_init",
+                     "storage": "storage"}
     for opt, fld in simple_fields.items():
         if opt in o:
             setattr(cfg, fld, o[opt])
@@ -163,6 +165,9 @@ def map_command(
     corner_init: str | None = typer.Option(None, help="replay | zero: new corners start at the "
                                            "replay encoding of the nearest known feature, "
                                            "or at 0 (default replay)."),
+    storage: str | None = typer.Option(None, help="fp32 | fp16: precision of the stored "
+                                       "corner features, F vectors and decoder weights "
+                                       "(default fp32)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint "
                                 "(MAP.partial, else MAP itself) to the end or a new "
                                 "--max-frames (settings kept; given options must agree)."),
@@ -184,7 +189,7 @@ def map_command(
                    decoder=decoder, decoder_init=decoder_init, device=device, seed=seed,
                    max_frames=max_frames, frame_step=frame_step,
                    checkpoint_every=checkpoint_every, threads=threads,
-                   precision=precision, corner_init=corner_init)
+                   precision=precision, corner_init=corner_init, storage=storage)
     point = resume_point(output) if resume else None
     base = None
     if point is not None:  # the stored settings; the run goes on to the end (or --max-frames)

@@ -93,6 +93,7 @@ class GridOptions:
     # what counts as LiLMaps' inside in the common-support columns: "support" (its coarse
     # voxels) or "fine" (its observed finest voxels); the report's choice, cell ids keep
     region: str = "support"
+    storage: str | None = None  # "fp32" | "fp16" for every map (None: the bases' own)
     decoders: bool = True
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")  # names or file paths
     base: MappingConfig = field(default_factory=MappingConfig)
@@ -124,6 +125,8 @@ class GridOptions:
             cfg.map_iters = int(self.map_iters)
         if self.decoder_iters is not None:
             cfg.decoder_iters = int(self.decoder_iters)
+        if self.storage is not None:
+            cfg.storage = self.storage
         if sweep and self.sweep_counts_only:
             cfg.map_iters = 0
             cfg.decoder_iters = 0
@@ -138,6 +141,8 @@ class GridOptions:
         if self.max_frames is not None:
             cfg.max_frames = int(self.max_frames)
         cfg.frame_step = self.base.frame_step
+        if self.storage is not None:
+            cfg.storage = self.storage
         return cfg
 
     def to_dict(self) -> dict[str, Any]:

@@ -33,7 +33,7 @@ import h5py
 import numpy as np
 import torch
 
-from ..config import DecoderConfig, MappingConfig, OctreeConfig, from_dict, to_dict
+from ..config import STORAGE_BYTES, DecoderConfig, MappingConfig, OctreeConfig, from_dict, to_dict
 from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import atomic_path, open_h5
@@ -44,7 +44,6 @@ from .decoders import encoding_size, f_size
 from .decoders.common import (
     Decoder,
     decoder_arrays,
-    decoder_nbytes,
     load_decoder_arrays,
     make_decoder,
     set_trainable,
@@ -125,8 +124,11 @@ class MapState:
         return out
 
     def nbytes(self) -> int:
-        """Corner features + F vectors + keys + decoder weights."""
-        return self.octree.nbytes() + decoder_nbytes(self.decoder)
+        """Corner features + F vectors + keys + decoder weights, at the storage precision
+        (``cfg.storage``)."""
+        value_bytes = STORAGE_BYTES.get(self.cfg.storage, 4)
+        n_weights = sum(p.numel() for p in self.decoder.parameters())
+        return self.octree.nbytes(value_bytes) + n_weights * value_bytes
 
     # -- file ------------------------------------------------------------------------------
     def save(self, path: str | Path, header: MapHeader) -> None:
@@ -151,6 +153,7 @@ class MapState:
                 g.attrs[k] = v
             g.create_dataset("rng_torch", data=self.torch_gen.get_state().numpy())
             tree = self.octree
+            stored = np.float16 if self.cfg.storage == "fp16" else np.float32
             og = f.create_group("octree")
             for i, lv in enumerate(tree.levels):
                 lg = og.create_group(f"level_{i}")
@@ -158,17 +161,19 @@ class MapState:
                 lg.attrs["voxel_size"] = lv.voxel_size
                 lg.create_dataset("voxel_keys", data=lv.voxels.keys)
                 lg.create_dataset("corner_keys", data=lv.corners.keys)
-                lg.create_dataset("corner_features", data=lv.features.data.cpu().numpy())
+                lg.create_dataset("corner_features",
+                                  data=lv.features.data.cpu().numpy().astype(stored))
             og.create_dataset("fine_counts", data=self.counts.data)
             if tree.f_size:
-                og.create_dataset("fvectors", data=tree.fvectors.data.cpu().numpy())
+                og.create_dataset("fvectors",
+                                  data=tree.fvectors.data.cpu().numpy().astype(stored))
             dg = f.create_group("decoder")
             dcfg = self.cfg.decoder
             dg.attrs.update({"kind": dcfg.kind, "feature_size": tree.feature_size,
                              "hidden_size": dcfg.hidden_size, "f_size": tree.f_size,
                              "out_dim": self.embedding_dim})
             for k, v in decoder_arrays(self.decoder).items():
-                dg.create_dataset(k, data=v)
+                dg.create_dataset(k, data=v.astype(stored))
             _write_memory(f.create_group("memory"), self.memory)
 
     @classmethod

@@ -301,12 +301,13 @@ class SparseOctree:
         lv = self.levels[self.fine]
         return ((unpack_keys(lv.voxels.keys) + 0.5) * lv.voxel_size).astype(np.float32)
 
-    def nbytes(self) -> int:
-        """Corner features, F vectors and keys (voxel and corner keys of every level)."""
+    def nbytes(self, value_bytes: int = 4) -> int:
+        """Corner features and F vectors (``value_bytes`` per value: 4 stored as float32,
+        2 as float16) and keys (int64 voxel and corner keys of every level)."""
         total = 0
         for lv in self.levels:
-            total += len(lv.features) * lv.features.width * 4
+            total += len(lv.features) * lv.features.width * value_bytes
             total += (len(lv.voxels) + len(lv.corners)) * 8
         if self.f_size:
-            total += len(self.fvectors) * self.f_size * 4
+            total += len(self.fvectors) * self.f_size * value_bytes
         return total

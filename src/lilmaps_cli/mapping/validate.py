@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..config import MappingConfig
+from ..config import STORAGE_BYTES, MappingConfig
 from ..device import PRECISIONS
 from ..errors import LilmapsError
 from ..validate.options import check_input_config, check_types, choice, integer, number, seed
@@ -27,6 +27,7 @@ def validate_config(cfg: MappingConfig) -> None:
     choice("--update", cfg.update, RULES)
     choice("--decoder", cfg.decoder.kind, DECODERS.names())
     choice("--precision", cfg.precision, PRECISIONS)
+    choice("--storage", cfg.storage, tuple(STORAGE_BYTES))
     integer("--feature-size", cfg.octree.feature_size, low=1)
     integer("--feature-size (simple decoder)", cfg.decoder.simple_feature_size, low=1)
     integer("--f-size", cfg.decoder.f_size, low=1)

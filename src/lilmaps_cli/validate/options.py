@@ -150,6 +150,7 @@ def check_baseline_config(cfg: Any) -> None:
     number("max height", cfg.max_height, low=0, low_open=True)
     integer("--max-frames", cfg.max_frames, low=1)
     integer("--frame-step", cfg.frame_step, low=1)
+    choice("--storage", cfg.storage, ("fp32", "fp16"))
     check_input_config(cfg.inputs)
 
 
