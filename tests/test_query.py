@@ -217,3 +217,21 @@ def test_free_text_with_the_real_minilm_encoder(tmp_path):
     np.testing.assert_allclose(res.clusters[0].centroid, [3.5 * CELL, 3.5 * CELL, 2.5 * CELL],
                                atol=1e-6)
     assert res.clusters[0].mean_relevancy > 0  # 'a couch' beats floor and chair on the sofa
+
+
+def test_one_object_gives_one_cluster_whatever_the_top(tmp_path):
+    # 3 top points inside the sofa: the scored region still covers the whole 3x3x3 blob
+    # (every sofa voxel scores ~1, the median point ~ the floor's score), so the object is
+    # one cluster of 27, not fragments of the top points; the stray sofa voxel is apart
+    res = run_query(_map(), "sofa", tmp_path / "s.ply", top_k=3)
+    assert res.n_top == 3
+    assert len(res.clusters) == 1 and res.clusters[0].size == 27
+    np.testing.assert_allclose(res.clusters[0].centroid, [3.5 * CELL, 3.5 * CELL, 2.5 * CELL],
+                               atol=1e-6)
+    assert int(res.region.sum()) == 28  # 27 + the stray voxel
+    med = float(np.median(res.scores))
+    assert res.region_threshold == pytest.approx(med + 0.5 * (res.scores.max() - med))
+    # ranking by mass: the blob (27 points above the median) before the stray voxel
+    res = run_query(_map(), "sofa", tmp_path / "s.ply", top_k=3, min_cluster_size=1)
+    assert [c.size for c in res.clusters] == [27, 1]
+    assert res.clusters[0].mass > res.clusters[1].mass > 0

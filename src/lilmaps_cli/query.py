@@ -21,10 +21,15 @@ query. It is reported per point (PLY property) and per cluster.
 
 The top points are the ``top_k`` best (default: the top 2 %) plus any tying with the k-th
 score. Outputs: a PLY coloured by score (matplotlib ``coolwarm``, blue low -> red high, over the
-non-top points' range) with the top points in pure red; optionally a top-down PNG; and
-the clusters of the top points -- connected components of the top points under a radius
-of 1.8 x the map's point spacing (so 26-connected on a voxel grid) -- with centroid,
-extent and size, sorted by mean score to 3 decimals (ties: larger first).
+non-top points' range) with the top points in pure red; optionally a top-down PNG with the
+best cluster's box; and the clusters of the *scored region* with size, centroid and
+extent. The scored region is the top points plus every point scoring at least halfway from
+the median point's score to the best (:data:`REGION_FRACTION`): an object the query names
+scores high over its whole surface, so the region covers it whole, whatever ``top_k``.
+Clusters are its connected components at the voxel scale (neighbours within 1.8 x the
+map's point spacing: 26-connected on a voxel grid), ranked by their mass, the summed
+score above the median point's (an object's cluster outranks a few stray points of
+similar score); ties: larger first.
 """
 
 from __future__ import annotations
@@ -46,6 +51,8 @@ from .vectors import normalize_rows
 
 DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not given
 TIE_TOLERANCE = 1e-6  # scores this close to the k-th best are top points too
+#: the scored region: score >= median + REGION_FRACTION * (best - median)
+REGION_FRACTION = 0.5
 TOP_COLOR = np.array([255, 0, 0], dtype=np.uint8)
 INVALID_COLOR = np.array([128, 128, 128], dtype=np.uint8)
 
@@ -60,6 +67,7 @@ class Cluster:
     mean_score: float
     max_score: float
     mean_relevancy: float
+    mass: float = 0.0  # summed score above the median point's score (the ranking key)
 
     @property
     def extent(self) -> np.ndarray:
@@ -72,7 +80,7 @@ class Cluster:
                 "bbox_min": [float(v) for v in self.bbox_min],
                 "bbox_max": [float(v) for v in self.bbox_max],
                 "mean_score": self.mean_score, "max_score": self.max_score,
-                "mean_relevancy": self.mean_relevancy}
+                "mean_relevancy": self.mean_relevancy, "mass": self.mass}
 
 
 @dataclass
@@ -83,18 +91,21 @@ class QueryResult:
     n_points: int  # occupied points scored
     n_top: int
     threshold: float  # lowest score among the top points
-    clusters: list[Cluster]
+    clusters: list[Cluster]  # of the scored region, best first
     ply_path: Path
     png_path: Path | None = None
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32), repr=False)
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False)
     relevancy: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False)
     top: np.ndarray = field(default_factory=lambda: np.zeros(0, bool), repr=False)
+    region: np.ndarray = field(default_factory=lambda: np.zeros(0, bool), repr=False)
+    region_threshold: float = float("nan")  # lowest score of the scored region (not top)
 
     def to_dict(self) -> dict[str, Any]:
         return {"text": self.text, "embedding_source": self.embedding_source,
                 "map_kind": self.map_kind, "n_points": self.n_points, "n_top": self.n_top,
-                "threshold": self.threshold, "ply": str(self.ply_path),
+                "threshold": self.threshold, "region_threshold": self.region_threshold,
+                "n_region": int(self.region.sum()), "ply": str(self.ply_path),
                 "png": str(self.png_path) if self.png_path else None,
                 "clusters": [c.to_dict() for c in self.clusters]}
 
@@ -185,6 +196,17 @@ def select_top(score: np.ndarray, valid: np.ndarray, top_k: int | None) -> np.nd
     return valid & (score >= kth - TIE_TOLERANCE)
 
 
+def scored_region(score: np.ndarray, valid: np.ndarray, top: np.ndarray,
+                  fraction: float = REGION_FRACTION) -> tuple[np.ndarray, float, float]:
+    """``(region (M,) bool, threshold, median)``: the top points and every valid point
+    scoring at least ``median + fraction * (best - median)`` over the valid points."""
+    if not valid.any():
+        return np.zeros_like(valid), float("nan"), float("nan")
+    med = float(np.median(score[valid]))
+    t = med + fraction * (float(score[valid].max()) - med)
+    return top | (valid & (score >= t)), t, med
+
+
 def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
     """Median nearest-neighbour distance of (a sample of) the points."""
     from scipy.spatial import cKDTree
@@ -201,10 +223,11 @@ def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
 
 def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
                        relevancy: np.ndarray, radius: float, *, min_size: int = 3,
-                       max_clusters: int = 10) -> list[Cluster]:
-    """Connected components of the top points (neighbours within ``radius``), sorted by
-    mean score rounded to 3 decimals (ties: larger first). Clusters under ``min_size``
-    points are dropped unless no cluster reaches it."""
+                       max_clusters: int = 10, base: float | None = None) -> list[Cluster]:
+    """Connected components of the selected points ``top`` (neighbours within
+    ``radius``), ranked by mass (summed ``score - base``; ``base`` default: the lowest
+    selected score), ties larger first. Clusters under ``min_size`` points are dropped
+    unless no cluster reaches it."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -230,14 +253,17 @@ def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
     bmin = np.minimum.reduceat(ps, starts, axis=0)
     bmax = np.maximum.reduceat(ps, starts, axis=0)
     smax = np.maximum.reduceat(sc[order], starts)
+    b = float(sc.min()) if base is None else float(base)
+    mass = np.bincount(comp, weights=sc - b, minlength=n_comp)
     keep = np.flatnonzero(size >= min_size)
     if keep.size == 0:
         keep = np.arange(n_comp)
-    # mean score to 3 decimals first (float noise must not outrank size), then size
-    keep = keep[np.lexsort((-size[keep], -np.round(mean_score[keep], 3)))][:max_clusters]
+    # mass to 4 significant decimals first (float noise must not outrank size), then size
+    keep = keep[np.lexsort((-size[keep], -np.round(mass[keep], 4)))][:max_clusters]
     return [Cluster(rank=r + 1, size=int(size[c]), centroid=centroid[c],
                     bbox_min=bmin[c], bbox_max=bmax[c], mean_score=float(mean_score[c]),
-                    max_score=float(smax[c]), mean_relevancy=float(mean_rel[c]))
+                    max_score=float(smax[c]), mean_relevancy=float(mean_rel[c]),
+                    mass=float(mass[c]))
             for r, c in enumerate(keep)]
 
 
@@ -286,6 +312,15 @@ def write_topdown_png(path: str | Path, points: np.ndarray, score: np.ndarray,
     t = np.flatnonzero(top)
     ax.scatter(points[t, 0], points[t, 1], c="red", s=size, marker="s", linewidths=0,
                label=f"top {t.size} points")
+    if clusters:  # the best cluster's box
+        from matplotlib.patches import Rectangle
+
+        best = clusters[0]
+        pad = spacing / 2
+        ax.add_patch(Rectangle((float(best.bbox_min[0]) - pad, float(best.bbox_min[1]) - pad),
+                               float(best.extent[0]) + 2 * pad, float(best.extent[1]) + 2 * pad,
+                               fill=False, edgecolor="black", linewidth=1.8,
+                               label=f"best cluster ({best.size} points)"))
     for c in clusters:
         ax.annotate(str(c.rank), (float(c.centroid[0]), float(c.centroid[1])),
                     color="black", fontsize=9, fontweight="bold", ha="center", va="center",
@@ -332,10 +367,11 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
     if not valid.any():
         raise LilmapsError("the map decodes no feature at any of its occupied points")
     top = select_top(score, valid, top_k)
+    region, region_t, median = scored_region(score, valid, top)
     spacing = point_spacing(points)
     radius = cluster_radius if cluster_radius is not None else 1.8 * spacing
-    clusters = cluster_top_points(points, top, score, rel, radius, min_size=min_cluster_size,
-                                  max_clusters=max_clusters)
+    clusters = cluster_top_points(points, region, score, rel, radius, min_size=min_cluster_size,
+                                  max_clusters=max_clusters, base=median)
     write_points(out_ply, points, score_colors(score, top, valid),
               {"score": score, "relevancy": rel})
     png_path = None
@@ -349,4 +385,4 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
         n_points=int(points.shape[0]), n_top=int(top.sum()),
         threshold=float(score[top].min()) if top.any() else float("nan"),
         clusters=clusters, ply_path=Path(out_ply), png_path=png_path, points=points,
-        scores=score, relevancy=rel, top=top)
+        scores=score, relevancy=rel, top=top, region=region, region_threshold=region_t)

@@ -163,8 +163,11 @@ def demo_command(
         else:
             query_files = [ply, png]
             best = res.clusters[0] if res.clusters else None
-            where = ("" if best is None else " best cluster at "
-                     + ", ".join(f"{v:.2f}" for v in best.centroid) + " m")
+            where = ("" if best is None else
+                     f" {len(res.clusters)} cluster(s); the best (boxed in the PNG): "
+                     f"{best.size} points at "
+                     + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
+                     + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
             console.print(f"query {QUERY_TEXT!r} on {label}: {res.n_top} of {res.n_points} "
                           f"points in red;{where}", highlight=False)
     minutes = (time.perf_counter() - t0) / 60

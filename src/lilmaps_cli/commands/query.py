@@ -44,6 +44,8 @@ def query_command(
                       f"{c.mean_score:.3f}", f"{c.max_score:.3f}", f"{c.mean_relevancy:+.3f}")
     out.print(table)
     console.print(f"embedding: {res.embedding_source}; {res.n_top} of {res.n_points} points "
-                  f"in red (cos >= {res.threshold:.3f})", highlight=False)
+                  f"in red (cos >= {res.threshold:.3f}); clusters of the scored region, "
+                  f"{int(res.region.sum())} points (cos >= {res.region_threshold:.3f})",
+                  highlight=False)
     console.print(f"wrote {res.ply_path}" + (f" and {res.png_path}" if res.png_path else ""),
                   highlight=False)
