@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,8 +47,10 @@ BASE = ("ds.h5", "map.h5", "f3.h5", "v2.h5", "table.npz")
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.set_num_threads(1)
+def base(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)  # for this module only: later modules compare maps with
+    # subprocesses that run with torch's default thread count
     d = tmp_path_factory.mktemp("fuzz-base")
     ds = make_dataset(d / "ds.h5")
     make_lilmaps_map(ds, d / "map.h5")
@@ -57,7 +59,8 @@ def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rng = np.random.default_rng(0)
     np.savez(d / "table.npz", labels=np.array(["floor", "wall", "table", "sofa"]),
              embeddings=rng.normal(size=(4, D)).astype(np.float32))
-    return d
+    yield d
+    torch.set_num_threads(threads_before)
 
 
 @dataclass
