@@ -224,7 +224,8 @@ def test_missing_or_non_hdf5_file_and_empty_spec(ds_path: Path, tmp_path: Path) 
 
 
 # -- the writer and lilmaps encode ------------------------------------------------------------
-def _scene(tmp_path: Path, frames: int = 4, name: str = "scene.h5") -> Path:
+def _scene(tmp_path: Path, frames: int = 4, name: str = "scene.h5", rgb: bool = False
+           ) -> Path:
     """64 x 48 frames of a wall 2 m ahead: left half 'wall', right half 'bed' (GT points every
     2 cm), so the simulated encoder has something to read."""
     w, h = 64, 48
@@ -242,7 +243,8 @@ def _scene(tmp_path: Path, frames: int = 4, name: str = "scene.h5") -> Path:
         pose[0, 3] = 0.05 * i
         depth = np.full((h, w), 2.0, np.float32)
         depth[:8] = 0.0  # no depth: the first row of cells has no feature
-        frs.append(Frame(i, pose, depth))
+        image = np.random.default_rng(i).integers(0, 255, (h, w, 3), dtype=np.uint8)
+        frs.append(Frame(i, pose, depth, None, image if rgb else None))
     write_dataset(path, hdr, frs)
     return path
 
@@ -376,3 +378,33 @@ def test_encode_command(tmp_path: Path) -> None:
     r = runner.invoke(app, ["map", str(other), "-o", str(tmp_path / "m2.h5"), "--input",
                             "encoder", "--encoder", f"features:{out}"])
     assert r.exit_code == 3 and "2 frames, the dataset has 3" in r.output, r.output
+
+
+def test_the_readme_example_writes_a_features_file_that_maps(tmp_path: Path) -> None:
+    """The README's 15-line export from any torch model returning (D, h, w) maps."""
+    import torch
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    code = next(b for b in readme.split("```python")[1:] if "lilmaps-features example" in b)
+    namespace: dict = {}
+    exec(code.split("```")[0], namespace)  # the README's own example
+    scene = _scene(tmp_path, frames=3, rgb=True)
+    conv = torch.nn.Conv2d(3, 16, 8, stride=8)  # a stand-in encoder: (16, 6, 8) per image
+    torch.nn.init.normal_(conv.weight, generator=torch.Generator().manual_seed(0))
+
+    def model(x):
+        return conv(x)[0]
+
+    out = tmp_path / "f.h5"
+    namespace["export_features"](model, dataset=str(scene), out=str(out), what="conv 8x8")
+    with FeaturesFile(out, frames=3, dim=16) as ff, open_dataset(scene) as ds:
+        assert (ff.info.height, ff.info.width, ff.info.encoder) == (6, 8, "conv 8x8")
+        f1, ok = ff.read(1)
+        rgb = torch.from_numpy(ds.frame(1).rgb).permute(2, 0, 1)[None].float() / 255
+        with torch.no_grad():
+            ref = model(rgb).permute(1, 2, 0).numpy()
+        np.testing.assert_array_equal(f1, ref.astype(np.float16).astype(np.float32))
+        assert ok.all()
+        pc = make_input_source(ds, InputConfig(variant="encoder", encoder=f"features:{out}"))(
+            ds.frame(1))
+        assert len(pc) > 0 and pc.palette.shape[1] == 16
