@@ -172,3 +172,93 @@ def test_optimize_is_reproducible(matterport_clip):
         optimize(dec, mem, emb[:6], tau=TAU, iters=10, lr=1e-3, generator=gen)
         outs.append((mem.encodings, dec.fc3.weight.detach()))
     assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
+
+
+# -- the replay: batched, exact, optionally bf16 ---------------------------------------------
+def test_cosine_sum_and_its_gradient_are_the_cosine_similaritys():
+    from lilmaps_cli.mapping.adaptive import _CosineSum
+
+    g = torch.Generator().manual_seed(0)
+    pred = torch.randn(7, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    unit = torch.nn.functional.normalize(torch.randn(7, 5, generator=g, dtype=torch.float64),
+                                         dim=1)
+    assert torch.autograd.gradcheck(lambda p: _CosineSum.apply(p, unit), (pred,))
+    ours = _CosineSum.apply(pred, unit)
+    (g_ours,) = torch.autograd.grad(ours, pred)
+    ref = torch.nn.functional.cosine_similarity(pred, unit, dim=1).sum()
+    (g_ref,) = torch.autograd.grad(ref, pred)
+    torch.testing.assert_close(ours, ref)
+    torch.testing.assert_close(g_ours, g_ref)
+
+
+def _straightforward_step(dec, mem, new, iters, lr, gen):
+    """Algorithm 1's optimisation as the paper writes it, one batch of every known + new
+    feature through the decoder per iteration (the reference for the batched replay)."""
+    from lilmaps_cli.mapping.adaptive import cosine_loss, make_adam
+
+    n, m = len(new), mem.encodings.shape[1]
+    enc = torch.randn((n, m), generator=gen).requires_grad_(True)
+    mean_f = mem.mean_f()
+    fvec = (torch.randn((1, mem.fvectors.shape[1]), generator=gen) if mean_f is None
+            else mean_f.reshape(1, -1).clone()).requires_grad_(True)
+    for p in dec.parameters():
+        p.requires_grad_(True)
+    opt = make_adam([enc, fvec, *dec.parameters()], lr)
+    feats = torch.cat([mem.features, torch.from_numpy(new)])
+    f_index = torch.cat([mem.f_index, torch.full((n,), len(mem.fvectors))])
+    for _ in range(iters):
+        all_f = torch.cat([mem.fvectors, fvec])
+        pred = dec(torch.cat([mem.encodings, enc]), all_f.index_select(0, f_index))
+        perm = torch.randperm(all_f.shape[0], generator=gen)
+        loss = cosine_loss(feats, pred) + cosine_loss(all_f, all_f.index_select(0, perm))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return enc.detach(), fvec.detach()
+
+
+def test_batched_replay_equals_the_straightforward_step(matterport_clip):
+    """Every known feature is replayed in every iteration: the batched replay (old and new
+    features in two batches, F rows gathered once, fused cosines) is the same computation
+    as one batch of all features per iteration, to float32 rounding."""
+    _, emb = matterport_clip
+    dec, mem, gen = _setup("full", emb.shape[1], seed=2)
+    optimize(dec, mem, emb[:12], tau=TAU, iters=20, lr=1e-3, generator=gen)
+    ref_dec = make_decoder(DecoderConfig(), 16, emb.shape[1], torch.Generator())
+    ref_dec.load_state_dict(dec.state_dict())
+    ref_mem = AdaptiveMemory(mem.features.clone(), mem.encodings.clone(),
+                             mem.fvectors.clone(), mem.f_index.clone())
+    ref_gen = torch.Generator()
+    ref_gen.set_state(gen.get_state())
+    new = new_features(mem, emb[12:], TAU)
+    optimize(dec, mem, emb[12:], tau=TAU, iters=30, lr=1e-3, generator=gen)
+    enc, fvec = _straightforward_step(ref_dec, ref_mem, new, 30, 1e-3, ref_gen)
+    assert torch.equal(gen.get_state(), ref_gen.get_state())  # the same random draws
+    torch.testing.assert_close(mem.encodings[12:], enc, atol=1e-5, rtol=0)
+    torch.testing.assert_close(mem.fvectors[-1:], fvec, atol=1e-5, rtol=0)
+    for k, v in dec.state_dict().items():
+        torch.testing.assert_close(v, ref_dec.state_dict()[k], atol=1e-5, rtol=0)
+
+
+def test_bf16_replay_keeps_the_reconstruction(matterport_clip):
+    """bfloat16 products in the replay: the same memory, and the decoder reconstructs the
+    known features as well as in float32 (mean cosine within 0.002, worst within 0.01)."""
+    _, emb = matterport_clip
+    rng = np.random.default_rng(0)
+    # 200 encoder-like features: label embeddings mixed pairwise, a little noise
+    a, b, w = rng.integers(0, len(emb), 200), rng.integers(0, len(emb), 200), rng.random(200)
+    feats = (w[:, None] * emb[a] + (1 - w[:, None]) * emb[b]
+             + rng.normal(scale=0.01, size=(200, emb.shape[1]))).astype(np.float32)
+    recon = {}
+    for bf16 in (False, True):
+        dec, mem, gen = _setup("full", emb.shape[1], seed=1)
+        for chunk in (feats[:120], feats[120:]):
+            optimize(dec, mem, chunk, tau=TAU, iters=100, lr=1e-3, generator=gen, bf16=bf16)
+        with torch.no_grad():
+            pred = dec(mem.encodings, mem.fvectors.index_select(0, mem.f_index))
+            recon[bf16] = (torch.nn.functional.cosine_similarity(pred, mem.features).numpy(),
+                           mem.features.clone())
+    assert torch.equal(recon[False][1], recon[True][1])
+    fp32, bf16 = recon[False][0], recon[True][0]
+    assert fp32.mean() > 0.9
+    assert abs(bf16.mean() - fp32.mean()) < 0.002 and bf16.min() > fp32.min() - 0.01

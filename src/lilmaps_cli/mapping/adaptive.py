@@ -13,6 +13,7 @@ optimised), which adds the new features without forgetting the old ones.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -139,10 +140,50 @@ def cosine_loss(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
     return -F.cosine_similarity(pred, target, dim=-1, eps=1e-8).mean()
 
 
+class _CosineSum(torch.autograd.Function):
+    """``sum_k cos(pred_k, unit_k)`` for unit rows ``unit`` (constants), with its gradient
+    written out: ``(unit - cos * pred / |pred|) / |pred|`` per row, two passes over
+    ``pred`` instead of the dozen elementwise kernels autograd strings together for
+    :func:`torch.nn.functional.cosine_similarity` (the same function for unit targets)."""
+
+    @staticmethod
+    def forward(ctx: Any, pred: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+        norm = torch.linalg.vector_norm(pred, dim=1).clamp_min_(1e-8)
+        cos = torch.linalg.vecdot(pred, unit) / norm
+        ctx.save_for_backward(pred, unit, norm, cos)
+        return cos.sum()
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        pred, unit, norm, cos = ctx.saved_tensors
+        a = grad / norm
+        return torch.addcmul(unit * a[:, None], pred, (-a * cos / norm)[:, None]), None
+
+
+def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tensor | None,
+                 bf16: bool) -> torch.Tensor:
+    """Decoder output (float32) for encodings ``enc`` with F rows ``f_rows`` (None: the
+    simple decoder); with ``bf16`` the decoder's products run in bfloat16 (autocast)."""
+    if not bf16:
+        return decoder(enc, f_rows)
+    with torch.autocast(enc.device.type, dtype=torch.bfloat16):
+        out = decoder(enc, f_rows)
+    return out.float()
+
+
 def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.ndarray, *,
              tau: float, iters: int, lr: float, generator: torch.Generator,
-             encoding_std: float = ENCODING_INIT_STD) -> StepResult:
+             encoding_std: float = ENCODING_INIT_STD, bf16: bool = False) -> StepResult:
     """Algorithm 1 ``Optimize(inFeatures)``: updates ``decoder`` and ``memory`` in place.
+
+    Every iteration replays every known feature: the loss is the negative mean cosine over
+    all known + new features (old encodings and F vectors replayed, not optimised) plus the
+    F regulariser. What does not change during the step is built once before its
+    iterations: the unit targets, the old features' F rows (one gather, in bfloat16 with
+    ``bf16``); the old and the new features go through the decoder as two batches (no
+    per-iteration concatenation or gather of the large rows, no gradient for the constant
+    ones) and the cosines are summed by :class:`_CosineSum`. With ``bf16`` the decoder's
+    products run in bfloat16 (autocast; weights, Adam and the loss stay float32).
 
     Random numbers (new encodings, first F, the shuffles) come from ``generator`` (CPU), so
     the step is reproducible and resumable.
@@ -174,22 +215,33 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
 
     all_features = torch.cat([memory.features, torch.from_numpy(new).to(device)])
     old_enc = memory.encodings.detach()
+    k_old, k_all = len(old_enc), len(all_features)
     j_old = memory.fvectors.shape[0]
     f_index = torch.cat([memory.f_index, torch.full((n_new,), j_old if uses_f else -1,
                                                     dtype=torch.int64, device=device)])
+    # constant during the step: unit targets, the old features' F rows
+    unit = all_features / torch.linalg.vector_norm(all_features, dim=1,
+                                                   keepdim=True).clamp_min(1e-12)
+    unit_old, unit_new = unit[:k_old], unit[k_old:]
+    f_old_rows = None
+    if uses_f and k_old:
+        f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index)
+        if bf16:
+            f_old_rows = f_old_rows.to(torch.bfloat16)
     loss_v = loss_f_v = torch.zeros(())
     for _ in range(iters):
-        all_enc = torch.cat([old_enc, encodings])
+        f_new = fvec.expand(n_new, -1) if uses_f else None
+        cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
+        if k_old:
+            cos_sum = cos_sum + _CosineSum.apply(
+                _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
+        loss_v = -cos_sum / k_all
         if uses_f:
             all_f = torch.cat([memory.fvectors.detach(), fvec])
-            # index_select: deterministic backward on CPU (advanced indexing's is not)
-            pred = decoder(all_enc, all_f.index_select(0, f_index))
             perm = torch.randperm(all_f.shape[0], generator=generator).to(device)
             loss_f_v = cosine_loss(all_f, all_f.index_select(0, perm))
         else:
-            pred = decoder(all_enc)
             loss_f_v = torch.zeros((), device=device)
-        loss_v = cosine_loss(all_features, pred)
         optimizer.zero_grad(set_to_none=True)
         (loss_v + loss_f_v).backward()
         optimizer.step()

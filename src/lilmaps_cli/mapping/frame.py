@@ -147,14 +147,16 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         raise InputFormatError("the input variant gave a non-finite feature (NaN or inf)",
                                field="input features")
 
-    # 1. adaptive decoder optimisation (Algorithm 1)
+    # 1. adaptive decoder optimisation (Algorithm 1), in the precision of eq. (1)
+    bf16 = resolve_precision(cfg.precision, dev) == "bf16"
     t0 = time.perf_counter()
     new = 0
     if not state.decoder_frozen:
         cands = candidate_features(lpc, cfg.unique_samples, state.rng)
         res = adaptive.optimize(state.decoder, state.memory, cands, tau=cfg.tau,
                                 iters=cfg.decoder_iters, lr=cfg.lr_decoder,
-                                generator=state.torch_gen, encoding_std=cfg.encoding_std)
+                                generator=state.torch_gen, encoding_std=cfg.encoding_std,
+                                bf16=bf16)
         new = res.new_features
         if new:
             state.decoder_steps += 1
@@ -179,7 +181,6 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     vidx = vidx_all[sample]
     n_obs_np = state.counts.data[vidx[:, tree.fine]] + 1  # observation number, this frame incl.
     tables = frame_tables(state, lpc.points[sample], vidx)
-    bf16 = resolve_precision(cfg.precision, dev) == "bf16"
 
     # 3. measurement update: the map's prediction before this frame's optimisation, on the
     #    sampled points whose finest voxel was observed before (targets are mixed per batch)
