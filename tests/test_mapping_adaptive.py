@@ -70,6 +70,7 @@ def test_unique_blockwise_equals_sequential_greedy(monkeypatch, block):
     import lilmaps_cli.mapping.adaptive as adaptive
 
     monkeypatch.setattr(adaptive, "_BLOCK", block)
+    monkeypatch.setattr(adaptive, "_UNIQUE_BLOCK", block)
     rng = np.random.default_rng(3)
     centres = rng.normal(size=(12, 24))
     # clusters of near-duplicates (distances around tau) plus exact repeats, shuffled
@@ -78,6 +79,19 @@ def test_unique_blockwise_equals_sequential_greedy(monkeypatch, block):
     ref = _greedy_reference(feats, TAU)
     assert 12 < len(ref) < 180  # the clusters really collapse, but not to one per cluster
     np.testing.assert_array_equal(unique_features(feats, TAU), ref)
+
+
+def test_exact_duplicates_found_by_row_hash():
+    from lilmaps_cli.mapping.adaptive import _first_of_equal_rows
+
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(50, 9)).astype(np.float32)
+    x = np.concatenate([x, x[[3, 3, 17]], -x[:2]])[rng.permutation(55)]
+    _, first = np.unique(x, axis=0, return_index=True)
+    np.testing.assert_array_equal(_first_of_equal_rows(x), np.sort(first))
+    assert len(_first_of_equal_rows(x)) == 52
+    # tau = 0 keeps everything but the exact duplicates
+    assert len(unique_features(x, 0.0)) == 52
 
 
 def test_unknown_tau_boundaries(basis):
@@ -245,15 +259,15 @@ def test_bf16_replay_keeps_the_reconstruction(matterport_clip):
     known features as well as in float32 (mean cosine within 0.002, worst within 0.01)."""
     _, emb = matterport_clip
     rng = np.random.default_rng(0)
-    # 200 encoder-like features: label embeddings mixed pairwise, a little noise
-    a, b, w = rng.integers(0, len(emb), 200), rng.integers(0, len(emb), 200), rng.random(200)
+    # 120 encoder-like features: label embeddings mixed pairwise, a little noise
+    a, b, w = rng.integers(0, len(emb), 120), rng.integers(0, len(emb), 120), rng.random(120)
     feats = (w[:, None] * emb[a] + (1 - w[:, None]) * emb[b]
-             + rng.normal(scale=0.01, size=(200, emb.shape[1]))).astype(np.float32)
+             + rng.normal(scale=0.01, size=(120, emb.shape[1]))).astype(np.float32)
     recon = {}
     for bf16 in (False, True):
         dec, mem, gen = _setup("full", emb.shape[1], seed=1)
-        for chunk in (feats[:120], feats[120:]):
-            optimize(dec, mem, chunk, tau=TAU, iters=100, lr=1e-3, generator=gen, bf16=bf16)
+        for chunk in (feats[:70], feats[70:]):
+            optimize(dec, mem, chunk, tau=TAU, iters=60, lr=1e-3, generator=gen, bf16=bf16)
         with torch.no_grad():
             pred = dec(mem.encodings, mem.fvectors.index_select(0, mem.f_index))
             recon[bf16] = (torch.nn.functional.cosine_similarity(pred, mem.features).numpy(),

@@ -32,8 +32,46 @@ def _unit_rows(x: np.ndarray | torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(normalize_rows(a))
 
 
-#: rows per block of the cosine matrices (a 4096 x 4096 block is 64 MB)
+#: rows per block of the cosine matrices of Unknown (a 4096 x 4096 block is 64 MB)
 _BLOCK = 4096
+#: candidates per block of Unique's greedy scan: later candidates are pruned against each
+#: block's kept features, so the work is about candidates x (kept + block) products
+_UNIQUE_BLOCK = 256
+#: odd 64-bit multipliers of the row hash of :func:`_first_of_equal_rows`
+_HASH = np.random.default_rng(20250101).integers(1, 2**63, size=4096, dtype=np.uint64) | 1
+
+
+def _first_of_equal_rows(x: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the first of each group of bitwise-equal rows of ``x``: a
+    64-bit hash of each row's bits sorted once (as ``np.unique(x, axis=0)``, which sorts
+    whole rows, but ~10x faster), every row then checked equal to its group's first (a
+    hash collision falls back to the row sort)."""
+    bits = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
+    if bits.shape[1] > len(_HASH):
+        _, first = np.unique(x, axis=0, return_index=True)
+        return np.sort(first)
+    with np.errstate(over="ignore"):
+        key = (bits.astype(np.uint64) * _HASH[:bits.shape[1]]).sum(axis=1, dtype=np.uint64)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    if not np.array_equal(bits, bits[first[inverse.reshape(-1)]]):
+        _, first = np.unique(x, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def _greedy_keep(near: np.ndarray) -> list[int]:
+    """The greedy scan over one block: row ``i`` is kept unless an earlier kept row ``j``
+    has ``near[j, i]``; the loop runs over the kept rows only."""
+    alive = np.ones(len(near), bool)
+    kept: list[int] = []
+    i = 0
+    while True:
+        rest = np.flatnonzero(alive[i:])
+        if not len(rest):
+            return kept
+        i += int(rest[0])
+        kept.append(i)
+        alive[i + 1:] &= ~near[i, i + 1:]
+        i += 1
 
 
 def unique_features(features: np.ndarray, tau: float) -> np.ndarray:
@@ -43,25 +81,19 @@ def unique_features(features: np.ndarray, tau: float) -> np.ndarray:
 
     Exact duplicates are removed first (one vectorised pass). The scan then runs over one
     block of candidates at a time: their cosine matrix is one matrix product, the greedy
-    pass over it touches booleans only, and the candidates of later blocks are pruned
+    pass over it visits the kept rows only, and the candidates of later blocks are pruned
     against each block's kept features in one more product.
     """
     if len(features) == 0:
         return np.zeros(0, np.int64)
     x = _unit_rows(features)
-    _, first = np.unique(x.numpy(), axis=0, return_index=True)
-    cand = np.sort(first)
+    cand = _first_of_equal_rows(x.numpy())
     kept: list[int] = []
     while len(cand):
-        block, cand = cand[:_BLOCK], cand[_BLOCK:]
+        block, cand = cand[:_UNIQUE_BLOCK], cand[_UNIQUE_BLOCK:]
         xb = x[torch.from_numpy(block)]
         near = ((1.0 - xb @ xb.T).clamp_min(0.0) < tau).numpy()  # near[i, j]: j within tau of i
-        alive = np.ones(len(block), bool)
-        block_kept: list[int] = []
-        for i in range(len(block)):
-            if alive[i]:
-                block_kept.append(i)
-                alive[i + 1:] &= ~near[i, i + 1:]
+        block_kept = _greedy_keep(near)
         kept.extend(int(block[i]) for i in block_kept)
         if len(cand):
             cand = cand[unknown_mask(x[torch.from_numpy(cand)], xb[block_kept], tau)]
@@ -182,8 +214,10 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     iterations: the unit targets, the old features' F rows (one gather, in bfloat16 with
     ``bf16``); the old and the new features go through the decoder as two batches (no
     per-iteration concatenation or gather of the large rows, no gradient for the constant
-    ones) and the cosines are summed by :class:`_CosineSum`. With ``bf16`` the decoder's
-    products run in bfloat16 (autocast; weights, Adam and the loss stay float32).
+    ones) and the cosines are summed by :class:`_CosineSum`, or, for the old features, by
+    the decoder's own ``cosine_sum`` where it has one (the full decoder: forward and
+    backward written out, :mod:`.decoders.full`). With ``bf16`` the decoder's products run
+    in bfloat16 (weights, Adam and the loss stay float32).
 
     Random numbers (new encodings, first F, the shuffles) come from ``generator`` (CPU), so
     the step is reproducible and resumable.
@@ -223,16 +257,21 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     unit = all_features / torch.linalg.vector_norm(all_features, dim=1,
                                                    keepdim=True).clamp_min(1e-12)
     unit_old, unit_new = unit[:k_old], unit[k_old:]
-    f_old_rows = None
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    # a decoder may compute the replay's cosines itself, forward and backward written out
+    fused = getattr(decoder, "cosine_sum", None)
+    f_old_rows = enc_old_c = None
     if uses_f and k_old:
-        f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index)
-        if bf16:
-            f_old_rows = f_old_rows.to(torch.bfloat16)
+        f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
+    if fused is not None and k_old:
+        enc_old_c = old_enc.to(dtype)
     loss_v = loss_f_v = torch.zeros(())
     for _ in range(iters):
         f_new = fvec.expand(n_new, -1) if uses_f else None
         cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
-        if k_old:
+        if k_old and fused is not None:
+            cos_sum = cos_sum + fused(enc_old_c, f_old_rows, unit_old, dtype)
+        elif k_old:
             cos_sum = cos_sum + _CosineSum.apply(
                 _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
         loss_v = -cos_sum / k_all
