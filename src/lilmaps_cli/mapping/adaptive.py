@@ -260,17 +260,19 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     dtype = torch.bfloat16 if bf16 else torch.float32
     # a decoder may compute the replay's cosines itself, forward and backward written out
     fused = getattr(decoder, "cosine_sum", None)
-    f_old_rows = enc_old_c = None
-    if uses_f and k_old:
-        f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
+    f_old_rows = enc_old_c = f_table = None
     if fused is not None and k_old:
         enc_old_c = old_enc.to(dtype)
+        f_table = memory.fvectors.detach().to(dtype)  # rows gathered block by block
+    elif uses_f and k_old:
+        f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
     loss_v = loss_f_v = torch.zeros(())
     for _ in range(iters):
         f_new = fvec.expand(n_new, -1) if uses_f else None
         cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
         if k_old and fused is not None:
-            cos_sum = cos_sum + fused(enc_old_c, f_old_rows, unit_old, dtype)
+            cos_sum = cos_sum + fused(enc_old_c, f_table, unit_old, dtype,
+                                      f_index=memory.f_index if uses_f else None)
         elif k_old:
             cos_sum = cos_sum + _CosineSum.apply(
                 _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)

@@ -29,13 +29,16 @@ class FullDecoder(nn.Module):
         return self.fc3(s * f)
 
     def cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor,
-                   dtype: torch.dtype = torch.float32) -> torch.Tensor:
+                   dtype: torch.dtype = torch.float32, f_index: torch.Tensor | None = None
+                   ) -> torch.Tensor:
         """``cosine_similarity(self(e, f), unit).sum()`` for unit rows ``unit``, with
         gradients for the weights only (``e``, ``f``, ``unit`` are constants: Algorithm 1's
-        replayed features), computed in ``dtype`` (``e`` and ``f`` given in it)."""
+        replayed features), computed in ``dtype`` (``e`` and ``f`` given in it). With
+        ``f_index``, ``f`` is a table of F vectors and row ``k`` uses ``f[f_index[k]]``
+        (gathered block by block: the few distinct F vectors stay in cache)."""
         return _CosineSumReplay.apply(self.fc1.weight, self.fc1.bias, self.fc2.weight,
                                       self.fc2.bias, self.fc3.weight, self.fc3.bias, e, f,
-                                      unit, dtype)
+                                      unit, dtype, f_index)
 
 
 def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
@@ -58,7 +61,7 @@ class _CosineSumReplay(torch.autograd.Function):
     learn."""
 
     @staticmethod
-    def forward(ctx, w1, b1, w2, b2, w3, b3, e, f, unit, dtype):  # type: ignore[override]
+    def forward(ctx, w1, b1, w2, b2, w3, b3, e, f, unit, dtype, f_index):  # type: ignore[override]
         f32 = torch.float32
         w1c, w2c, w3c = (w.detach().to(dtype) for w in (w1, w2, w3))
         b1c, b2c, b3c = (b.detach().to(dtype) for b in (b1, b2, b3))
@@ -66,7 +69,9 @@ class _CosineSumReplay(torch.autograd.Function):
         dw1, db1, dw2, db2, dw3, db3 = grads
         total = torch.zeros((), dtype=f32, device=e.device)
         for s in range(0, e.shape[0], REPLAY_BLOCK):
-            eb, fb, ub = e[s:s + REPLAY_BLOCK], f[s:s + REPLAY_BLOCK], unit[s:s + REPLAY_BLOCK]
+            eb, ub = e[s:s + REPLAY_BLOCK], unit[s:s + REPLAY_BLOCK]
+            fb = f[s:s + REPLAY_BLOCK] if f_index is None else \
+                f.index_select(0, f_index[s:s + REPLAY_BLOCK])
             h = torch.addmm(b1c, eb, w1c.t()).relu_()  # (B, H)
             z = torch.addmm(b2c, h, w2c.t()).mul_(fb)  # (B, L): s * F
             p = torch.addmm(b3c, z, w3c.t()).float()  # (B, D)
@@ -89,4 +94,4 @@ class _CosineSumReplay(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
-        return (*(g * grad for g in ctx.grads), None, None, None, None)
+        return (*(g * grad for g in ctx.grads), None, None, None, None, None)
