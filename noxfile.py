@@ -68,7 +68,8 @@ def tests(session: nox.Session) -> None:
 @nox.session
 def benchmarks(session: nox.Session) -> None:
     _install(session)
-    for script in ("bench_prepare.py", "bench_mapping.py", "bench_unique.py"):
+    for script in ("bench_prepare.py", "bench_mapping.py", "bench_unique.py",
+                   "bench_encoder.py"):
         session.run("python", f"benchmarks/{script}", *session.posargs)
 
 
