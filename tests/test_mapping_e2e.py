@@ -113,7 +113,10 @@ def scene(tmp_path_factory, matterport_clip):
 
 
 def _cfg(**kw) -> MappingConfig:
-    cfg = MappingConfig(map_iters=30, batch_size=512, decoder_iters=100, device="cpu")
+    # a fixed thread count: maps built in this process and in the SIGKILLed child are
+    # compared bit for bit, and float reductions depend on the number of threads
+    cfg = MappingConfig(map_iters=30, batch_size=512, decoder_iters=100, device="cpu",
+                        threads=2)
     for key, v in kw.items():
         setattr(cfg, key, v)
     return cfg

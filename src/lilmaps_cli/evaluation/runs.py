@@ -282,15 +282,27 @@ def _known_features(summary: Any) -> int | None:
 def run_cell(cell: CellSpec, workdir: str | Path, *, on_progress: ProgressCallback | None = None,
              threads: int | None = None) -> CellResult:
     """Build the cell's map under ``workdir/cells/``, evaluate it on its dataset, and measure
-    wall time, frames/s, peak RSS and map bytes."""
-    from ..config import BaselineConfig, MappingConfig, from_dict
-
+    wall time, frames/s, peak RSS and map bytes. ``threads`` sets torch's CPU threads for
+    the cell; the caller's setting is restored afterwards (the local executor runs cells in
+    the caller's process)."""
     if cell.method not in methods():
         raise LilmapsError(f"unknown cell method {cell.method!r} ({', '.join(methods())})")
-    if threads:
-        import torch
+    if not threads:
+        return _run_cell(cell, workdir, on_progress)
+    import torch
 
-        torch.set_num_threads(int(threads))
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        return _run_cell(cell, workdir, on_progress)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_cell(cell: CellSpec, workdir: str | Path, on_progress: ProgressCallback | None
+              ) -> CellResult:
+    from ..config import BaselineConfig, MappingConfig, from_dict
+
     cid = cell_id(cell)
     out = map_path(workdir, cid)
     out.parent.mkdir(parents=True, exist_ok=True)
