@@ -101,11 +101,22 @@ def frame_tables(state: MapState, points: np.ndarray, vidx: np.ndarray) -> Frame
                        torch.from_numpy(weights.reshape(n, nl * 8)).to(dev), fv, f_rows, f_local)
 
 
+def bf16_copy(decoder: torch.nn.Module) -> torch.nn.Module:
+    """A frozen bfloat16 copy of ``decoder`` (for :func:`decode_rows` with ``bf16``)."""
+    import copy
+
+    out = copy.deepcopy(decoder).to(torch.bfloat16)
+    for p in out.parameters():
+        p.requires_grad_(False)
+    return out
+
+
 def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
                 fvectors: torch.Tensor | None, sl: slice | torch.Tensor, bf16: bool = False
                 ) -> torch.Tensor:
     """Decoder output (float32) for sample rows ``sl`` from frame-local parameters; with
-    ``bf16`` the decoder's matrix products run in bfloat16 (autocast)."""
+    ``bf16`` ``decoder`` is a :func:`bf16_copy` and runs on the encodings and F vectors cast
+    to bfloat16 (gradients flow back to the float32 parameters through the casts)."""
     # index_select, not table[idx]: its backward (index_add) is deterministic on CPU,
     # advanced indexing's (index_put with accumulate) is not
     rows_b = tables.local[sl]
@@ -116,9 +127,8 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
         f_b = fvectors.index_select(0, tables.f_local[sl])
     if not bf16:
         return decoder(e, f_b)
-    with torch.autocast(e.device.type, dtype=torch.bfloat16):
-        out = decoder(e, f_b)
-    return out.float()
+    return decoder(e.to(torch.bfloat16),
+                   None if f_b is None else f_b.to(torch.bfloat16)).float()
 
 
 def require_finite(stage: str, what: str, *tensors: torch.Tensor) -> None:
@@ -181,6 +191,10 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     vidx = vidx_all[sample]
     n_obs_np = state.counts.data[vidx[:, tree.fine]] + 1  # observation number, this frame incl.
     tables = frame_tables(state, lpc.points[sample], vidx)
+    # the decoder is frozen for the rest of the frame: one bfloat16 copy instead of
+    # autocast's cast of every weight in every iteration (it caches casts only of weights
+    # that require grad)
+    frame_decoder = bf16_copy(state.decoder) if bf16 else state.decoder
 
     # 3. measurement update: the map's prediction before this frame's optimisation, on the
     #    sampled points whose finest voxel was observed before (targets are mixed per batch)
@@ -195,8 +209,8 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         with torch.no_grad():
             for s in range(0, len(observed), 8192):
                 sl = obs_t[s: s + 8192]
-                pred[sl] = decode_rows(state.decoder, tables, tables.corners, tables.fvectors,
-                                       sl, bf16)
+                pred[sl] = decode_rows(frame_decoder, tables, tables.corners,
+                                       tables.fvectors, sl, bf16)
 
     # 4. eq. (1): optimise the frame's corner features and F vectors, decoder frozen
     t2 = time.perf_counter()
@@ -219,7 +233,7 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         meas = palette.index_select(0, pal_idx[sl])
         target = update_targets(cfg.update, meas, None if pred is None else pred[sl], n_obs[sl])
         loss = adaptive.cosine_loss(target,
-                                    decode_rows(state.decoder, tables, corners, fv, sl, bf16))
+                                    decode_rows(frame_decoder, tables, corners, fv, sl, bf16))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
