@@ -34,11 +34,10 @@ gathers use ``index_select`` (whose backward is deterministic, unlike advanced i
 Speed (2-core CPU, 640x480 at stride 2, D = 512): the decoder's last layer (L x D) dominates;
 the decoder is frozen during eq. (1) (no weight gradients). ``batch_size`` 384 keeps the
 paper's 100 iterations per frame above 1 frame/s; ``precision="auto"`` (the default) runs
-the decoder's products in the eq. (1) loop in bfloat16 (autocast) where the CPU has
-AMX/AVX512-BF16 or the GPU supports it (:func:`lilmaps_cli.device.resolve_precision`; the same
-accuracy as fp32 in our runs and in the tests), ``"fp32"`` everywhere. Algorithm 1 stays
-fp32: its products have only the known features' few rows, where the casts cost more than
-bf16 saves (0.7x measured). ``threads=1`` avoids the 2-10x slow-down of 2 torch threads when
+the decoder's products in bfloat16 where the CPU has AMX/AVX512-BF16 or the GPU supports it
+(:func:`lilmaps_cli.device.resolve_precision`; eq. (1) through a frozen bfloat16 copy of the
+decoder per frame, Algorithm 1's replay as :func:`.adaptive.optimize` does it; the same
+accuracy as fp32 in our runs and in the tests), ``"fp32"`` everywhere. ``threads=1`` avoids the 2-10x slow-down of 2 torch threads when
 other jobs share the cores.
 """
 
