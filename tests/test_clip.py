@@ -172,7 +172,7 @@ def test_lilmaps_encode_with_maskclip_writes_a_file_map_reads(tmp_path: Path) ->
                             "--encoder", f"features:{feats}", "--map-iters", "3",
                             "--decoder-iters", "3", "--threads", "1"])
     assert r.exit_code == 0, r.output
-    from lilmaps_cli.maps import read_map_header
+    from lilmaps_cli.mapheader import read_map_header
 
     with h5py.File(m) as f:
         stats = read_map_header(f, m).stats
