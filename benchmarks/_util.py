@@ -19,6 +19,18 @@ from typing import Any
 OUT_DIR = Path(__file__).resolve().parent / "out"
 
 
+def prepared_apartment(frames: int, seed: int = 0) -> Path:
+    """The built-in apartment at 640x480 (no RGB), prepared once into ``out/cache/``."""
+    from lilmaps_cli.config import PrepareOptions
+    from lilmaps_cli.datasets.prepare import prepare_dataset
+
+    path = OUT_DIR / "cache" / f"apartment_{frames}f_640x480_s{seed}.h5"
+    if not path.exists():
+        opts = PrepareOptions(frames=frames, width=640, height=480, seed=seed, with_rgb=False)
+        prepare_dataset("synthetic:apartment", path, opts)
+    return path
+
+
 def peak_rss_mb() -> float:
     """Peak resident set size of this process in MiB (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

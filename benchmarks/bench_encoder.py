@@ -39,21 +39,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import OUT_DIR, peak_rss_mb, write_results  # noqa: E402
+from _util import peak_rss_mb, prepared_apartment, write_results  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 STAGES = ("input_s", "unique_unknown_s", "replay_s", "eq1_s", "other_s")
-
-
-def prepared_apartment(frames: int, seed: int = 0) -> Path:
-    from lilmaps_cli.config import PrepareOptions
-    from lilmaps_cli.datasets.prepare import prepare_dataset
-
-    path = OUT_DIR / "cache" / f"apartment_{frames}f_640x480_s{seed}.h5"
-    if not path.exists():
-        opts = PrepareOptions(frames=frames, width=640, height=480, seed=seed, with_rgb=False)
-        prepare_dataset("synthetic:apartment", path, opts)
-    return path
 
 
 def cached_features(scene: Path, spec: str, seed: int) -> tuple[Path, float]:

@@ -36,24 +36,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import OUT_DIR, peak_rss_mb, write_results  # noqa: E402
+from _util import OUT_DIR, peak_rss_mb, prepared_apartment, write_results  # noqa: E402
 
 from lilmaps_cli.encoders.text import builtin_table_path  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 REPO = Path(__file__).resolve().parents[1]
 CLIP_TABLE = builtin_table_path("matterport21-vitb32")
-
-
-def prepared_apartment(frames: int, seed: int = 0) -> Path:
-    from lilmaps_cli.config import PrepareOptions
-    from lilmaps_cli.datasets.prepare import prepare_dataset
-
-    path = OUT_DIR / "cache" / f"apartment_{frames}f_640x480_s{seed}.h5"
-    if not path.exists():
-        opts = PrepareOptions(frames=frames, width=640, height=480, seed=seed, with_rgb=False)
-        prepare_dataset("synthetic:apartment", path, opts)
-    return path
 
 
 def with_clip_embeddings(src: Path, dst: Path, seed: int = 0) -> list[str]:
