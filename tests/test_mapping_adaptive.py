@@ -276,3 +276,61 @@ def test_bf16_replay_keeps_the_reconstruction(matterport_clip):
     fp32, bf16 = recon[False][0], recon[True][0]
     assert fp32.mean() > 0.9
     assert abs(bf16.mean() - fp32.mean()) < 0.002 and bf16.min() > fp32.min() - 0.01
+
+
+def _full_decoder_and_rows(seed: int, rows: int = 700, m: int = 16, dim: int = 24,
+                           dtype: torch.dtype = torch.float64):
+    from lilmaps_cli.mapping.decoders.full import FullDecoder
+
+    g = torch.Generator().manual_seed(seed)
+    dec = FullDecoder(m, 8, 12, dim).to(dtype)
+    for p in dec.parameters():
+        p.data.normal_(0.0, 0.5, generator=g)
+    e = torch.randn(rows, m, generator=g, dtype=dtype)
+    table = torch.randn(5, 12, generator=g, dtype=dtype)
+    f_index = torch.randint(0, 5, (rows,), generator=g)
+    unit = torch.nn.functional.normalize(torch.randn(rows, dim, generator=g, dtype=dtype),
+                                         dim=1)
+    return dec, e, table, f_index, unit
+
+
+def test_replay_cosine_sum_gives_the_learning_rows_their_gradient():
+    """Algorithm 1's one-batch replay: the value and every gradient (weights; encodings and
+    F table from ``grad_from`` on, none before) are autograd's of the plain decoder, over
+    more rows than one block (700 > REPLAY_BLOCK) with the learning rows across blocks."""
+    dec, e, table, f_index, unit = _full_decoder_and_rows(0)
+    grad_from = 450
+    e_ours, t_ours = e.clone().requires_grad_(True), table.clone().requires_grad_(True)
+    ours = dec.cosine_sum(e_ours, t_ours, unit, torch.float64, f_index=f_index,
+                          grad_from=grad_from)
+    g_ours = torch.autograd.grad(ours, [*dec.parameters(), e_ours, t_ours])
+    e_ref, t_ref = e.clone().requires_grad_(True), table.clone().requires_grad_(True)
+    e_in = torch.cat([e_ref[:grad_from].detach(), e_ref[grad_from:]])
+    f_rows = torch.cat([table.index_select(0, f_index[:grad_from]),
+                        t_ref.index_select(0, f_index[grad_from:])])
+    ref = torch.nn.functional.cosine_similarity(dec(e_in, f_rows), unit, dim=1).sum()
+    g_ref = torch.autograd.grad(ref, [*dec.parameters(), e_ref, t_ref])
+    torch.testing.assert_close(ours, ref)
+    for a, b in zip(g_ours, g_ref, strict=True):
+        torch.testing.assert_close(a.double(), b)
+    assert not g_ours[-2][:grad_from].any()  # replayed rows: constants
+
+
+def test_frozen_cosine_sum_is_autograds_for_the_inputs():
+    """eq. (1)'s written-out loss: value and gradients for the encodings and F rows equal
+    autograd's through the decoder and cosine_similarity; the weights get none."""
+    dec, e, table, f_index, unit = _full_decoder_and_rows(1, rows=50)
+    f = table.index_select(0, f_index)
+    for p in dec.parameters():
+        p.requires_grad_(False)
+    args = (e.clone().requires_grad_(True), f.clone().requires_grad_(True))
+    ours = dec.frozen_cosine_sum(*args, unit)
+    g_ours = torch.autograd.grad(ours, args)
+    ref_args = (e.clone().requires_grad_(True), f.clone().requires_grad_(True))
+    ref = torch.nn.functional.cosine_similarity(dec(*ref_args), unit, dim=1).sum()
+    g_ref = torch.autograd.grad(ref, ref_args)
+    torch.testing.assert_close(ours, ref)
+    for a, b in zip(g_ours, g_ref, strict=True):
+        torch.testing.assert_close(a, b)
+    few = (e[:6].clone().requires_grad_(True), f[:6].clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(lambda a, b: dec.frozen_cosine_sum(a, b, unit[:6]), few)

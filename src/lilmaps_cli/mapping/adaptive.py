@@ -192,6 +192,12 @@ class _CosineSum(torch.autograd.Function):
         return torch.addcmul(unit * a[:, None], pred, (-a * cos / norm)[:, None]), None
 
 
+def cosine_sum(pred: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+    """``sum_k cos(pred_k, unit_k)`` for constant unit rows ``unit``, with its gradient
+    written out (:class:`_CosineSum`)."""
+    return _CosineSum.apply(pred, unit)
+
+
 def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tensor | None,
                  bf16: bool) -> torch.Tensor:
     """Decoder output (float32) for encodings ``enc`` with F rows ``f_rows`` (None: the
@@ -211,13 +217,14 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     Every iteration replays every known feature: the loss is the negative mean cosine over
     all known + new features (old encodings and F vectors replayed, not optimised) plus the
     F regulariser. What does not change during the step is built once before its
-    iterations: the unit targets, the old features' F rows (one gather, in bfloat16 with
-    ``bf16``); the old and the new features go through the decoder as two batches (no
-    per-iteration concatenation or gather of the large rows, no gradient for the constant
-    ones) and the cosines are summed by :class:`_CosineSum`, or, for the old features, by
-    the decoder's own ``cosine_sum`` where it has one (the full decoder: forward and
-    backward written out, :mod:`.decoders.full`). With ``bf16`` the decoder's products run
-    in bfloat16 (weights, Adam and the loss stay float32).
+    iterations: the unit targets and the old features' encodings and F vectors (in bfloat16
+    with ``bf16``). Where the decoder computes the cosines itself (the full decoder's
+    ``cosine_sum``: forward and backward written out, :mod:`.decoders.full`), every known
+    and new feature goes through it as one batch per iteration, the old rows as constants
+    (no gradient computed for them) and the F rows gathered block by block from the table
+    of F vectors; elsewhere the old and the new features go through the decoder as two
+    batches and :class:`_CosineSum` sums the cosines. With ``bf16`` the decoder's products
+    run in bfloat16 (weights, Adam and the loss stay float32).
 
     Random numbers (new encodings, first F, the shuffles) come from ``generator`` (CPU), so
     the step is reproducible and resumable.
@@ -256,26 +263,30 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     # constant during the step: unit targets, the old features' F rows
     unit = all_features / torch.linalg.vector_norm(all_features, dim=1,
                                                    keepdim=True).clamp_min(1e-12)
-    unit_old, unit_new = unit[:k_old], unit[k_old:]
     dtype = torch.bfloat16 if bf16 else torch.float32
-    # a decoder may compute the replay's cosines itself, forward and backward written out
-    fused = getattr(decoder, "cosine_sum", None)
+    # a decoder may compute the cosines itself, forward and backward written out: then the
+    # old and the new features go through it as ONE batch (the old rows constants)
+    fused = getattr(decoder, "cosine_sum", None) if uses_f else None
+    unit_old, unit_new = unit[:k_old], unit[k_old:]
     f_old_rows = enc_old_c = f_table = None
-    if fused is not None and k_old:
+    if fused is not None:
         enc_old_c = old_enc.to(dtype)
-        f_table = memory.fvectors.detach().to(dtype)  # rows gathered block by block
+        f_table = memory.fvectors.detach().to(dtype)
     elif uses_f and k_old:
         f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
     loss_v = loss_f_v = torch.zeros(())
     for _ in range(iters):
-        f_new = fvec.expand(n_new, -1) if uses_f else None
-        cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
-        if k_old and fused is not None:
-            cos_sum = cos_sum + fused(enc_old_c, f_table, unit_old, dtype,
-                                      f_index=memory.f_index if uses_f else None)
-        elif k_old:
-            cos_sum = cos_sum + _CosineSum.apply(
-                _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
+        if fused is not None:
+            e_all = torch.cat([enc_old_c, encodings.to(dtype)])
+            f_all = torch.cat([f_table, fvec.to(dtype)]) if uses_f else None
+            cos_sum = fused(e_all, f_all, unit, dtype, f_index=f_index if uses_f else None,
+                            grad_from=k_old)
+        else:
+            f_new = fvec.expand(n_new, -1) if uses_f else None
+            cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
+            if k_old:
+                cos_sum = cos_sum + _CosineSum.apply(
+                    _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
         loss_v = -cos_sum / k_all
         if uses_f:
             all_f = torch.cat([memory.fvectors.detach(), fvec])

@@ -111,12 +111,11 @@ def bf16_copy(decoder: torch.nn.Module) -> torch.nn.Module:
     return out
 
 
-def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
-                fvectors: torch.Tensor | None, sl: slice | torch.Tensor, bf16: bool = False
-                ) -> torch.Tensor:
-    """Decoder output (float32) for sample rows ``sl`` from frame-local parameters; with
-    ``bf16`` ``decoder`` is a :func:`bf16_copy` and runs on the encodings and F vectors cast
-    to bfloat16 (gradients flow back to the float32 parameters through the casts)."""
+def sample_inputs(tables: FrameTables, corners: torch.Tensor, fvectors: torch.Tensor | None,
+                  sl: slice | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The decoder's inputs for sample rows ``sl`` from frame-local parameters: the
+    encodings (trilinear sums of the corner features over the levels) and the F rows (None
+    without F vectors)."""
     # index_select, not table[idx]: its backward (index_add) is deterministic on CPU,
     # advanced indexing's (index_put with accumulate) is not
     rows_b = tables.local[sl]
@@ -125,10 +124,40 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
     f_b = None
     if fvectors is not None and tables.f_local is not None:
         f_b = fvectors.index_select(0, tables.f_local[sl])
+    return e, f_b
+
+
+def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
+                fvectors: torch.Tensor | None, sl: slice | torch.Tensor, bf16: bool = False
+                ) -> torch.Tensor:
+    """Decoder output (float32) for sample rows ``sl`` from frame-local parameters; with
+    ``bf16`` ``decoder`` is a :func:`bf16_copy` and runs on the encodings and F vectors cast
+    to bfloat16 (gradients flow back to the float32 parameters through the casts)."""
+    e, f_b = sample_inputs(tables, corners, fvectors, sl)
     if not bf16:
         return decoder(e, f_b)
     return decoder(e.to(torch.bfloat16),
                    None if f_b is None else f_b.to(torch.bfloat16)).float()
+
+
+#: rows per chunk of :func:`unit_targets` (its temporaries stay in cache)
+_TARGET_CHUNK = 512
+
+
+def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
+                 pred: torch.Tensor | None, n_obs: torch.Tensor) -> torch.Tensor:
+    """eq. (1)'s target of every sampled point, as unit rows (the loss is a cosine): the
+    measurement update of its measured feature ``palette[pal_idx]`` and the map's
+    prediction ``pred`` (:func:`.update.update_targets`). Constant during the frame's
+    iterations, so computed once, chunk by chunk into one (S, D) array."""
+    out = torch.empty((len(pal_idx), palette.shape[1]), dtype=torch.float32,
+                      device=palette.device)
+    for s in range(0, len(pal_idx), _TARGET_CHUNK):
+        sl = slice(s, s + _TARGET_CHUNK)
+        t = update_targets(rule, palette.index_select(0, pal_idx[sl]),
+                           None if pred is None else pred[sl], n_obs[sl])
+        out[sl] = t / torch.linalg.vector_norm(t, dim=1, keepdim=True).clamp_min(1e-12)
+    return out
 
 
 def require_finite(stage: str, what: str, *tensors: torch.Tensor) -> None:
@@ -223,6 +252,10 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
                        "lr": cfg.lr_features if cfg.lr_fvectors is None else cfg.lr_fvectors})
     opt = adaptive.make_adam(groups, cfg.lr_features)
     bs = min(cfg.batch_size, n_sample)
+    unit = unit_targets(cfg.update, palette, pal_idx, pred, n_obs) if iters else None
+    del pred
+    # a decoder may compute the cosines and their gradient itself (the full decoder)
+    fused = getattr(frame_decoder, "frozen_cosine_sum", None) if fv is not None else None
     last_loss: torch.Tensor | None = None
     for it in range(iters):
         start = (it * bs) % n_sample
@@ -230,10 +263,12 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
             sl: slice | torch.Tensor = slice(start, start + bs)
         else:
             sl = torch.arange(start, start + bs, device=dev) % n_sample
-        meas = palette.index_select(0, pal_idx[sl])
-        target = update_targets(cfg.update, meas, None if pred is None else pred[sl], n_obs[sl])
-        loss = adaptive.cosine_loss(target,
-                                    decode_rows(frame_decoder, tables, corners, fv, sl, bf16))
+        if fused is not None:
+            e, f_b = sample_inputs(tables, corners, fv, sl)
+            loss = -fused(e, f_b, unit[sl]) / bs
+        else:
+            loss = -adaptive.cosine_sum(
+                decode_rows(frame_decoder, tables, corners, fv, sl, bf16), unit[sl]) / bs
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -29,16 +29,32 @@ class FullDecoder(nn.Module):
         return self.fc3(s * f)
 
     def cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor,
-                   dtype: torch.dtype = torch.float32, f_index: torch.Tensor | None = None
-                   ) -> torch.Tensor:
-        """``cosine_similarity(self(e, f), unit).sum()`` for unit rows ``unit``, with
-        gradients for the weights only (``e``, ``f``, ``unit`` are constants: Algorithm 1's
-        replayed features), computed in ``dtype`` (``e`` and ``f`` given in it). With
-        ``f_index``, ``f`` is a table of F vectors and row ``k`` uses ``f[f_index[k]]``
-        (gathered block by block: the few distinct F vectors stay in cache)."""
+                   dtype: torch.dtype = torch.float32, f_index: torch.Tensor | None = None,
+                   grad_from: int | None = None) -> torch.Tensor:
+        """``cosine_similarity(self(e, f), unit).sum()`` for unit rows ``unit`` (constants),
+        computed in ``dtype`` (``e`` and ``f`` given in it), with forward and backward
+        written out (:class:`_CosineSumReplay`). With ``f_index``, ``f`` is a table of F
+        vectors and row ``k`` uses ``f[f_index[k]]`` (gathered block by block: the few
+        distinct F vectors stay in cache).
+
+        The weights get their gradients. ``e`` and ``f`` get theirs only from the rows
+        ``grad_from`` on, the rows that learn (Algorithm 1's new features): the rows
+        before them are replayed constants. With ``grad_from=None``, ``e`` and ``f`` are
+        constants."""
         return _CosineSumReplay.apply(self.fc1.weight, self.fc1.bias, self.fc2.weight,
                                       self.fc2.bias, self.fc3.weight, self.fc3.bias, e, f,
-                                      unit, dtype, f_index)
+                                      unit, dtype, f_index,
+                                      e.shape[0] if grad_from is None else grad_from)
+
+
+    def frozen_cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
+                          ) -> torch.Tensor:
+        """``cosine_similarity(self(e, f), unit).sum()`` for unit rows ``unit`` with
+        gradients for ``e`` and ``f`` only: the decoder is frozen (eq. (1), where the map's
+        corner features and F vectors learn). Forward and backward written out
+        (:class:`_FrozenCosineSum`), the products in the weights' dtype (a bfloat16 copy of
+        the decoder computes in bfloat16), the cosines and their gradient in float32."""
+        return _FrozenCosineSum.apply(e, f, unit, self)
 
 
 def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
@@ -50,48 +66,107 @@ REPLAY_BLOCK = 512
 
 
 class _CosineSumReplay(torch.autograd.Function):
-    """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient for the
-    weights, written out: the rows go through forward and backward one block of
-    :data:`REPLAY_BLOCK` at a time (each block's arrays stay in cache and are updated in
-    place), the weight gradients accumulate in float32 over the blocks, the products run in
-    ``dtype``, the cosines and their first gradient in float32. The gradient is computed with
-    the value (the output is a scalar; backward only scales it). The same function as
-    ``cosine_similarity(forward(e, f), unit).sum()``; the hot path of Algorithm 1's replay,
-    where ``e``, ``f`` and ``unit`` are constants (replayed features) and only the weights
-    learn."""
+    """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, written out:
+    the rows go through forward and backward one block of :data:`REPLAY_BLOCK` at a time
+    (each block's arrays stay in cache and are updated in place), the gradients accumulate
+    in float32 over the blocks, the products run in ``dtype``, the cosines and their first
+    gradient in float32. The gradient is computed with the value (the output is a scalar;
+    backward only scales it). The same function as
+    ``cosine_similarity(forward(e, f), unit).sum()``: Algorithm 1's loss over every known
+    and new feature in one pass, where only the weights and the rows from ``grad_from`` on
+    (the new features' encodings and their F) learn."""
 
     @staticmethod
-    def forward(ctx, w1, b1, w2, b2, w3, b3, e, f, unit, dtype, f_index):  # type: ignore[override]
-        f32 = torch.float32
+    def forward(ctx, w1, b1, w2, b2, w3, b3, e, f, unit, dtype, f_index, grad_from):  # type: ignore[override]
+        f32 = torch.promote_types(unit.dtype, torch.float32)  # the sums' dtype
         w1c, w2c, w3c = (w.detach().to(dtype) for w in (w1, w2, w3))
         b1c, b2c, b3c = (b.detach().to(dtype) for b in (b1, b2, b3))
-        grads = [torch.zeros_like(t, dtype=f32) for t in (w1, b1, w2, b2, w3, b3)]
-        dw1, db1, dw2, db2, dw3, db3 = grads
+        # the weights' gradients: the first block's products, then the later blocks' added
+        grads: list[torch.Tensor | None] = [None] * 6
+
+        def acc(i: int, value: torch.Tensor) -> None:
+            g = grads[i]
+            if g is None:
+                grads[i] = value.to(f32)
+            else:
+                g += value
+        rows = e.shape[0]
+        de = torch.zeros(e.shape, dtype=f32, device=e.device) if grad_from < rows else None
+        df = torch.zeros(f.shape, dtype=f32, device=e.device) if grad_from < rows else None
         total = torch.zeros((), dtype=f32, device=e.device)
-        for s in range(0, e.shape[0], REPLAY_BLOCK):
+        for s in range(0, rows, REPLAY_BLOCK):
             eb, ub = e[s:s + REPLAY_BLOCK], unit[s:s + REPLAY_BLOCK]
             fb = f[s:s + REPLAY_BLOCK] if f_index is None else \
                 f.index_select(0, f_index[s:s + REPLAY_BLOCK])
+            g0 = max(grad_from - s, 0)  # first row of the block that learns
+            learns = g0 < len(eb)
             h = torch.addmm(b1c, eb, w1c.t()).relu_()  # (B, H)
-            z = torch.addmm(b2c, h, w2c.t()).mul_(fb)  # (B, L): s * F
-            p = torch.addmm(b3c, z, w3c.t()).float()  # (B, D)
+            sv = torch.addmm(b2c, h, w2c.t())  # (B, L): s
+            z = sv * fb if learns else sv.mul_(fb)  # s * F
+            p = torch.addmm(b3c, z, w3c.t()).to(f32)  # (B, D)
             norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
             cos = torch.linalg.vecdot(p, ub) / norm
             total += cos.sum()
             a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
             gp = torch.addcmul(ub * a[:, None], p, (-a * cos / norm)[:, None])
             gpc = gp.to(dtype)
-            dw3 += gpc.t() @ z
-            db3 += gp.sum(0)
-            gz = (gpc @ w3c).mul_(fb)  # d/ds
-            dw2 += gz.t() @ h
-            db2 += gz.sum(0, dtype=f32)
+            acc(4, gpc.t() @ z)
+            acc(5, gp.sum(0))
+            gzs = gpc @ w3c  # d/d(s * F)
+            if learns:  # d/dF of the learning rows, summed into their F's row
+                gf = (gzs[g0:] * sv[g0:]).to(f32)
+                if f_index is None:
+                    df[s + g0:s + len(eb)] += gf
+                else:
+                    df.index_add_(0, f_index[s + g0:s + len(eb)], gf)
+            gz = gzs.mul_(fb)  # d/ds
+            acc(2, gz.t() @ h)
+            acc(3, gz.sum(0, dtype=f32))
             gh = torch.ops.aten.threshold_backward(gz @ w2c, h, 0)  # d/d(FC1 output)
-            dw1 += gh.t() @ eb
-            db1 += gh.sum(0, dtype=f32)
-        ctx.grads = grads
+            acc(0, gh.t() @ eb)
+            acc(1, gh.sum(0, dtype=f32))
+            if learns:
+                de[s + g0:s + len(eb)] = gh[g0:] @ w1c
+        ctx.grads = [torch.zeros_like(t, dtype=f32) if g is None else g
+                     for t, g in zip((w1, b1, w2, b2, w3, b3), grads, strict=True)]
+        ctx.inputs = (de, df)
         return total
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
-        return (*(g * grad for g in ctx.grads), None, None, None, None, None)
+        de, df = ctx.inputs
+        return (*(g * grad for g in ctx.grads),
+                None if de is None else de * grad, None if df is None else df * grad,
+                None, None, None, None)
+
+
+class _FrozenCosineSum(torch.autograd.Function):
+    """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * f_k), unit_k)`` and its gradient for ``e`` and
+    ``f`` (the weights are constants), computed together in one pass: a dozen operations
+    instead of the graph autograd records for the decoder and
+    :func:`torch.nn.functional.cosine_similarity`."""
+
+    @staticmethod
+    def forward(ctx, e, f, unit, decoder):  # type: ignore[override]
+        w1, b1, w2, b2, w3, b3 = (t.detach() for t in (
+            decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
+            decoder.fc3.weight, decoder.fc3.bias))
+        dtype = w1.dtype
+        ec, fc = e.detach().to(dtype), f.detach().to(dtype)
+        h = torch.addmm(b1, ec, w1.t()).relu_()  # (B, H)
+        sv = torch.addmm(b2, h, w2.t())  # (B, L): s
+        p = torch.addmm(b3, sv * fc, w3.t()).to(torch.promote_types(unit.dtype, torch.float32))
+        norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
+        cos = torch.linalg.vecdot(p, unit) / norm
+        a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
+        gp = torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None]).to(dtype)
+        gzs = gp @ w3  # d/d(s * F)
+        gf = gzs * sv
+        gh = torch.ops.aten.threshold_backward(gzs.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
+        ctx.grads = ((gh @ w1).to(e.dtype), gf.to(f.dtype))
+        return cos.sum()
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        ge, gf = ctx.grads
+        return ge * grad, gf * grad, None, None
