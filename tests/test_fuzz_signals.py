@@ -27,13 +27,20 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
+def _default_sigint() -> None:
+    """The child's SIGINT as an interactive user's: a suite started in the background
+    (``cmd &``) inherits SIGINT ignored, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(d: Path, sig: int) -> tuple[int, str]:
     """Start `lilmaps map` over the existing old.h5 and send ``sig`` once frame 1 is done."""
     env = {**os.environ, "LILMAPS_PROGRESS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "lilmaps_cli", "map", str(d / "ds.h5"), "-o", str(d / "old.h5"),
          *SLOW, "--checkpoint-every", "1"],
-        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env,
+        preexec_fn=_default_sigint)
     assert proc.stderr is not None
     lines = []
     for line in proc.stderr:
