@@ -56,6 +56,7 @@ from ..datasets.store import Dataset
 from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError, NumericalError
 from ..mapheader import LILMAPS_KIND, MapHeader
+from ..memory import release_free_memory
 from ..progress import ProgressCallback, report
 from . import adaptive
 from .frame import map_frame
@@ -205,6 +206,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
                     raise
                 raise InputFormatError(e.message, path=e.path or ds.path, frame=index,
                                        field=e.field) from e
+            release_free_memory()  # the frame's freed arrays back to the system
             state.frames_done = pos + 1
             state.next_frame = schedule[pos + 1] if pos + 1 < total else ds.n_frames
             state.decoder_seconds += st.decoder_seconds

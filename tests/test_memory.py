@@ -1,0 +1,38 @@
+"""The allocator's free memory goes back to the system between frames (glibc Linux)."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from lilmaps_cli import memory
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_freed_small_blocks_go_back_to_the_system():
+    """200 MiB in 64 KiB blocks (below glibc's mmap threshold: they live in the heap) are
+    freed except every 64th block, which pins the heap's top: glibc keeps the rest until
+    ``malloc_trim`` returns the free pages."""
+    blocks = [np.ones(8192) for _ in range(3200)]  # 64 KiB each
+    keep = blocks[::64]
+    del blocks
+    before = _rss_mib()
+    assert memory.release_free_memory() is True
+    assert before - _rss_mib() > 100, (before, _rss_mib())
+    assert len(keep) == 50
+
+
+def test_elsewhere_it_does_nothing(monkeypatch):
+    monkeypatch.setattr(sys, "platform", "darwin")
+    memory._malloc_trim.cache_clear()
+    try:
+        assert memory.release_free_memory() is False
+    finally:
+        memory._malloc_trim.cache_clear()
