@@ -15,7 +15,7 @@ def _rss_mib() -> float:
         return int(f.read().split()[1]) * 4096 / 2**20
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+@pytest.mark.skipif(memory._malloc_trim() is None, reason="needs glibc's malloc_trim")
 def test_freed_small_blocks_go_back_to_the_system():
     """200 MiB in 64 KiB blocks (below glibc's mmap threshold: they live in the heap) are
     freed except every 64th block, which pins the heap's top: glibc keeps the rest until
