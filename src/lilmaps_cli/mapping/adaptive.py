@@ -276,11 +276,10 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
         f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
     loss_v = loss_f_v = torch.zeros(())
     for _ in range(iters):
-        if fused is not None:
+        if fused is not None:  # the full decoder (uses_f)
             e_all = torch.cat([enc_old_c, encodings.to(dtype)])
-            f_all = torch.cat([f_table, fvec.to(dtype)]) if uses_f else None
-            cos_sum = fused(e_all, f_all, unit, dtype, f_index=f_index if uses_f else None,
-                            grad_from=k_old)
+            f_all = torch.cat([f_table, fvec.to(dtype)])
+            cos_sum = fused(e_all, f_all, unit, dtype, f_index=f_index, grad_from=k_old)
         else:
             f_new = fvec.expand(n_new, -1) if uses_f else None
             cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)

@@ -46,7 +46,6 @@ class FullDecoder(nn.Module):
                                       unit, dtype, f_index,
                                       e.shape[0] if grad_from is None else grad_from)
 
-
     def frozen_cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
                           ) -> torch.Tensor:
         """``cosine_similarity(self(e, f), unit).sum()`` for unit rows ``unit`` with
@@ -64,6 +63,23 @@ def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
 #: rows per block of the replay: the block's (rows, L) arrays stay in the CPU's L2 cache
 REPLAY_BLOCK = 512
 
+
+
+def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[no-untyped-def]
+    """One block of rows through the decoder (weights and inputs in the products' dtype):
+    ``h = relu(FC1(e))``, ``s = FC2(h)``, ``z = s * f``, the cosines of ``FC3(z)`` with
+    the unit rows ``unit`` and their gradient ``d cos / d FC3(z)``, both in float32 (or
+    ``unit``'s wider dtype). ``s`` is returned only with ``keep_s`` (else ``z`` is computed
+    in its place)."""
+    h = torch.addmm(b1, e, w1.t()).relu_()  # (B, H)
+    sv = torch.addmm(b2, h, w2.t())  # (B, L): s
+    z = sv * f if keep_s else sv.mul_(f)  # s * F
+    p = torch.addmm(b3, z, w3.t()).to(torch.promote_types(unit.dtype, torch.float32))
+    norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
+    cos = torch.linalg.vecdot(p, unit) / norm
+    a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
+    gp = torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None])
+    return h, (sv if keep_s else None), z, cos, gp
 
 class _CosineSumReplay(torch.autograd.Function):
     """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, written out:
@@ -100,15 +116,9 @@ class _CosineSumReplay(torch.autograd.Function):
                 f.index_select(0, f_index[s:s + REPLAY_BLOCK])
             g0 = max(grad_from - s, 0)  # first row of the block that learns
             learns = g0 < len(eb)
-            h = torch.addmm(b1c, eb, w1c.t()).relu_()  # (B, H)
-            sv = torch.addmm(b2c, h, w2c.t())  # (B, L): s
-            z = sv * fb if learns else sv.mul_(fb)  # s * F
-            p = torch.addmm(b3c, z, w3c.t()).to(f32)  # (B, D)
-            norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
-            cos = torch.linalg.vecdot(p, ub) / norm
+            h, sv, z, cos, gp = _block_cosines(w1c, b1c, w2c, b2c, w3c, b3c, eb, fb, ub,
+                                               keep_s=learns)
             total += cos.sum()
-            a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
-            gp = torch.addcmul(ub * a[:, None], p, (-a * cos / norm)[:, None])
             gpc = gp.to(dtype)
             acc(4, gpc.t() @ z)
             acc(5, gp.sum(0))
@@ -153,14 +163,8 @@ class _FrozenCosineSum(torch.autograd.Function):
             decoder.fc3.weight, decoder.fc3.bias))
         dtype = w1.dtype
         ec, fc = e.detach().to(dtype), f.detach().to(dtype)
-        h = torch.addmm(b1, ec, w1.t()).relu_()  # (B, H)
-        sv = torch.addmm(b2, h, w2.t())  # (B, L): s
-        p = torch.addmm(b3, sv * fc, w3.t()).to(torch.promote_types(unit.dtype, torch.float32))
-        norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
-        cos = torch.linalg.vecdot(p, unit) / norm
-        a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
-        gp = torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None]).to(dtype)
-        gzs = gp @ w3  # d/d(s * F)
+        h, sv, _, cos, gp = _block_cosines(w1, b1, w2, b2, w3, b3, ec, fc, unit, keep_s=True)
+        gzs = gp.to(dtype) @ w3  # d/d(s * F)
         gf = gzs * sv
         gh = torch.ops.aten.threshold_backward(gzs.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
         ctx.grads = ((gh @ w1).to(e.dtype), gf.to(f.dtype))
