@@ -551,19 +551,20 @@ def test_eval_one_map_prints_and_writes_json(eval_app, tmp_path: Path) -> None:
 # -- GT restricted to what the frames observe ---------------------------------------------
 
 def test_observed_mask_and_restricted_copy(tmp_path: Path) -> None:
-    from lilmaps_cli.datasets.observed import observed_mask, restrict_gt_to_observed
+    from lilmaps_cli.datasets.observed import OBSERVED_TEST, observed_mask, restrict_gt_to_observed
     from lilmaps_cli.datasets.store import open_dataset
 
     # camera at the origin looking along +z at a wall 1 m away (8x6 px, fx = 4)
     pts = np.array([[0.0, 0.0, 1.0],     # on the wall, in view: seen
-                    [0.1, 0.1, 1.04],    # 4 cm behind the wall surface: within tol, seen
+                    [0.1, 0.1, 1.005],   # 5 mm off the wall surface: within tol, seen
+                    [0.1, 0.1, 1.02],    # 2 cm behind it (a wall behind a picture): hidden
                     [0.0, 0.0, 2.0],     # behind the wall: hidden
                     [5.0, 0.0, 1.0],     # outside the image: unseen
                     [0.0, 0.0, -1.0]],   # behind the camera: unseen
                    np.float32)
     header = DatasetHeader(source="test:wall", label_names=["wall", "sofa"],
                            label_embeddings=np.eye(2, 4, dtype=np.float32), gt_points=pts,
-                           gt_labels=np.array([0, 0, 1, 1, 0], np.int32),
+                           gt_labels=np.array([0, 0, 0, 1, 1, 0], np.int32),
                            intrinsics=np.array([[4.0, 0, 4], [0, 4, 3], [0, 0, 1]]), width=8,
                            height=6, extra={"k": 1})
     frames = [Frame(index=0, pose=np.eye(4), depth=np.ones((6, 8), np.float32),
@@ -571,15 +572,51 @@ def test_observed_mask_and_restricted_copy(tmp_path: Path) -> None:
     src, dst = tmp_path / "wall.h5", tmp_path / "wall_obs.h5"
     write_dataset(src, header, frames)
     with open_dataset(src) as ds:
-        assert observed_mask(ds).tolist() == [True, True, False, False, False]
-        assert observed_mask(ds, tol=0.02).tolist() == [True, False, False, False, False]
-        assert observed_mask(ds, max_depth=0.5).tolist() == [False] * 5
-    assert restrict_gt_to_observed(src, dst) == (2, 5)
+        assert observed_mask(ds).tolist() == [True, True, False, False, False, False]
+        assert observed_mask(ds, tol=0.05).tolist() == [True, True, True, False, False, False]
+        assert observed_mask(ds, tol=0.002).tolist() == [True, False, False, False, False,
+                                                         False]
+        assert observed_mask(ds, max_depth=0.5).tolist() == [False] * 6
+    assert restrict_gt_to_observed(src, dst) == (2, 6)
     with open_dataset(dst) as ds:
         np.testing.assert_array_equal(ds.gt_points, pts[:2])
         assert ds.gt_labels.tolist() == [0, 0] and ds.n_frames == 1 and ds.has_semantic
-        assert ds.extra["k"] == 1 and ds.extra["gt_observed"]["kept"] == 2
+        assert ds.extra["k"] == 1
+        assert {k: ds.extra["gt_observed"][k] for k in ("kept", "total", "tol", "test")} == \
+            {"kept": 2, "total": 6, "tol": 0.01, "test": OBSERVED_TEST}
         np.testing.assert_array_equal(ds.frame(0).depth, frames[0].depth)
+
+
+def test_observed_mask_follows_an_oblique_surface_and_not_a_depth_edge() -> None:
+    from lilmaps_cli.datasets.observed import frame_observes
+
+    k = np.array([[4.0, 0, 4], [0, 4, 3], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    # a wall tilted about the camera's y axis: Z = 1 + 0.3 X. Its depth changes by about
+    # 7 cm a pixel, so a point half a pixel off the pixel's centre differs from the pixel's
+    # depth by about 4 cm: only the surface's slope explains it
+    cols = np.arange(8) + 0.5
+    depth = np.tile((1.0 / (1.0 - 0.3 * (cols - 4) / 4)).astype(np.float32), (6, 1))
+    frame = Frame(index=0, pose=np.eye(4), depth=depth, semantic=np.zeros((6, 8), np.int32))
+    u, v = rng.uniform(1, 7, 200), rng.uniform(1, 5, 200)  # sub-pixel positions
+    xn, yn = (u - 4) / 4, (v - 3) / 4
+    z = 1.0 / (1.0 - 0.3 * xn)
+    on_wall = np.stack([xn * z, yn * z, z], axis=1)
+    behind = on_wall * ((z + 0.02) / z)[:, None]  # 2 cm deeper along the same rays
+    assert frame_observes(on_wall, frame, k, 8, 6).all()
+    assert not frame_observes(behind, frame, k, 8, 6).any()
+    off_centre = np.abs(u - (np.floor(u) + 0.5)) > 0.25  # the pixel's own depth disagrees
+    assert (np.abs(depth[0, np.floor(u).astype(int)] - z)[off_centre] > 0.01).all()
+
+    # a depth edge: columns 0-3 show an occluder at 1 m, columns 4-7 a wall at 2 m. A wall
+    # point in column 4 takes the flat slope of the wall's side, not the edge's
+    edge = np.where(np.arange(8) < 4, 1.0, 2.0).astype(np.float32)
+    frame = Frame(index=0, pose=np.eye(4), depth=np.tile(edge, (6, 1)),
+                  semantic=np.zeros((6, 8), np.int32))
+    pts = np.array([[(4.1 - 4) / 4 * 2.0, 0.0, 2.0],    # on the wall, left part of column 4
+                    [(3.9 - 4) / 4 * 1.0, 0.0, 1.0],    # on the occluder, column 3
+                    [(3.9 - 4) / 4 * 2.0, 0.0, 2.0]])   # wall behind the occluder: hidden
+    assert frame_observes(pts, frame, k, 8, 6).tolist() == [True, True, False]
 
 
 def test_eval_ablation_cli_runs_grid_and_resumes(eval_app, scene: Path, tmp_path: Path,

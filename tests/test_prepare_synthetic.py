@@ -249,7 +249,7 @@ def test_cli_passes_reader_options(tmp_path, monkeypatch):
 
 
 def test_gt_region_observed_keeps_exactly_the_points_some_frame_sees(tmp_path, hash_encoder):
-    from lilmaps_cli.datasets.observed import observed_mask
+    from lilmaps_cli.datasets.observed import observed_mask, observed_record
 
     full, observed = tmp_path / "full.h5", tmp_path / "observed.h5"
     prep.prepare_dataset("synthetic:studio", full, TINY)
@@ -260,8 +260,7 @@ def test_gt_region_observed_keeps_exactly_the_points_some_frame_sees(tmp_path, h
         assert 0 < keep.sum() < len(keep)  # five frames see part of the studio
         np.testing.assert_array_equal(b.gt_points, a.gt_points[keep])
         np.testing.assert_array_equal(b.gt_labels, a.gt_labels[keep])
-        assert b.extra["gt_observed"] == {"kept": int(keep.sum()), "total": len(keep),
-                                          "tol": 0.05}
+        assert b.extra["gt_observed"] == observed_record(int(keep.sum()), len(keep), 0.01)
         assert summary.n_gt_points == int(keep.sum())
         np.testing.assert_array_equal(b.poses, a.poses)  # frames untouched
     with pytest.raises(LilmapsError, match="gt-region"):

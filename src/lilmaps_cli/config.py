@@ -161,6 +161,10 @@ class PrepareOptions:
     # "all": GT from the whole mesh; "observed": only GT points some frame sees (scanned
     # datasets hold only observed surfaces; also crops a multi-floor house to the visited floor)
     gt_region: str = "all"
+    # metres: with "observed", how closely a point's depth must agree with the surface a
+    # frame's depth shows at it (datasets/observed.py; 0.01 for rendered depth, 0.03-0.05
+    # for sensor depth)
+    gt_tol: float = 0.01
     # None: the source's own categories; else a built-in label set (matterport21, scannet20,
     # mpcat40, nyu40) or a TSV file that maps them (datasets/label_sets.py)
     label_set: str | None = None

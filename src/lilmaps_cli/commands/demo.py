@@ -80,11 +80,14 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
     from .common import progress_task
 
     path = outdir / f"scene_{size.name}_s{seed}" / "apartment.h5"
-    if path.exists():
-        console.print(escape(f"scene: reusing {path}"), highlight=False)
-        return path
     opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width, height=size.height,
                           density=size.density, gt_region="observed")
+    if path.exists():
+        if _current_visibility_test(path, opts.gt_tol):
+            console.print(escape(f"scene: reusing {path}"), highlight=False)
+            return path
+        console.print(escape(f"scene: {path} restricts its GT by an earlier visibility test; "
+                             "preparing it again"), highlight=False)
     with progress_task("preparing the apartment", unit="frames") as on_progress:
         summary = prepare_dataset("synthetic:apartment", path, opts, on_progress=on_progress)
     console.print(f"scene: {summary.frames} frames {summary.width}x{summary.height}, "
@@ -92,6 +95,17 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
                   f"{len(summary.labels)} labels, {summary.seconds:.1f} s -> {path}",
                   highlight=False)
     return path
+
+
+def _current_visibility_test(path: Path, tol: float) -> bool:
+    """The prepared scene at ``path`` restricted its GT by today's visibility rule at
+    ``tol`` (its ``extra["gt_observed"]``)."""
+    from ..datasets.observed import OBSERVED_TEST
+    from ..datasets.store import Dataset
+
+    with Dataset(path) as ds:
+        rec = ds.extra.get("gt_observed") or {}
+    return rec.get("test") == OBSERVED_TEST and rec.get("tol") == tol
 
 
 def _query_map(grid: Any, results: dict[str, Any]) -> tuple[str, Path] | None:

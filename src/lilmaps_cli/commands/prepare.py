@@ -89,8 +89,13 @@ def prepare_command(
     no_rgb: bool = typer.Option(False, "--no-rgb", help="Do not store RGB images."),
     gt_region: str = typer.Option(
         "all", "--gt-region", metavar="all|observed",
-        help="GT from the whole mesh, or only the points some frame observes (depth test "
-             "within 5 cm; crops a multi-floor house to the visited floor)."),
+        help="GT from the whole mesh, or only the points some frame observes (on the "
+             "surface its depth shows, within --gt-tol; crops a multi-floor house to the "
+             "visited floor)."),
+    gt_tol: float = typer.Option(
+        0.01, "--gt-tol", metavar="METRES",
+        help="--gt-region observed: how closely a point must lie on the surface a frame's "
+             "depth shows (0.01 for rendered depth; 0.03-0.05 for sensor depth)."),
     mesh: Path | None = typer.Option(None, "--mesh", help="vlmaps: the Matterport3D "
                                      "house_segmentations/<scene>.ply."),
     category_mapping: Path | None = typer.Option(None, "--category-mapping",
@@ -133,7 +138,7 @@ def prepare_command(
     opts = PrepareOptions(seed=seed, frames=frames, width=width, height=height, hfov_deg=hfov,
                           text_encoder=text_encoder, prompt=prompt, density=density,
                           sem_noise=sem_noise, sem_segment_noise=sem_segment_noise,
-                          render=render, with_rgb=not no_rgb, gt_region=gt_region,
+                          render=render, with_rgb=not no_rgb, gt_region=gt_region, gt_tol=gt_tol,
                           label_set=label_set,
                           intrinsics=None if intrinsics is None else parse_intrinsics(intrinsics),
                           source=src_opts)

@@ -29,7 +29,7 @@ from ..labels import natural_name
 from ..progress import ProgressCallback, report
 from ..validate.options import check_prepare_options
 from .label_sets import apply_label_set, load_label_set
-from .observed import frame_observes
+from .observed import frame_observes, observed_record
 from .source import SceneSource
 from .sources import load_source, parse_source_spec
 from .store import DatasetHeader, DatasetWriter
@@ -121,7 +121,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
             writer.add_frame(frame)
             if seen is not None:
                 seen |= frame_observes(src.gt_points, frame, header.intrinsics, header.width,
-                                       header.height)
+                                       header.height, tol=opts.gt_tol)
             count += 1
             elapsed = time.perf_counter() - t_frames
             report(on_progress, count, src.n_frames, fps=count / max(elapsed, 1e-9))
@@ -129,8 +129,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
             raise InputFormatError(f"the source yielded {count} frames, announced "
                                    f"{src.n_frames}", path=src.spec, field="frames")
         if seen is not None:
-            extra["gt_observed"] = {"kept": int(seen.sum()), "total": int(len(seen)),
-                                    "tol": 0.05}
+            extra["gt_observed"] = observed_record(int(seen.sum()), len(seen), opts.gt_tol)
             writer.replace_gt(src.gt_points[seen], src.gt_labels[seen], extra)
     seconds = time.perf_counter() - t0
     return PrepareSummary(

@@ -166,3 +166,4 @@ def check_prepare_options(opts: Any) -> None:
     number("--sem-noise", opts.sem_noise, low=0, high=1)
     number("--sem-segment-noise", opts.sem_segment_noise, low=0, high=1)
     choice("--gt-region", opts.gt_region, ("all", "observed"))
+    number("--gt-tol", opts.gt_tol, low=0, low_open=True)
