@@ -334,3 +334,62 @@ def test_frozen_cosine_sum_is_autograds_for_the_inputs():
         torch.testing.assert_close(a, b)
     few = (e[:6].clone().requires_grad_(True), f[:6].clone().requires_grad_(True))
     assert torch.autograd.gradcheck(lambda a, b: dec.frozen_cosine_sum(a, b, unit[:6]), few)
+
+
+@pytest.mark.parametrize("rows", [slice(3, 43), torch.arange(50, 90) % 60])
+def test_eq1_step_without_autograd_gives_autograds_gradients(rows):
+    """eq. (1)'s loop computes the frame's gradients itself (the full decoder's
+    ``frozen_cosine_grads`` and :func:`~lilmaps_cli.mapping.frame.scatter_sample_grads`
+    into the same buffers every iteration): equal, bit for bit, to autograd's backward of
+    ``-frozen_cosine_sum(sample_inputs(...)) / batch``, for a slice of the sample and for
+    rows that wrap around it."""
+    from lilmaps_cli.mapping.frame import FrameTables, sample_inputs, scatter_sample_grads
+
+    dec, _, table, _, unit = _full_decoder_and_rows(2, rows=60, dtype=torch.float32)
+    for p in dec.parameters():
+        p.requires_grad_(False)
+    g = torch.Generator().manual_seed(3)
+    n_corners, n_levels = 40, 3
+    local = torch.randint(0, n_corners, (60, n_levels * 8), generator=g)
+    weights = torch.rand(60, n_levels * 8, generator=g)
+    weights[::7, :8] = 0.0  # points without a voxel on a level
+    tables = FrameTables(torch.randn(n_corners, 16, generator=g), [], local, weights,
+                         table.clone(), np.arange(5), torch.randint(0, 5, (60,), generator=g))
+    batch = 40
+    corners = tables.corners.clone().requires_grad_(True)
+    fv = table.clone().requires_grad_(True)
+    e, f_b = sample_inputs(tables, corners, fv, rows)
+    (-dec.frozen_cosine_sum(e, f_b, unit[rows]) / batch).backward()
+
+    scale = -(torch.ones(()) / batch)
+    corners_grad, f_grad = torch.full_like(corners, 7.0), torch.full_like(fv, 7.0)  # stale
+    with torch.no_grad():
+        e, f_b = sample_inputs(tables, corners, fv, rows)
+        cos_sum, ge, gf = dec.frozen_cosine_grads(e, f_b, unit[rows])
+        scatter_sample_grads(tables, rows, ge.mul_(scale), gf.mul_(scale), corners_grad,
+                             f_grad)
+    ref = torch.nn.functional.cosine_similarity(dec(e, f_b), unit[rows], dim=1).sum()
+    torch.testing.assert_close(cos_sum, ref)
+    assert torch.equal(corners_grad, corners.grad) and torch.equal(f_grad, fv.grad)
+    assert corners_grad.abs().sum() > 0 and f_grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("perm", [[2, 0, 3, 1], [3, 1, 0, 2], [0, 1, 2, 3], [1, 2, 0, 3]])
+def test_f_regulariser_is_cosine_loss_with_its_gradient(perm):
+    """Algorithm 1's loss_F written out: value and gradient for the new F (the last row)
+    equal autograd's through cosine_loss, also where perm pairs the new F with itself."""
+    from lilmaps_cli.mapping.adaptive import cosine_loss, f_regulariser
+
+    g = torch.Generator().manual_seed(4)
+    old = torch.randn(3, 10, generator=g, dtype=torch.float64)
+    fvec = torch.randn(1, 10, generator=g, dtype=torch.float64, requires_grad=True)
+    p = torch.tensor(perm)
+    all_f = torch.cat([old, fvec])
+    ref = cosine_loss(all_f, all_f.index_select(0, p))
+    (g_ref,) = torch.autograd.grad(ref, fvec)
+    unit = old / torch.linalg.vector_norm(old, dim=1, keepdim=True)
+    value, grad = f_regulariser(unit, fvec.detach()[0], p)
+    torch.testing.assert_close(value, ref.detach())
+    torch.testing.assert_close(grad, g_ref[0])
+    if perm[-1] == 3:  # paired with itself: cos 1, no gradient
+        assert grad.abs().max() < 1e-12

@@ -198,6 +198,30 @@ def cosine_sum(pred: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
     return _CosineSum.apply(pred, unit)
 
 
+def f_regulariser(old_unit: torch.Tensor, fvec: torch.Tensor, perm: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Algorithm 1's ``loss_F`` and its gradient for the step's new F vector, written out:
+    ``cosine_loss(all_f, all_f[perm])`` over ``all_f`` = the stored F vectors (their unit
+    rows ``old_unit``, (J, L), constants) and ``fvec`` (L,) as the last row, i.e.
+    ``-mean_j cos(all_f[perm[j]], all_f[j])``. Only two terms involve ``fvec``: row J's
+    own (paired with ``all_f[perm[J]]``) and the row ``j*`` with ``perm[j*] = J``; with
+    ``d cos(x, y) / dx = (y / |y| - cos(x, y) x / |x|) / |x|`` the gradient is
+    ``-(d_J + d_j*) / (J + 1)``. The same function autograd differentiates through
+    :func:`cosine_loss` (to rounding), in a dozen small operations instead of a graph."""
+    n = old_unit.shape[0] + 1
+    norm = torch.linalg.vector_norm(fvec).clamp_min(1e-8)
+    u_new = fvec / norm
+    u = torch.cat([old_unit, u_new[None]])
+    cos = torch.linalg.vecdot(u.index_select(0, perm), u)  # cos_j = cos(all[perm[j]], all[j])
+    last = torch.full((1,), n - 1, dtype=perm.dtype, device=perm.device)
+    j_star = torch.argmax((perm == last).to(torch.int8)).reshape(1)  # perm[j*] = J
+    partner = perm[-1:]  # perm[J]
+    pair = torch.cat([j_star, partner])
+    grad = ((u.index_select(0, pair) - cos.index_select(0, torch.cat([j_star, last]))[:, None]
+             * u_new).sum(0)) * (-1.0 / n) / norm
+    return -cos.mean(), grad
+
+
 def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tensor | None,
                  bf16: bool) -> torch.Tensor:
     """Decoder output (float32) for encodings ``enc`` with F rows ``f_rows`` (None: the
@@ -207,6 +231,45 @@ def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tens
     with torch.autocast(enc.device.type, dtype=torch.bfloat16):
         out = decoder(enc, f_rows)
     return out.float()
+
+
+def _fused_iterations(decoder: Any, optimizer: torch.optim.Optimizer, encodings: torch.Tensor,
+                      fvec: torch.Tensor, enc_old: torch.Tensor, f_table: torch.Tensor,
+                      old_f: torch.Tensor, unit: torch.Tensor, f_index: torch.Tensor,
+                      dtype: torch.dtype, iters: int, generator: torch.Generator
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Algorithm 1's iterations with a decoder that computes its replay's gradients itself
+    (the full decoder's ``replay_cosine_grads``): every known and new feature in one batch
+    (``enc_old`` and ``f_table``, in ``dtype``, are the replayed constants), ``loss_F``'s
+    gradient written out (:func:`f_regulariser`), every gradient put into the parameters'
+    ``.grad`` (the same buffers every iteration), then Adam's step. No autograd graph is
+    recorded. The values are those of autograd's backward of ``loss + loss_F``: the
+    replay's bit for bit (including the rounding of the encodings' and F's gradients to
+    ``dtype``, where autograd carried them back through the cast of the inputs), ``loss_F``'s
+    to rounding. The same random draws: one permutation of the F vectors per iteration.
+    Returns the last iteration's ``(loss, loss_F)``."""
+    k_old, j_old, k_all = enc_old.shape[0], f_table.shape[0], unit.shape[0]
+    dec_params = list(decoder.parameters())
+    for p in (*dec_params, encodings, fvec):
+        p.grad = torch.zeros_like(p)
+    scale = -(torch.ones((), device=unit.device) / k_all)  # d loss / d cosine sum
+    old_unit = old_f / torch.linalg.vector_norm(old_f, dim=1, keepdim=True).clamp_min(1e-8)
+    loss_v = loss_f_v = torch.zeros(())
+    with torch.no_grad():
+        for _ in range(iters):
+            e_all = torch.cat([enc_old, encodings.to(dtype)])
+            f_all = torch.cat([f_table, fvec.to(dtype)])
+            total, w_grads, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
+                                                                 f_index, k_old)
+            for p, g in zip(dec_params, w_grads, strict=True):
+                torch.mul(g, scale, out=p.grad)
+            encodings.grad.copy_((de[k_old:] * scale).to(dtype))
+            perm = torch.randperm(j_old + 1, generator=generator).to(unit.device)
+            loss_f_v, g_f = f_regulariser(old_unit, fvec[0], perm)
+            fvec.grad.copy_((df[j_old:] * scale).to(dtype)).add_(g_f)
+            loss_v = -total / k_all
+            optimizer.step()
+    return loss_v, loss_f_v
 
 
 def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.ndarray, *,
@@ -266,7 +329,7 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     dtype = torch.bfloat16 if bf16 else torch.float32
     # a decoder may compute the cosines itself, forward and backward written out: then the
     # old and the new features go through it as ONE batch (the old rows constants)
-    fused = getattr(decoder, "cosine_sum", None) if uses_f else None
+    fused = getattr(decoder, "replay_cosine_grads", None) if uses_f else None
     unit_old, unit_new = unit[:k_old], unit[k_old:]
     f_old_rows = enc_old_c = f_table = None
     if fused is not None:
@@ -275,17 +338,16 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     elif uses_f and k_old:
         f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
     loss_v = loss_f_v = torch.zeros(())
-    for _ in range(iters):
-        if fused is not None:  # the full decoder (uses_f)
-            e_all = torch.cat([enc_old_c, encodings.to(dtype)])
-            f_all = torch.cat([f_table, fvec.to(dtype)])
-            cos_sum = fused(e_all, f_all, unit, dtype, f_index=f_index, grad_from=k_old)
-        else:
-            f_new = fvec.expand(n_new, -1) if uses_f else None
-            cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
-            if k_old:
-                cos_sum = cos_sum + _CosineSum.apply(
-                    _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
+    if fused is not None:  # the full decoder (uses_f): gradients computed, not recorded
+        loss_v, loss_f_v = _fused_iterations(decoder, optimizer, encodings, fvec, enc_old_c,
+                                             f_table, memory.fvectors.detach(), unit, f_index,
+                                             dtype, iters, generator)
+    for _ in range(0 if fused is not None else iters):
+        f_new = fvec.expand(n_new, -1) if uses_f else None
+        cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
+        if k_old:
+            cos_sum = cos_sum + _CosineSum.apply(
+                _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
         loss_v = -cos_sum / k_all
         if uses_f:
             all_f = torch.cat([memory.fvectors.detach(), fvec])

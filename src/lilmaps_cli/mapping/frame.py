@@ -127,6 +127,21 @@ def sample_inputs(tables: FrameTables, corners: torch.Tensor, fvectors: torch.Te
     return e, f_b
 
 
+def scatter_sample_grads(tables: FrameTables, sl: slice | torch.Tensor, ge: torch.Tensor,
+                         gf: torch.Tensor | None, corners_grad: torch.Tensor,
+                         f_grad: torch.Tensor | None) -> None:
+    """The backward of :func:`sample_inputs`, written out: the gradients ``ge`` (B, m) of
+    sample rows ``sl``'s encodings and ``gf`` (B, L) of their F rows carried back to the
+    frame-local parameters they were gathered from, into ``corners_grad`` and ``f_grad``
+    (overwritten, in place: the same buffers every iteration). The same operations, in the
+    same order, as autograd's backward of the gather (index_add: deterministic on CPU)."""
+    rows_b = tables.local[sl]
+    g = (ge[:, None, :] * tables.weights[sl][..., None]).reshape(-1, ge.shape[1])
+    corners_grad.zero_().index_add_(0, rows_b.reshape(-1), g)
+    if f_grad is not None and gf is not None and tables.f_local is not None:
+        f_grad.zero_().index_add_(0, tables.f_local[sl], gf)
+
+
 def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
                 fvectors: torch.Tensor | None, sl: slice | torch.Tensor, bf16: bool = False
                 ) -> torch.Tensor:
@@ -254,8 +269,13 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     bs = min(cfg.batch_size, n_sample)
     unit = unit_targets(cfg.update, palette, pal_idx, pred, n_obs) if iters else None
     del pred
-    # a decoder may compute the cosines and their gradient itself (the full decoder)
-    fused = getattr(frame_decoder, "frozen_cosine_sum", None) if fv is not None else None
+    # a decoder may compute the cosines and their gradients itself (the full decoder):
+    # then the step needs no autograd, and the gradients land in the same two buffers
+    # every iteration (autograd would allocate and zero a table-sized gradient each time)
+    fused = getattr(frame_decoder, "frozen_cosine_grads", None) if fv is not None else None
+    if fused is not None and fv is not None:
+        corners.grad, fv.grad = torch.zeros_like(corners), torch.zeros_like(fv)
+    scale = -(torch.ones((), device=dev) / bs)  # d loss / d cosine sum, as autograd has it
     last_loss: torch.Tensor | None = None
     for it in range(iters):
         start = (it * bs) % n_sample
@@ -264,13 +284,17 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
         else:
             sl = torch.arange(start, start + bs, device=dev) % n_sample
         if fused is not None:
-            e, f_b = sample_inputs(tables, corners, fv, sl)
-            loss = -fused(e, f_b, unit[sl]) / bs
+            with torch.no_grad():
+                e, f_b = sample_inputs(tables, corners, fv, sl)
+                cos_sum, ge, gf = fused(e, f_b, unit[sl])
+                scatter_sample_grads(tables, sl, ge.mul_(scale), gf.mul_(scale), corners.grad,
+                                     fv.grad)
+                loss = -cos_sum / bs
         else:
             loss = -adaptive.cosine_sum(
                 decode_rows(frame_decoder, tables, corners, fv, sl, bf16), unit[sl]) / bs
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
         opt.step()
         last_loss = loss.detach()
     if last_loss is not None:

@@ -44,7 +44,16 @@ class FullDecoder(nn.Module):
         return _CosineSumReplay.apply(self.fc1.weight, self.fc1.bias, self.fc2.weight,
                                       self.fc2.bias, self.fc3.weight, self.fc3.bias, e, f,
                                       unit, dtype, f_index,
-                                      e.shape[0] if grad_from is None else grad_from)
+                                      e.shape[0] if grad_from is None else grad_from, self)
+
+    def replay_cosine_grads(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor,
+                            dtype: torch.dtype, f_index: torch.Tensor | None, grad_from: int
+                            ) -> tuple[torch.Tensor, list[torch.Tensor],
+                                       torch.Tensor | None, torch.Tensor | None]:
+        """What :meth:`cosine_sum` computes, without autograd: ``(value, the weights'
+        gradients in parameter order, d/de, d/df)`` (:func:`replay_cosines_and_grads`),
+        for a caller that carries the gradients on itself (Algorithm 1's loop)."""
+        return replay_cosines_and_grads(self, e, f, unit, dtype, f_index, grad_from)
 
     def frozen_cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
                           ) -> torch.Tensor:
@@ -54,6 +63,14 @@ class FullDecoder(nn.Module):
         (:class:`_FrozenCosineSum`), the products in the weights' dtype (a bfloat16 copy of
         the decoder computes in bfloat16), the cosines and their gradient in float32."""
         return _FrozenCosineSum.apply(e, f, unit, self)
+
+    def frozen_cosine_grads(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(cosine_similarity(self(e, f), unit).sum(), its gradient for e, for f)`` with
+        the decoder frozen, computed in one pass and without autograd: what
+        :meth:`frozen_cosine_sum` computes, for a caller that carries the gradients on
+        itself (eq. (1)'s loop, :mod:`..frame`)."""
+        return frozen_cosines_and_grads(self, e, f, unit)
 
 
 def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
@@ -81,64 +98,80 @@ def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[
     gp = torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None])
     return h, (sv if keep_s else None), z, cos, gp
 
-class _CosineSumReplay(torch.autograd.Function):
+def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
+                             unit: torch.Tensor, dtype: torch.dtype,
+                             f_index: torch.Tensor | None, grad_from: int
+                             ) -> tuple[torch.Tensor, list[torch.Tensor],
+                                        torch.Tensor | None, torch.Tensor | None]:
     """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, written out:
-    the rows go through forward and backward one block of :data:`REPLAY_BLOCK` at a time
-    (each block's arrays stay in cache and are updated in place), the gradients accumulate
-    in float32 over the blocks, the products run in ``dtype``, the cosines and their first
-    gradient in float32. The gradient is computed with the value (the output is a scalar;
-    backward only scales it). The same function as
-    ``cosine_similarity(forward(e, f), unit).sum()``: Algorithm 1's loss over every known
-    and new feature in one pass, where only the weights and the rows from ``grad_from`` on
-    (the new features' encodings and their F) learn."""
+    ``(total, [d/dw1, d/db1, d/dw2, d/db2, d/dw3, d/db3], d/de, d/df)``, the last two
+    None when no row learns (``grad_from`` = rows) and else nonzero only from row
+    ``grad_from`` on (``f``'s rows: those the learning rows use). The rows go through
+    forward and backward one block of :data:`REPLAY_BLOCK` at a time (each block's arrays
+    stay in cache and are updated in place), the gradients accumulate in float32 (or
+    ``unit``'s wider dtype) over the blocks, the products run in ``dtype``, the cosines
+    and their first gradient in float32. Algorithm 1's loss over every known and new
+    feature in one pass (:meth:`FullDecoder.cosine_sum`)."""
+    f32 = torch.promote_types(unit.dtype, torch.float32)  # the sums' dtype
+    weights = (decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
+               decoder.fc3.weight, decoder.fc3.bias)
+    w1c, b1c, w2c, b2c, w3c, b3c = (w.detach().to(dtype) for w in weights)
+    # the weights' gradients: the first block's products, then the later blocks' added
+    grads: list[torch.Tensor | None] = [None] * 6
+
+    def acc(i: int, value: torch.Tensor) -> None:
+        g = grads[i]
+        if g is None:
+            grads[i] = value.to(f32)
+        else:
+            g += value
+    rows = e.shape[0]
+    de = torch.zeros(e.shape, dtype=f32, device=e.device) if grad_from < rows else None
+    df = torch.zeros(f.shape, dtype=f32, device=e.device) if grad_from < rows else None
+    total = torch.zeros((), dtype=f32, device=e.device)
+    for s in range(0, rows, REPLAY_BLOCK):
+        eb, ub = e[s:s + REPLAY_BLOCK], unit[s:s + REPLAY_BLOCK]
+        fb = f[s:s + REPLAY_BLOCK] if f_index is None else \
+            f.index_select(0, f_index[s:s + REPLAY_BLOCK])
+        g0 = max(grad_from - s, 0)  # first row of the block that learns
+        learns = g0 < len(eb)
+        h, sv, z, cos, gp = _block_cosines(w1c, b1c, w2c, b2c, w3c, b3c, eb, fb, ub,
+                                           keep_s=learns)
+        total += cos.sum()
+        gpc = gp.to(dtype)
+        acc(4, gpc.t() @ z)
+        acc(5, gp.sum(0))
+        gzs = gpc @ w3c  # d/d(s * F)
+        if learns:  # d/dF of the learning rows, summed into their F's row
+            gf = (gzs[g0:] * sv[g0:]).to(f32)
+            if f_index is None:
+                df[s + g0:s + len(eb)] += gf
+            else:
+                df.index_add_(0, f_index[s + g0:s + len(eb)], gf)
+        gz = gzs.mul_(fb)  # d/ds
+        acc(2, gz.t() @ h)
+        acc(3, gz.sum(0, dtype=f32))
+        gh = torch.ops.aten.threshold_backward(gz @ w2c, h, 0)  # d/d(FC1 output)
+        acc(0, gh.t() @ eb)
+        acc(1, gh.sum(0, dtype=f32))
+        if learns:
+            de[s + g0:s + len(eb)] = gh[g0:] @ w1c
+    out = [torch.zeros_like(t, dtype=f32) if g is None else g
+           for t, g in zip(weights, grads, strict=True)]
+    return total, out, de, df
+
+
+class _CosineSumReplay(torch.autograd.Function):
+    """:func:`replay_cosines_and_grads` as an autograd function: the gradient is computed
+    with the value (the output is a scalar; backward only scales it). The same function as
+    ``cosine_similarity(forward(e, f), unit).sum()``, where only the weights and the rows
+    from ``grad_from`` on learn."""
 
     @staticmethod
-    def forward(ctx, w1, b1, w2, b2, w3, b3, e, f, unit, dtype, f_index, grad_from):  # type: ignore[override]
-        f32 = torch.promote_types(unit.dtype, torch.float32)  # the sums' dtype
-        w1c, w2c, w3c = (w.detach().to(dtype) for w in (w1, w2, w3))
-        b1c, b2c, b3c = (b.detach().to(dtype) for b in (b1, b2, b3))
-        # the weights' gradients: the first block's products, then the later blocks' added
-        grads: list[torch.Tensor | None] = [None] * 6
-
-        def acc(i: int, value: torch.Tensor) -> None:
-            g = grads[i]
-            if g is None:
-                grads[i] = value.to(f32)
-            else:
-                g += value
-        rows = e.shape[0]
-        de = torch.zeros(e.shape, dtype=f32, device=e.device) if grad_from < rows else None
-        df = torch.zeros(f.shape, dtype=f32, device=e.device) if grad_from < rows else None
-        total = torch.zeros((), dtype=f32, device=e.device)
-        for s in range(0, rows, REPLAY_BLOCK):
-            eb, ub = e[s:s + REPLAY_BLOCK], unit[s:s + REPLAY_BLOCK]
-            fb = f[s:s + REPLAY_BLOCK] if f_index is None else \
-                f.index_select(0, f_index[s:s + REPLAY_BLOCK])
-            g0 = max(grad_from - s, 0)  # first row of the block that learns
-            learns = g0 < len(eb)
-            h, sv, z, cos, gp = _block_cosines(w1c, b1c, w2c, b2c, w3c, b3c, eb, fb, ub,
-                                               keep_s=learns)
-            total += cos.sum()
-            gpc = gp.to(dtype)
-            acc(4, gpc.t() @ z)
-            acc(5, gp.sum(0))
-            gzs = gpc @ w3c  # d/d(s * F)
-            if learns:  # d/dF of the learning rows, summed into their F's row
-                gf = (gzs[g0:] * sv[g0:]).to(f32)
-                if f_index is None:
-                    df[s + g0:s + len(eb)] += gf
-                else:
-                    df.index_add_(0, f_index[s + g0:s + len(eb)], gf)
-            gz = gzs.mul_(fb)  # d/ds
-            acc(2, gz.t() @ h)
-            acc(3, gz.sum(0, dtype=f32))
-            gh = torch.ops.aten.threshold_backward(gz @ w2c, h, 0)  # d/d(FC1 output)
-            acc(0, gh.t() @ eb)
-            acc(1, gh.sum(0, dtype=f32))
-            if learns:
-                de[s + g0:s + len(eb)] = gh[g0:] @ w1c
-        ctx.grads = [torch.zeros_like(t, dtype=f32) if g is None else g
-                     for t, g in zip((w1, b1, w2, b2, w3, b3), grads, strict=True)]
+    def forward(ctx, w1, b1, w2, b2, w3, b3, e, f, unit, dtype, f_index, grad_from,  # type: ignore[override]
+                decoder):
+        total, ctx.grads, de, df = replay_cosines_and_grads(decoder, e, f, unit, dtype,
+                                                            f_index, grad_from)
         ctx.inputs = (de, df)
         return total
 
@@ -147,7 +180,7 @@ class _CosineSumReplay(torch.autograd.Function):
         de, df = ctx.inputs
         return (*(g * grad for g in ctx.grads),
                 None if de is None else de * grad, None if df is None else df * grad,
-                None, None, None, None)
+                None, None, None, None, None)
 
 
 class _FrozenCosineSum(torch.autograd.Function):
@@ -158,19 +191,29 @@ class _FrozenCosineSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, e, f, unit, decoder):  # type: ignore[override]
-        w1, b1, w2, b2, w3, b3 = (t.detach() for t in (
-            decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
-            decoder.fc3.weight, decoder.fc3.bias))
-        dtype = w1.dtype
-        ec, fc = e.detach().to(dtype), f.detach().to(dtype)
-        h, sv, _, cos, gp = _block_cosines(w1, b1, w2, b2, w3, b3, ec, fc, unit, keep_s=True)
-        gzs = gp.to(dtype) @ w3  # d/d(s * F)
-        gf = gzs * sv
-        gh = torch.ops.aten.threshold_backward(gzs.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
-        ctx.grads = ((gh @ w1).to(e.dtype), gf.to(f.dtype))
-        return cos.sum()
+        total, ge, gf = frozen_cosines_and_grads(decoder, e, f, unit)
+        ctx.grads = (ge, gf)
+        return total
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         ge, gf = ctx.grads
         return ge * grad, gf * grad, None, None
+
+
+def frozen_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
+                             unit: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``sum_k cos(decoder(e_k, f_k), unit_k)`` and its gradients for ``e`` and ``f`` (in
+    their dtypes), the weights constants: the products in the weights' dtype, the cosines
+    and their gradient in float32 (:func:`_block_cosines`)."""
+    w1, b1, w2, b2, w3, b3 = (t.detach() for t in (
+        decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
+        decoder.fc3.weight, decoder.fc3.bias))
+    dtype = w1.dtype
+    ec, fc = e.detach().to(dtype), f.detach().to(dtype)
+    h, sv, _, cos, gp = _block_cosines(w1, b1, w2, b2, w3, b3, ec, fc, unit, keep_s=True)
+    gzs = gp.to(dtype) @ w3  # d/d(s * F)
+    gf = gzs * sv
+    gh = torch.ops.aten.threshold_backward(gzs.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
+    return cos.sum(), (gh @ w1).to(e.dtype), gf.to(f.dtype)
