@@ -393,3 +393,16 @@ def test_f_regulariser_is_cosine_loss_with_its_gradient(perm):
     torch.testing.assert_close(grad, g_ref[0])
     if perm[-1] == 3:  # paired with itself: cos 1, no gradient
         assert grad.abs().max() < 1e-12
+
+
+def test_replay_grads_with_a_scale_are_the_scaled_loss_gradients():
+    """Algorithm 1 passes the loss's -1/K into the replay: every gradient is that of the
+    scaled sum (to rounding), the returned value the plain sum."""
+    dec, e, table, f_index, unit = _full_decoder_and_rows(5)
+    scale = torch.tensor(-1.0 / 700, dtype=torch.float64)
+    plain = dec.replay_cosine_grads(e, table, unit, torch.float64, f_index, 450)
+    scaled = dec.replay_cosine_grads(e, table, unit, torch.float64, f_index, 450, scale)
+    torch.testing.assert_close(scaled[0], plain[0])
+    for a, b in zip([*scaled[1], scaled[2], scaled[3]], [*plain[1], plain[2], plain[3]],
+                    strict=True):
+        torch.testing.assert_close(a, b * scale)

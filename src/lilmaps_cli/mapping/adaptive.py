@@ -243,14 +243,15 @@ def _fused_iterations(decoder: Any, optimizer: torch.optim.Optimizer, encodings:
     (``enc_old`` and ``f_table``, in ``dtype``, are the replayed constants), ``loss_F``'s
     gradient written out (:func:`f_regulariser`), every gradient put into the parameters'
     ``.grad`` (the same buffers every iteration), then Adam's step. No autograd graph is
-    recorded. The values are those of autograd's backward of ``loss + loss_F``: the
-    replay's bit for bit (including the rounding of the encodings' and F's gradients to
-    ``dtype``, where autograd carried them back through the cast of the inputs), ``loss_F``'s
-    to rounding. The same random draws: one permutation of the F vectors per iteration.
-    Returns the last iteration's ``(loss, loss_F)``."""
+    recorded. The values are those of autograd's backward of ``loss + loss_F`` to
+    rounding: the loss's scale ``-1 / K`` multiplies each row's first gradient inside the
+    replay instead of the weights' gradients after it, and the encodings' and F's
+    gradients are rounded to ``dtype`` as autograd's were (it carried them back through
+    the cast of the inputs). The same random draws: one permutation of the F vectors per
+    iteration. Returns the last iteration's ``(loss, loss_F)``."""
     k_old, j_old, k_all = enc_old.shape[0], f_table.shape[0], unit.shape[0]
     dec_params = list(decoder.parameters())
-    for p in (*dec_params, encodings, fvec):
+    for p in (encodings, fvec):
         p.grad = torch.zeros_like(p)
     scale = -(torch.ones((), device=unit.device) / k_all)  # d loss / d cosine sum
     old_unit = old_f / torch.linalg.vector_norm(old_f, dim=1, keepdim=True).clamp_min(1e-8)
@@ -260,13 +261,13 @@ def _fused_iterations(decoder: Any, optimizer: torch.optim.Optimizer, encodings:
             e_all = torch.cat([enc_old, encodings.to(dtype)])
             f_all = torch.cat([f_table, fvec.to(dtype)])
             total, w_grads, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
-                                                                 f_index, k_old)
+                                                                 f_index, k_old, scale)
             for p, g in zip(dec_params, w_grads, strict=True):
-                torch.mul(g, scale, out=p.grad)
-            encodings.grad.copy_((de[k_old:] * scale).to(dtype))
+                p.grad = g
+            encodings.grad.copy_(de[k_old:].to(dtype))
             perm = torch.randperm(j_old + 1, generator=generator).to(unit.device)
             loss_f_v, g_f = f_regulariser(old_unit, fvec[0], perm)
-            fvec.grad.copy_((df[j_old:] * scale).to(dtype)).add_(g_f)
+            fvec.grad.copy_(df[j_old:].to(dtype)).add_(g_f)
             loss_v = -total / k_all
             optimizer.step()
     return loss_v, loss_f_v

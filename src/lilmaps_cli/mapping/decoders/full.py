@@ -47,13 +47,16 @@ class FullDecoder(nn.Module):
                                       e.shape[0] if grad_from is None else grad_from, self)
 
     def replay_cosine_grads(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor,
-                            dtype: torch.dtype, f_index: torch.Tensor | None, grad_from: int
+                            dtype: torch.dtype, f_index: torch.Tensor | None, grad_from: int,
+                            grad_scale: torch.Tensor | None = None
                             ) -> tuple[torch.Tensor, list[torch.Tensor],
                                        torch.Tensor | None, torch.Tensor | None]:
         """What :meth:`cosine_sum` computes, without autograd: ``(value, the weights'
-        gradients in parameter order, d/de, d/df)`` (:func:`replay_cosines_and_grads`),
-        for a caller that carries the gradients on itself (Algorithm 1's loop)."""
-        return replay_cosines_and_grads(self, e, f, unit, dtype, f_index, grad_from)
+        gradients in parameter order, d/de, d/df)``, those of ``grad_scale * value``
+        when given (:func:`replay_cosines_and_grads`), for a caller that carries the
+        gradients on itself (Algorithm 1's loop)."""
+        return replay_cosines_and_grads(self, e, f, unit, dtype, f_index, grad_from,
+                                        grad_scale)
 
     def frozen_cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
                           ) -> torch.Tensor:
@@ -100,13 +103,17 @@ def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[
 
 def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
                              unit: torch.Tensor, dtype: torch.dtype,
-                             f_index: torch.Tensor | None, grad_from: int
+                             f_index: torch.Tensor | None, grad_from: int,
+                             grad_scale: torch.Tensor | None = None
                              ) -> tuple[torch.Tensor, list[torch.Tensor],
                                         torch.Tensor | None, torch.Tensor | None]:
     """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, written out:
     ``(total, [d/dw1, d/db1, d/dw2, d/db2, d/dw3, d/db3], d/de, d/df)``, the last two
     None when no row learns (``grad_from`` = rows) and else nonzero only from row
-    ``grad_from`` on (``f``'s rows: those the learning rows use). The rows go through
+    ``grad_from`` on (``f``'s rows: those the learning rows use). With ``grad_scale`` (a
+    scalar tensor) the gradients are those of ``grad_scale * total`` (the scale applied to
+    each row's first gradient, before the products: no extra pass over the weights'
+    gradients); ``total`` stays the plain sum. The rows go through
     forward and backward one block of :data:`REPLAY_BLOCK` at a time (each block's arrays
     stay in cache and are updated in place), the gradients accumulate in float32 (or
     ``unit``'s wider dtype) over the blocks, the products run in ``dtype``, the cosines
@@ -138,6 +145,8 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
         h, sv, z, cos, gp = _block_cosines(w1c, b1c, w2c, b2c, w3c, b3c, eb, fb, ub,
                                            keep_s=learns)
         total += cos.sum()
+        if grad_scale is not None:
+            gp.mul_(grad_scale)
         gpc = gp.to(dtype)
         acc(4, gpc.t() @ z)
         acc(5, gp.sum(0))
