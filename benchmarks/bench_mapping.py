@@ -7,8 +7,8 @@ optimisation steps/s (the paper reports 4 fps), the per-frame time at the start 
 per-frame time once the map has grown 10x (the cost must follow the frame, not the map),
 peak RSS, map bytes per mapped m^2 and, as a sanity check, the point accuracy of the map.
 
-Targets on the 2-core reference CPU: decoder optimisation >= 4 steps/s; mapping >= 1 frame/s;
-late/early per-frame time <= 1.3.
+Targets on the 2-core reference CPU (issue 11): decoder optimisation >= 10 steps/s; mapping
+>= 2 frames/s; late/early per-frame time <= 1.3.
 
 Label embeddings: ``--dim 512`` (default) replaces the prepared dataset's text embeddings by
 CLIP ViT-B/32 ones (the built-in table ``clip:matterport21-vitb32`` where a label is in it, else a
@@ -208,10 +208,10 @@ def main() -> None:
         "load_average_1min": os.getloadavg()[0],
     }
     targets = [
-        ("decoder optimisation (Algorithm 1, N_opt 100) >= 4 steps/s",
-         f"{dec['decoder_steps_per_s']:.1f} steps/s", dec["decoder_steps_per_s"] >= 4.0),
-        ("mapping >= 1 frame/s at paper settings (100 iterations/frame, 640x480, stride 2)",
-         f"{summary.fps:.2f} frames/s", summary.fps >= 1.0),
+        ("decoder optimisation (Algorithm 1, N_opt 100) >= 10 steps/s",
+         f"{dec['decoder_steps_per_s']:.1f} steps/s", dec["decoder_steps_per_s"] >= 10.0),
+        ("mapping >= 2 frames/s at paper settings (100 iterations/frame, 640x480, stride 2)",
+         f"{summary.fps:.2f} frames/s", summary.fps >= 2.0),
         ("per-frame time late (map >= 10x) / early <= 1.3",
          f"{ratio:.2f} (per point {ratio_pp:.2f}; map {early_vox:.0f} -> "
          f"{voxels[-1]:.0f} fine voxels)", bool(ratio <= 1.3)),
