@@ -84,7 +84,6 @@ def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
 REPLAY_BLOCK = 512
 
 
-
 def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[no-untyped-def]
     """One block of rows through the decoder (weights and inputs in the products' dtype):
     ``h = relu(FC1(e))``, ``s = FC2(h)``, ``z = s * f``, the cosines of ``FC3(z)`` with
@@ -100,6 +99,7 @@ def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[
     a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
     gp = torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None])
     return h, (sv if keep_s else None), z, cos, gp
+
 
 def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
                              unit: torch.Tensor, dtype: torch.dtype,
