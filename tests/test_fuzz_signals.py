@@ -1,7 +1,8 @@
 """Fuzz suite, signals (issue 9): SIGTERM and SIGINT in the middle of ``lilmaps map`` (a
 subprocess) leave every existing file byte-identical and no temporary file; SIGTERM exits
 143 and SIGINT 130, and the run's last checkpoint (MAP.h5.partial) resumes to the same map
-as an uninterrupted run."""
+as an uninterrupted run. A signal whose exception a finaliser swallows still stops the run
+before it writes anything (the flake CI once hit: SIGTERM landed in a weakref callback)."""
 
 from __future__ import annotations
 
@@ -95,3 +96,43 @@ def test_sigterm_checkpoint_resumes_to_the_uninterrupted_map(files: Path, tmp_pa
     pts = a.occupied_points()
     assert (pts == b.occupied_points()).all()
     assert (a.decode(pts) == b.decode(pts)).all()
+
+
+class _SignalledInFinaliser:
+    """An object whose finaliser receives the signal, as a weakref callback did in CI: the
+    handler's exception is printed as "Exception ignored" and swallowed there."""
+
+    def __init__(self, sig: int) -> None:
+        self.sig = sig
+
+    def __del__(self) -> None:
+        from lilmaps_cli.signals import on_stop_signal
+
+        on_stop_signal(self.sig, None)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_swallowed_by_a_finaliser_still_stops_the_run(tmp_path: Path, sig: int
+                                                               ) -> None:
+    from lilmaps_cli import signals
+    from lilmaps_cli.fileio import write_text_atomic
+    from lilmaps_cli.progress import report
+
+    expected = signals.Terminated if sig == signal.SIGTERM else KeyboardInterrupt
+    obj = _SignalledInFinaliser(sig)
+    try:
+        del obj  # the handler runs here and its exception is swallowed
+        # the next progress report raises the request again ...
+        with pytest.raises(expected) as caught:
+            report(None, 1, 3)
+        assert (caught.type is signals.Terminated) == (sig == signal.SIGTERM)
+        # ... and so does every atomic rename: nothing is published, no temporary file
+        out = tmp_path / "out.txt"
+        out.write_text("before")
+        with pytest.raises(expected):
+            write_text_atomic(out, "after")
+        assert out.read_text() == "before" and sorted(os.listdir(tmp_path)) == ["out.txt"]
+    finally:
+        signals.clear()
+    report(None, 1, 3)  # once handled, the request is forgotten

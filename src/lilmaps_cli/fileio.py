@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import InputFormatError, LilmapsError
+from .signals import raise_if_stopped
 
 if TYPE_CHECKING:
     import h5py
@@ -35,6 +36,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(tmp, 0o666 & ~umask)
+        raise_if_stopped()  # a stop request swallowed while writing: do not publish
         os.replace(tmp, final)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

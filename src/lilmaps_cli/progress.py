@@ -10,9 +10,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 
+from .signals import raise_if_stopped
+
 ProgressCallback = Callable[[int, int, Mapping[str, float]], None]
 
 
 def report(cb: ProgressCallback | None, done: int, total: int, **stats: float) -> None:
+    """Report one unit of work done; also the safe point where a swallowed stop request
+    (:mod:`.signals`) is raised again."""
+    raise_if_stopped()
     if cb is not None:
         cb(done, total, stats)

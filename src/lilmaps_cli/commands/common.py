@@ -2,7 +2,8 @@
 
 Errors: :func:`guarded` turns a :class:`LilmapsError` into one ``error:`` line and its exit
 code (:mod:`lilmaps_cli.errors`), Ctrl-C into 130 and SIGTERM into 143 (both raise in the
-main thread, so temporary files are removed on the way out); :class:`OneLineErrorsGroup`
+main thread, so temporary files are removed on the way out; a request swallowed by a
+finaliser is raised again at the next safe point, :mod:`lilmaps_cli.signals`); :class:`OneLineErrorsGroup`
 does the same for typer/click's usage errors (exit 2, no usage box). Progress: a rich bar
 on a terminal, plain lines every 10 % (and at least every 30 s) otherwise.
 """
@@ -35,7 +36,9 @@ from rich.progress import (
 )
 from rich.text import Text
 
+from .. import signals
 from ..errors import LilmapsError
+from ..signals import Terminated
 
 try:  # typer >= 0.24 carries its own copy of click
     from typer._click import exceptions as _click_errors
@@ -52,15 +55,6 @@ def debug_enabled() -> bool:
     return os.environ.get("LILMAPS_DEBUG", "") not in ("", "0")
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (so every
-    ``except KeyboardInterrupt`` and ``finally`` cleans up the same way)."""
-
-
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise Terminated()
-
-
 def print_error(message: str) -> None:
     """The one ``error:`` line (file text escaped: ``[clip]`` prints as ``[clip]``)."""
     console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
@@ -72,9 +66,12 @@ def guarded(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        previous = None
+        previous: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
-            previous = signal.signal(signal.SIGTERM, _on_sigterm)
+            previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, signals.on_stop_signal)
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                # (a SIGINT ignored, as in a background job, stays ignored)
+                previous[signal.SIGINT] = signal.signal(signal.SIGINT, signals.on_stop_signal)
         try:
             return fn(*args, **kwargs)
         except LilmapsError as e:
@@ -89,8 +86,9 @@ def guarded(fn: F) -> F:
             console.print("[yellow]interrupted[/]")
             raise typer.Exit(130) from None
         finally:
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
+            signals.clear()
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
 
     return wrapper  # type: ignore[return-value]
 

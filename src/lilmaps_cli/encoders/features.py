@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import InputFormatError, LilmapsError
+from ..signals import raise_if_stopped
 from ..validate.features import STORED_DTYPES, VERSION
 
 if TYPE_CHECKING:
@@ -272,6 +273,7 @@ class FeaturesWriter:
         for k, v in self.attrs.items():
             f.attrs[k] = v
         f.close()
+        raise_if_stopped()
         os.replace(self.partial, self.path)
         return self.path
 
