@@ -59,3 +59,25 @@ def test_none_is_the_measurement_and_mixed_rows():
     torch.testing.assert_close(mixed, t([1.0, 0.0], [1 / 3, 2 / 3], [1.0, 0.0]))
     with pytest.raises(ValueError):
         update_targets("median", MEAS, PRED, SEEN)
+
+
+@pytest.mark.parametrize("rule", ["ema", "ema-printed", "mean", "none"])
+def test_unit_targets_are_the_normalised_update(rule):
+    """eq. (1)'s unit targets from the row sums (:func:`unit_update_targets`) equal the
+    update's targets normalised, for first and later observations, a prediction opposite to
+    the measurement and measurements that are not unit length."""
+    from lilmaps_cli.mapping.update import unit_update_targets
+
+    g = torch.Generator().manual_seed(0)
+    meas = torch.randn(40, 7, generator=g, dtype=torch.float64) * 3.0
+    pred = torch.randn(40, 7, generator=g, dtype=torch.float64)
+    pred[5] = -meas[5]  # cos -1
+    n_obs = torch.randint(1, 4, (40,), generator=g)
+    meas_sq = (meas * meas).sum(dim=1)
+    want = torch.nn.functional.normalize(update_targets(rule, meas, pred, n_obs), dim=1)
+    torch.testing.assert_close(unit_update_targets(rule, meas, pred, n_obs, meas_sq), want)
+    first = torch.ones(40, dtype=torch.int64)
+    torch.testing.assert_close(unit_update_targets(rule, meas, pred, first, meas_sq),
+                               torch.nn.functional.normalize(meas, dim=1))
+    torch.testing.assert_close(unit_update_targets(rule, meas, None, n_obs, meas_sq),
+                               torch.nn.functional.normalize(meas, dim=1))

@@ -16,8 +16,9 @@ from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
 from .decoders.common import set_trainable
+from .interp import scatter_weighted, weighted_rows
 from .mapfile import MapState
-from .update import update_targets
+from .update import unit_update_targets
 
 
 @dataclass
@@ -116,11 +117,9 @@ def sample_inputs(tables: FrameTables, corners: torch.Tensor, fvectors: torch.Te
     """The decoder's inputs for sample rows ``sl`` from frame-local parameters: the
     encodings (trilinear sums of the corner features over the levels) and the F rows (None
     without F vectors)."""
-    # index_select, not table[idx]: its backward (index_add) is deterministic on CPU,
-    # advanced indexing's (index_put with accumulate) is not
-    rows_b = tables.local[sl]
-    e = (corners.index_select(0, rows_b.reshape(-1)).view(*rows_b.shape, -1)
-         * tables.weights[sl][..., None]).sum(dim=1)
+    # a sparse product; its backward is index_add (deterministic on CPU), as is
+    # index_select's (advanced indexing's, index_put with accumulate, is not)
+    e = weighted_rows(corners, tables.local[sl], tables.weights[sl])
     f_b = None
     if fvectors is not None and tables.f_local is not None:
         f_b = fvectors.index_select(0, tables.f_local[sl])
@@ -134,10 +133,8 @@ def scatter_sample_grads(tables: FrameTables, sl: slice | torch.Tensor, ge: torc
     sample rows ``sl``'s encodings and ``gf`` (B, L) of their F rows carried back to the
     frame-local parameters they were gathered from, into ``corners_grad`` and ``f_grad``
     (overwritten, in place: the same buffers every iteration). The same operations, in the
-    same order, as autograd's backward of the gather (index_add: deterministic on CPU)."""
-    rows_b = tables.local[sl]
-    g = (ge[:, None, :] * tables.weights[sl][..., None]).reshape(-1, ge.shape[1])
-    corners_grad.zero_().index_add_(0, rows_b.reshape(-1), g)
+    same order, as autograd's backward of the interpolation (:mod:`.interp`)."""
+    scatter_weighted(ge, tables.local[sl], tables.weights[sl], corners_grad)
     if f_grad is not None and gf is not None and tables.f_local is not None:
         f_grad.zero_().index_add_(0, tables.f_local[sl], gf)
 
@@ -156,22 +153,24 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
 
 
 #: rows per chunk of :func:`unit_targets` (its temporaries stay in cache)
-_TARGET_CHUNK = 512
+_TARGET_CHUNK = 2048
 
 
 def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
                  pred: torch.Tensor | None, n_obs: torch.Tensor) -> torch.Tensor:
     """eq. (1)'s target of every sampled point, as unit rows (the loss is a cosine): the
     measurement update of its measured feature ``palette[pal_idx]`` and the map's
-    prediction ``pred`` (:func:`.update.update_targets`). Constant during the frame's
+    prediction ``pred`` (:func:`.update.unit_update_targets`). Constant during the frame's
     iterations, so computed once, chunk by chunk into one (S, D) array."""
     out = torch.empty((len(pal_idx), palette.shape[1]), dtype=torch.float32,
                       device=palette.device)
+    palette_sq = torch.linalg.vecdot(palette, palette)  # |meas|^2 once per palette entry
     for s in range(0, len(pal_idx), _TARGET_CHUNK):
         sl = slice(s, s + _TARGET_CHUNK)
-        t = update_targets(rule, palette.index_select(0, pal_idx[sl]),
-                           None if pred is None else pred[sl], n_obs[sl])
-        out[sl] = t / torch.linalg.vector_norm(t, dim=1, keepdim=True).clamp_min(1e-12)
+        idx = pal_idx[sl]
+        out[sl] = unit_update_targets(rule, palette.index_select(0, idx),
+                                      None if pred is None else pred[sl], n_obs[sl],
+                                      palette_sq.index_select(0, idx))
     return out
 
 

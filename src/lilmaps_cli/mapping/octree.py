@@ -24,6 +24,7 @@ import torch
 from ..config import OctreeConfig
 from ..errors import LilmapsError
 from ..keys import pack_keys, unpack_keys
+from .interp import weighted_rows
 
 # corner c of a voxel sits at voxel + CORNER_OFFSETS[c]; c = 4 * dx + 2 * dy + dz
 CORNER_OFFSETS = np.array([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], np.int64)
@@ -290,8 +291,7 @@ class SparseOctree:
         w = torch.from_numpy(weights.reshape(len(rows), -1)).to(self.device)
         if len(table) == 0:
             return torch.zeros((len(rows), self.feature_size), device=self.device)
-        picked = table.index_select(0, idx.reshape(-1)).view(*idx.shape, -1)
-        return (picked * w[..., None]).sum(dim=1)
+        return weighted_rows(table, idx, w)
 
     # -- bookkeeping -----------------------------------------------------------------------
     def voxels_per_level(self) -> list[int]:

@@ -15,6 +15,10 @@ prediction and every rule returns the measurement).
   alpha lies in [0, 2/3].
 - ``mean``: the running mean of eq. (2), ``(n - 1) / n * pred + meas / n``.
 - ``none``: the measurement itself (the paper's LiLMaps*).
+
+Every rule is ``a * pred_n + b * meas`` with one pair of numbers per point
+(:func:`update_coefficients`, ``pred_n`` the unit prediction), so eq. (1)'s unit targets come
+in two passes over the rows (:func:`unit_update_targets`) rather than one per operation.
 """
 
 from __future__ import annotations
@@ -25,17 +29,40 @@ import torch.nn.functional as F
 RULES = ("ema", "ema-printed", "mean", "none")
 
 
+def _alpha_from_cos(rule: str, cos: torch.Tensor) -> torch.Tensor:
+    if rule == "ema":  # alpha = d / (0.5 + d), d = 1 - cos
+        d = (1.0 - cos).clamp(min=0.0)
+        return d / (0.5 + d)
+    c = cos.clamp(min=0.0)  # "ema-printed": alpha = c / (0.5 + c), c = max(cos, 0)
+    return c / (0.5 + c)
+
+
 def ema_alpha(meas: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
     """alpha = d / (0.5 + d), d = 1 - cos(meas, pred); shape (N,)."""
-    d = 1.0 - F.cosine_similarity(meas, pred, dim=-1, eps=1e-8)
-    d = d.clamp(min=0.0)
-    return d / (0.5 + d)
+    return _alpha_from_cos("ema", F.cosine_similarity(meas, pred, dim=-1, eps=1e-8))
 
 
 def ema_printed_alpha(meas: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
     """alpha = c / (0.5 + c), c = max(cos(meas, pred), 0); shape (N,)."""
-    c = F.cosine_similarity(meas, pred, dim=-1, eps=1e-8).clamp(min=0.0)
-    return c / (0.5 + c)
+    return _alpha_from_cos("ema-printed", F.cosine_similarity(meas, pred, dim=-1, eps=1e-8))
+
+
+def _check(rule: str) -> None:
+    if rule not in RULES:
+        raise ValueError(f"unknown update rule {rule!r} ({', '.join(RULES)})")
+
+
+def update_coefficients(rule: str, cos: torch.Tensor, n_obs: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(a, b)`` (N,) each: the target of a point is ``a * pred_n + b * meas``, given
+    ``cos`` = cos(meas, pred) and the observation numbers ``n_obs`` (``n == 1``: no map
+    prediction yet, so ``a = 0, b = 1``). ``rule`` is not ``none``."""
+    first = n_obs <= 1
+    if rule == "mean":
+        n = n_obs.to(cos.dtype).clamp(min=1.0)
+        return (n - 1.0) / n, 1.0 / n
+    alpha = torch.where(first, torch.zeros_like(cos), _alpha_from_cos(rule, cos))
+    return alpha, 1.0 - alpha
 
 
 def update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None,
@@ -43,15 +70,30 @@ def update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None,
     """Targets (N, D) for measurements ``meas`` (N, D), predictions ``pred`` (N, D) (may be
     None for ``none`` or when no point has been observed before) and observation numbers
     ``n_obs`` (N,) >= 1 counting this observation."""
-    if rule not in RULES:
-        raise ValueError(f"unknown update rule {rule!r} ({', '.join(RULES)})")
+    _check(rule)
     if rule == "none" or pred is None:
         return meas
-    pred = F.normalize(pred, dim=-1, eps=1e-12)
-    first = n_obs <= 1
-    if rule == "mean":
-        n = n_obs.to(meas.dtype).clamp(min=1.0)[:, None]
-        return (n - 1.0) / n * pred + meas / n
-    alpha = ema_alpha(meas, pred) if rule == "ema" else ema_printed_alpha(meas, pred)
-    alpha = torch.where(first, torch.zeros_like(alpha), alpha)[:, None]
-    return alpha * pred + (1.0 - alpha) * meas
+    cos = F.cosine_similarity(meas, pred, dim=-1, eps=1e-8)
+    a, b = update_coefficients(rule, cos, n_obs)
+    return a[:, None] * F.normalize(pred, dim=-1, eps=1e-12) + b[:, None] * meas
+
+
+def unit_update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None,
+                        n_obs: torch.Tensor, meas_sq: torch.Tensor) -> torch.Tensor:
+    """``update_targets(...)`` scaled to unit rows (eq. (1)'s loss is a cosine), from the
+    row sums ``meas . pred``, ``|pred|^2`` and the given ``meas_sq`` = ``|meas|^2`` (N,):
+    the target's norm follows from ``|a pred_n + b meas|^2 = a^2 + b^2 |meas|^2 + 2 a b
+    meas . pred_n``, so the rows are read twice and written once."""
+    _check(rule)
+    m_norm = meas_sq.clamp_min(0.0).sqrt()
+    if rule == "none" or pred is None:
+        return meas / m_norm.clamp_min(1e-12)[:, None]
+    dot = torch.linalg.vecdot(meas, pred)
+    p_norm = torch.linalg.vector_norm(pred, dim=1)
+    # cos as F.cosine_similarity has it (eps 1e-8 on each norm), pred_n as F.normalize
+    cos = dot / (m_norm.clamp_min(1e-8) * p_norm.clamp_min(1e-8))
+    a, b = update_coefficients(rule, cos, n_obs)
+    a = a / p_norm.clamp_min(1e-12)  # a * pred_n = (a / |pred|) * pred
+    t_sq = (a * p_norm) ** 2 + b * b * meas_sq + 2.0 * a * b * dot
+    inv = 1.0 / t_sq.clamp_min(0.0).sqrt().clamp_min(1e-12)
+    return torch.addcmul(meas * (b * inv)[:, None], pred, (a * inv)[:, None])

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from .adaptive import AdaptiveMemory
+from .interp import weighted_rows_value
 from .octree import SparseOctree
 
 #: points per frame that set the new corners (every k-th of those touching one): the cost
@@ -99,8 +100,7 @@ def init_new_corners(tree: SparseOctree, points: np.ndarray, vidx: np.ndarray,
     weights = [torch.from_numpy(lv.trilinear_weights(points)).to(dev) for lv in tree.levels]
 
     def encode(li: int, table: torch.Tensor, idx: torch.Tensor, c: slice) -> torch.Tensor:
-        return (table.index_select(0, idx[c].reshape(-1)).view(-1, 8, m)
-                * weights[li][c][..., None]).sum(dim=1)
+        return weighted_rows_value(table, idx[c], weights[li][c])
 
     # the new corners are still zero: this is what the old corners give
     residual = targets.to(dev, torch.float32).clone()
