@@ -58,12 +58,12 @@ def test_demo_writes_everything(demo: dict[str, Any]) -> None:
                   "Expected results", "demo finished in"):
         assert title in demo["output"]
     rows = demo["rows"]
-    for label in ("LiLMaps*_GT", "LiLMaps_GT", "LiLMaps^mean_GT", "LiLMaps*_SEM",
-                  "LiLMaps_SEM", "LiLMaps^mean_SEM", "LiLMaps*_ENC", "LiLMaps_ENC",
-                  "LiLMaps^mean_ENC", "Fusion3D_GT", "Fusion3D_SEM", "Fusion3D_ENC",
+    for label in ("LiLMaps*_GT", "LiLMaps_GT", "LiLMaps*_SEM", "LiLMaps_SEM",
+                  "LiLMaps*_ENC", "LiLMaps_ENC", "Fusion3D_GT", "Fusion3D_SEM", "Fusion3D_ENC",
                   "VLMaps2D_GT", "VLMaps2D_SEM", "VLMaps2D_ENC", "LiLMaps^simple_Adaptive",
                   "LiLMaps^simple_Pretrained", "LiLMaps^simple_Pretrained[nuscenes16]"):
         assert label in rows, label
+    assert not [r for r in rows if "^mean" in r]  # eq. (2)'s rows only with --full
     tau = list(csv.DictReader((ablation / "tau_sweep.csv").open()))
     assert [float(r["tau"]) for r in tau] == [0.01, 0.02, 0.05]
     gt_counts = [int(r["GT features"]) for r in tau]

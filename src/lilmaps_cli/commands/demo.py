@@ -41,6 +41,9 @@ class DemoSize:
     taus: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1)
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")
     sweep_counts_only: bool = True
+    # the measurement updates mapped: the paper's Table 1 rows (none: LiLMaps*, ema:
+    # LiLMaps); the running mean of eq. (2) (LiLMaps^mean) only at the paper's settings
+    updates: tuple[str, ...] = ("none", "ema")
 
 
 #: the default demo (sizes measured on the 2-core development machine, see README)
@@ -54,7 +57,8 @@ QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
 #: sweep's off-default cells only count features, which gives exactly the counts of full
 #: iterations (see GridOptions.sweep_counts_only)
 FULL = DemoSize(name="full", frames=None, width=640, height=480, density=2500.0,
-                map_iters=None, decoder_iters=None, pixel_stride=None)
+                map_iters=None, decoder_iters=None, pixel_stride=None,
+                updates=("none", "ema", "mean"))
 
 QUERY_TEXT = "a sofa"
 
@@ -69,7 +73,8 @@ def demo_grid_options(size: DemoSize, *, device: str = "auto", seed: int = 0) ->
     return GridOptions(taus=size.taus, map_iters=size.map_iters,
                        decoder_iters=size.decoder_iters, device=device, seed=seed,
                        sweep_counts_only=size.sweep_counts_only,
-                       other_vocabularies=size.other_vocabularies, base=base)
+                       other_vocabularies=size.other_vocabularies, updates=size.updates,
+                       base=base)
 
 
 def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
