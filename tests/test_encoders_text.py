@@ -59,6 +59,8 @@ def test_minilm_applies_the_prompt(minilm) -> None:
     assert prompted.prompt == "a photo of a {} in a house"
     a = prompted.encode(["chair"])[0]
     b = minilm.encode(["a photo of a chair in a house"])[0]
+    assert isinstance(prompted, type(minilm)) and prompted is not minilm
+    assert prompted._model is minilm._model  # the model is loaded once per process
     np.testing.assert_allclose(a, b, atol=1e-5)
     assert float(a @ minilm.encode(["chair"])[0]) < 0.999  # the prompt changed the input
 
