@@ -91,4 +91,4 @@ class MiniLM:
             return np.zeros((0, self.dim), np.float32)
         rows = torch.empty((len(order), self.dim))
         rows[torch.tensor(order)] = torch.cat(out)
-        return rows.numpy().astype(np.float32)
+        return rows.numpy()

@@ -152,7 +152,7 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
                    None if f_b is None else f_b.to(torch.bfloat16)).float()
 
 
-#: rows per chunk of :func:`unit_targets` (its temporaries stay in cache)
+#: rows per chunk of :func:`unit_targets` (the fastest of 512 / 2048 / 16384 on one core)
 _TARGET_CHUNK = 2048
 
 

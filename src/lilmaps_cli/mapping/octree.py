@@ -289,9 +289,7 @@ class SparseOctree:
         flat = np.where(rows >= 0, rows + offsets[:-1][None, :, None], 0).reshape(len(rows), -1)
         idx = torch.from_numpy(flat).to(self.device)
         w = torch.from_numpy(weights.reshape(len(rows), -1)).to(self.device)
-        if len(table) == 0:
-            return torch.zeros((len(rows), self.feature_size), device=self.device)
-        return weighted_rows(table, idx, w)
+        return weighted_rows(table, idx, w)  # zeros for an empty map
 
     # -- bookkeeping -----------------------------------------------------------------------
     def voxels_per_level(self) -> list[int]:

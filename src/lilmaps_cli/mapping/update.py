@@ -57,11 +57,10 @@ def update_coefficients(rule: str, cos: torch.Tensor, n_obs: torch.Tensor
     """``(a, b)`` (N,) each: the target of a point is ``a * pred_n + b * meas``, given
     ``cos`` = cos(meas, pred) and the observation numbers ``n_obs`` (``n == 1``: no map
     prediction yet, so ``a = 0, b = 1``). ``rule`` is not ``none``."""
-    first = n_obs <= 1
     if rule == "mean":
         n = n_obs.to(cos.dtype).clamp(min=1.0)
         return (n - 1.0) / n, 1.0 / n
-    alpha = torch.where(first, torch.zeros_like(cos), _alpha_from_cos(rule, cos))
+    alpha = torch.where(n_obs <= 1, torch.zeros_like(cos), _alpha_from_cos(rule, cos))
     return alpha, 1.0 - alpha
 
 
@@ -93,7 +92,7 @@ def unit_update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None
     # cos as F.cosine_similarity has it (eps 1e-8 on each norm), pred_n as F.normalize
     cos = dot / (m_norm.clamp_min(1e-8) * p_norm.clamp_min(1e-8))
     a, b = update_coefficients(rule, cos, n_obs)
-    a = a / p_norm.clamp_min(1e-12)  # a * pred_n = (a / |pred|) * pred
-    t_sq = (a * p_norm) ** 2 + b * b * meas_sq + 2.0 * a * b * dot
+    a_pred = a / p_norm.clamp_min(1e-12)  # a * pred_n = a_pred * pred
+    t_sq = (a_pred * p_norm) ** 2 + b * b * meas_sq + 2.0 * a_pred * b * dot
     inv = 1.0 / t_sq.clamp_min(0.0).sqrt().clamp_min(1e-12)
-    return torch.addcmul(meas * (b * inv)[:, None], pred, (a * inv)[:, None])
+    return torch.addcmul(meas * (b * inv)[:, None], pred, (a_pred * inv)[:, None])
