@@ -18,7 +18,7 @@ from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.evaluation import runs
 from lilmaps_cli.evaluation.ablation import run_grid
 from lilmaps_cli.evaluation.executors import SequentialExecutor
-from lilmaps_cli.evaluation.grid import GridOptions, RowRef, build_grid
+from lilmaps_cli.evaluation.grid import GridOptions, RowRef, build_grid, run_rank
 from lilmaps_cli.evaluation.plots import f1_per_class_plot, tau_sweep_plot
 from lilmaps_cli.evaluation.results import results_csv
 from lilmaps_cli.evaluation.runs import CellResult, CellSpec, cell_id
@@ -98,10 +98,24 @@ def test_grid_rows_and_cells(scene: Path) -> None:
     assert {cid for cid, c in grid.cells.items() if "features" in c.requires} == enc_cells
     assert {c.requires["features"] for cid, c in grid.cells.items() if cid in enc_cells} == {
         enc_row.cell_id}
-    stages = grid.stages()
-    assert len(stages) == 2 and set(stages[1]) == {by_label[
+    assert {cid for cid, c in grid.cells.items() if c.requires} == {by_label[
         "LiLMaps^simple_Pretrained[scannet20]"], by_label["LiLMaps^simple_Pretrained[nuscenes16]"],
         *enc_cells}
+    # hand-out order: prerequisites, the ENC cells that run Algorithm 1, the other cells
+    # that optimise a map, then the baselines (and the tau sweep's counting cells)
+    order = grid.schedule()
+    assert sorted(order) == sorted(grid.cells)
+    ranks = [run_rank(grid.cells[cid]) for cid in order]
+    assert ranks == sorted(ranks) and ranks.count(0) == 3
+    lil_enc = {cid for cid in enc_cells if grid.cells[cid].method == "lilmaps"}
+    assert set(order[3:3 + len(lil_enc)]) == lil_enc and ranks.count(1) == len(lil_enc)
+    assert run_rank(grid.cells[by_label["LiLMaps^simple_Adaptive"]]) == 2
+    assert run_rank(grid.cells[by_label["Fusion3D_ENC"]]) == 3
+    counting = build_grid([scene], GridOptions(sweep_counts_only=True))
+    swept = {r.cell_id for r in counting.rows if r.table == "tau" and r.tau != 0.02}
+    assert len(swept) == 8 and {run_rank(counting.cells[c]) for c in swept} == {3}
+    assert set(counting.schedule()[-len(swept):]) <= {
+        cid for cid, c in counting.cells.items() if run_rank(c) == 3}
     # configs carry the row's settings
     spec = grid.cells[by_label["LiLMaps*_SEM"]]
     assert spec.config["update"] == "none" and spec.config["inputs"]["variant"] == "sem"
@@ -276,7 +290,7 @@ def test_failed_cells_are_reported_and_retried(scene: Path, tmp_path: Path,
     out = tmp_path / "out"
     res = run_grid(grid, out, SequentialExecutor())
     assert res.failed == {vocab_id: "x.h5: no decoder today",
-                          dependant: f"required cell {vocab_id} did not finish"}
+                          dependant: f"required job {vocab_id} did not finish"}
     assert dependant not in calls and not (out / "cells" / f"{vocab_id}.json").exists()
     monkeypatch.setattr(runs, "run_cell", lambda cell, workdir, **kw: (
         calls.append(cell_id(cell)), fake_result(cell, workdir))[1])

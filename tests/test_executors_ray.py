@@ -15,6 +15,7 @@ import pytest
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
 from lilmaps_cli.errors import DependencyError, LilmapsError
 from lilmaps_cli.evaluation.executors import (
+    Dependencies,
     JobEvents,
     ProcessExecutor,
     RayExecutor,
@@ -36,7 +37,8 @@ def toy_job(payload: Mapping[str, Any], on_progress: Any) -> dict[str, Any]:
     return {"seed": payload["seed"], "total": total}
 
 
-def collect(executor: Any, jobs: list[tuple[str, Any]]) -> tuple[dict, dict, dict, list]:
+def collect(executor: Any, jobs: list[tuple[str, Any]],
+            after: Mapping[str, list[str]] | None = None) -> tuple[dict, dict, dict, list]:
     done: dict[str, Any] = {}
     errors: dict[str, str] = {}
     progress: dict[str, list[int]] = {}
@@ -44,7 +46,7 @@ def collect(executor: Any, jobs: list[tuple[str, Any]]) -> tuple[dict, dict, dic
     executor.run(toy_job, jobs, JobEvents(
         on_start=started.append,
         on_progress=lambda k, d, t, s: progress.setdefault(k, []).append(d),
-        on_done=done.__setitem__, on_error=errors.__setitem__))
+        on_done=done.__setitem__, on_error=errors.__setitem__), after=after)
     return done, errors, progress, started
 
 
@@ -73,6 +75,55 @@ def test_sequential_and_process_executors_agree() -> None:
     assert sorted(par_started) == sorted(seq_started)
 
 
+# job -> the jobs it waits for: "late" waits for job0 and job1, "doomed" for the failing
+# job, "doomed2" for "doomed" (a failure takes every job waiting for it down, transitively)
+DAG_JOBS = [("late", {"seed": 5}), ("doomed2", {"seed": 7}), ("doomed", {"seed": 6}), *JOBS]
+AFTER = {"late": ["job0", "job1"], "doomed": ["bad"], "doomed2": ["doomed"]}
+
+
+def test_dependencies_hand_out_in_order_once_ready() -> None:
+    deps = Dependencies(DAG_JOBS, AFTER)
+    events = JobEvents(on_error=lambda k, m: errors.__setitem__(k, m))
+    errors: dict[str, str] = {}
+    assert deps.take() == ("job0", {"seed": 0})  # "late" and the doomed ones wait
+    assert deps.take() == ("job1", {"seed": 1})
+    deps.succeeded("job0")
+    assert deps.take()[0] == "job2"
+    deps.succeeded("job1")
+    assert deps.take()[0] == "late"  # ready now: before the later jobs of the order
+    assert deps.take()[0] == "job3" and deps.take()[0] == "bad" and deps.take() is None
+    deps.failed("bad", events)
+    assert errors == {"doomed": "required job bad did not finish",
+                      "doomed2": "required job doomed did not finish"}
+    assert len(deps) == 0 and deps.take() is None
+
+
+def test_dependencies_reject_unknown_jobs_and_report_cycles() -> None:
+    with pytest.raises(ValueError, match="not in this run: ghost"):
+        Dependencies(JOBS, {"job0": ["ghost"]})
+    with pytest.raises(ValueError, match="unique"):
+        Dependencies([("a", {}), ("a", {})])
+    errors: dict[str, str] = {}
+    deps = Dependencies([("a", {}), ("b", {}), ("c", {})], {"a": ["b"], "b": ["a"]})
+    assert deps.take() == ("c", {}) and deps.take() is None
+    deps.stuck(JobEvents(on_error=errors.__setitem__))
+    assert set(errors) == {"a", "b"} and "waits for b" in errors["a"] and len(deps) == 0
+
+
+@pytest.mark.parametrize("make", [SequentialExecutor, lambda: ProcessExecutor(2)],
+                         ids=["sequential", "processes"])
+def test_executors_respect_dependencies(make: Any) -> None:
+    done, errors, _, started = collect(make(), DAG_JOBS, AFTER)
+    assert set(done) == {"job0", "job1", "job2", "job3", "late"}
+    assert done["late"] == toy_job({"seed": 5}, None)
+    assert errors == {"bad": "field 'fail': asked to fail",
+                      "doomed": "required job bad did not finish",
+                      "doomed2": "required job doomed did not finish"}
+    assert "doomed" not in started and "doomed2" not in started
+    # a job starts only after the jobs it waits for (their results arrived first)
+    assert started.index("late") > max(started.index("job0"), started.index("job1"))
+
+
 def test_make_executor_choices() -> None:
     assert isinstance(make_executor("local"), SequentialExecutor)
     assert isinstance(make_executor("local", jobs=3), ProcessExecutor)
@@ -94,6 +145,10 @@ def test_ray_executor_matches_local(ray_local: Any) -> None:
     assert ray_done == seq
     assert ray_err == {"bad": "field 'fail': asked to fail"}
     assert ray_prog == {} and sorted(started) == sorted(k for k, _ in JOBS)
+    dag_seq, dag_seq_err, _, _ = collect(SequentialExecutor(), DAG_JOBS, AFTER)
+    dag_done, dag_err, _, dag_started = collect(RayExecutor(num_cpus=1), DAG_JOBS, AFTER)
+    assert dag_done == dag_seq and dag_err == dag_seq_err
+    assert dag_started.index("late") > max(dag_started.index("job0"), dag_started.index("job1"))
     assert ray_local.is_initialized()  # an instance it did not start is left running
 
 

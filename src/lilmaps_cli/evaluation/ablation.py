@@ -1,6 +1,6 @@
 """Running the ablation grid (:mod:`.grid`): every cell not yet in the results store
-(:mod:`.result_store`), stage by stage (a cell runs after the cells it requires), on any
-executor (:mod:`.executors`); each result is stored as it arrives, so an interrupted run
+(:mod:`.result_store`), in one executor run (:mod:`.executors`: a cell starts once the
+cells it requires are done, the longest first, :meth:`.grid.Grid.schedule`); each result is stored as it arrives, so an interrupted run
 resumes. The caller follows the run through :class:`~.executors.JobEvents` (``on_done``
 receives the cell's :class:`~.runs.CellResult`).
 """
@@ -55,16 +55,10 @@ def run_grid(grid: Grid, outdir: str | Path, executor: Executor, *,
 
     job_events = JobEvents(on_start=events.on_start, on_progress=events.on_progress,
                            on_done=done, on_error=error)
-    for stage in grid.stages():
-        todo: list[tuple[str, Any]] = []
-        for cid in stage:
-            if cid in outcome.results:
-                continue
-            missing = [d for d in grid.cells[cid].requires.values() if d not in outcome.results]
-            if missing:
-                error(cid, f"required cell {missing[0]} did not finish")
-                continue
-            todo.append((cid, {"cell": grid.cells[cid].to_dict(), "workdir": str(outdir),
-                               "threads": nthreads}))
-        executor.run(job, todo, job_events)
+    todo = [(cid, {"cell": grid.cells[cid].to_dict(), "workdir": str(outdir),
+                   "threads": nthreads})
+            for cid in grid.schedule() if cid not in outcome.results]
+    after = {cid: [d for d in grid.cells[cid].requires.values() if d not in outcome.results]
+             for cid, _ in todo}
+    executor.run(job, todo, job_events, after=after)
     return outcome

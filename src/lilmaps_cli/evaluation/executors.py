@@ -7,6 +7,11 @@ as the job reports (local and process executors; Ray tasks report only start and
 and either ``on_done(key, result)`` or ``on_error(key, message)``. A failing job never
 stops the others; the caller decides what a failure means.
 
+Jobs are handed out in the order given (the caller's priority: the longest first packs
+workers best), each once the jobs it waits for (``after``: key -> keys of the same run)
+have succeeded; a job whose prerequisite failed is an error itself and never runs. So one
+run covers a whole dependency graph: no stage waits for the slowest job of the one before.
+
 - ``SequentialExecutor``: one job after the other in this process (the default).
 - ``ProcessExecutor``: ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
   method (safe with torch and threads); progress travels back through a queue handed to the
@@ -63,9 +68,64 @@ class JobEvents:
 class Executor(Protocol):
     name: str
 
-    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
-        """Run ``fn(payload, on_progress)`` for every ``(key, payload)``; report via events."""
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents,
+            after: Mapping[str, Sequence[str]] | None = None) -> None:
+        """Run ``fn(payload, on_progress)`` for every ``(key, payload)``, each after the
+        jobs ``after[key]``; report via events."""
         ...
+
+
+class Dependencies:
+    """Which job may start next: the first, in the given order, whose prerequisites
+    (``after``) have all succeeded. A failed job takes the jobs waiting for it down with
+    it (transitively), each with a one-line message naming the prerequisite."""
+
+    def __init__(self, jobs: Sequence[tuple[str, Any]],
+                 after: Mapping[str, Sequence[str]] | None = None) -> None:
+        self._payload = dict(jobs)
+        if len(self._payload) != len(jobs):
+            raise ValueError("job keys must be unique")
+        after = after or {}
+        self._waiting = {k: set(after.get(k, ())) for k, _ in jobs}
+        unknown = sorted(set().union(*self._waiting.values()) - set(self._payload))
+        if unknown or set(after) - set(self._payload):
+            raise ValueError(f"after names jobs that are not in this run: "
+                             f"{', '.join(unknown or sorted(set(after) - set(self._payload)))}")
+        self._queue = [k for k, _ in jobs]  # not handed out yet, in priority order
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def take(self) -> tuple[str, Any] | None:
+        """The next job that may start (removed from the queue), or None."""
+        for i, key in enumerate(self._queue):
+            if not self._waiting[key]:
+                del self._queue[i]
+                return key, self._payload[key]
+        return None
+
+    def succeeded(self, key: str) -> None:
+        for waits in self._waiting.values():
+            waits.discard(key)
+
+    def failed(self, key: str, events: JobEvents) -> None:
+        """``key`` failed: report every job that waits for it, directly or not, as an
+        error, and drop them."""
+        down = [key]
+        while down:
+            bad = down.pop()
+            for k in [k for k in self._queue if bad in self._waiting[k]]:
+                self._queue.remove(k)
+                events.error(k, f"required job {bad} did not finish")
+                down.append(k)
+
+    def stuck(self, events: JobEvents) -> None:
+        """Nothing runs and nothing may start: the jobs left wait for each other (a cycle);
+        each is an error."""
+        for k in self._queue:
+            events.error(k, f"job {k} waits for {', '.join(sorted(self._waiting[k]))}, "
+                            "which wait for it in turn")
+        self._queue.clear()
 
 
 def _error_text(exc: BaseException) -> str:
@@ -82,8 +142,11 @@ class SequentialExecutor:
     def __init__(self, debug: bool = False) -> None:
         self.debug = debug
 
-    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
-        for key, payload in jobs:
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents,
+            after: Mapping[str, Sequence[str]] | None = None) -> None:
+        deps = Dependencies(jobs, after)
+        while (job := deps.take()) is not None:
+            key, payload = job
             events.start(key)
 
             def on_progress(done: int, total: int, stats: Mapping[str, float],
@@ -98,8 +161,11 @@ class SequentialExecutor:
                 if self.debug:
                     traceback.print_exc()
                 events.error(key, _error_text(exc))
+                deps.failed(key, events)
                 continue
+            deps.succeeded(key)
             events.done(key, result)
+        deps.stuck(events)
 
 
 # -- local processes ----------------------------------------------------------------------
@@ -145,18 +211,27 @@ class ProcessExecutor:
             raise LilmapsError(f"--jobs must be at least 1 (got {jobs})", field="jobs")
         self.jobs = int(jobs)
 
-    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents,
+            after: Mapping[str, Sequence[str]] | None = None) -> None:
         if not jobs:
             return
+        deps = Dependencies(jobs, after)
+        workers = min(self.jobs, len(jobs))
         ctx = multiprocessing.get_context("spawn")
         q = ctx.Queue()
         pending: dict[Future[Any], str] = {}
-        with ProcessPoolExecutor(max_workers=min(self.jobs, len(jobs)), mp_context=ctx,
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                  initializer=_init_worker, initargs=(q,)) as pool:
-            for key, payload in jobs:
-                pending[pool.submit(_pool_call, fn, key, payload)] = key
+
+            def hand_out() -> None:
+                # one job per free worker, so the next one is picked when a worker frees
+                # up: a job that became ready meanwhile goes before later ones in the order
+                while len(pending) < workers and (job := deps.take()) is not None:
+                    pending[pool.submit(_pool_call, fn, job[0], job[1])] = job[0]
+
             ended: set[str] = set()
             try:
+                hand_out()
                 while pending:
                     self._drain(q, events, ended)
                     finished, _ = wait(list(pending), timeout=0.2, return_when=FIRST_COMPLETED)
@@ -168,8 +243,12 @@ class ProcessExecutor:
                         if exc is not None:
                             events.error(key, exc.args[0] if isinstance(exc, RuntimeError)
                                          and exc.args else _error_text(exc))
+                            deps.failed(key, events)
                         else:
+                            deps.succeeded(key)
                             events.done(key, fut.result())
+                    hand_out()
+                deps.stuck(events)
             except BaseException:
                 for fut in pending:
                     fut.cancel()
@@ -247,9 +326,11 @@ class RayExecutor:
         self.num_gpus = float(num_gpus)
         self._ray = _import_ray()
 
-    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents) -> None:
+    def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents,
+            after: Mapping[str, Sequence[str]] | None = None) -> None:
         if not jobs:
             return
+        deps = Dependencies(jobs, after)
         ray = self._ray
         started_here = False
         if not ray.is_initialized():
@@ -262,14 +343,17 @@ class RayExecutor:
         try:
             task = ray.remote(num_cpus=self.num_cpus, num_gpus=self.num_gpus)(_ray_call)
             refs: dict[Any, str] = {}
-            for key, payload in jobs:
-                refs[task.remote(fn, payload)] = key
-                events.start(key)
-            remaining = list(refs)
-            while remaining:
-                ready, remaining = ray.wait(remaining, num_returns=1, timeout=1.0)
+
+            def hand_out() -> None:  # every ready job: Ray's scheduler places them
+                while (job := deps.take()) is not None:
+                    refs[task.remote(fn, job[1])] = job[0]
+                    events.start(job[0])
+
+            hand_out()
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
                 for ref in ready:
-                    key = refs[ref]
+                    key = refs.pop(ref)
                     try:
                         result = ray.get(ref)
                     except Exception as exc:  # noqa: BLE001 - report and go on
@@ -277,8 +361,12 @@ class RayExecutor:
                         msg = (cause.args[0] if isinstance(cause, RuntimeError) and cause.args
                                else _error_text(cause))
                         events.error(key, str(msg).strip().splitlines()[0])
+                        deps.failed(key, events)
                         continue
+                    deps.succeeded(key)
                     events.done(key, result)
+                hand_out()
+            deps.stuck(events)
         finally:
             if started_here:
                 ray.shutdown()
@@ -310,5 +398,5 @@ def threads_per_job(executor: Executor, cpu_count: int | None = None) -> int:
     return cpus
 
 
-__all__ = ["Executor", "JobEvents", "ProcessExecutor", "RayExecutor", "SequentialExecutor",
+__all__ = ["Dependencies", "Executor", "JobEvents", "ProcessExecutor", "RayExecutor", "SequentialExecutor",
            "make_executor", "threads_per_job"]

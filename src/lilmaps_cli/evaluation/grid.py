@@ -69,6 +69,21 @@ DEFAULT_TAUS = (0.005, 0.01, 0.02, 0.05, 0.1)
 PREREQUISITES = ("vocab-decoder", "encode")
 
 
+def run_rank(spec: CellSpec) -> int:
+    """Where a cell goes in the hand-out order, by what it costs (measured on the demo's
+    cells, see README): 0 a prerequisite (seconds; other cells wait for it); 1 a LiLMaps
+    cell on encoder features that runs Algorithm 1 (it replays hundreds of known features
+    every step: about twice any other cell); 2 any other LiLMaps cell that optimises the
+    map; 3 the rest (the explicit baselines and the tau sweep's counting cells: seconds)."""
+    if spec.method in PREREQUISITES:
+        return 0
+    cfg = spec.config
+    if spec.method != "lilmaps" or not cfg.get("map_iters", 1):
+        return 3
+    variant = (cfg.get("inputs") or {}).get("variant")
+    return 1 if variant == "encoder" and cfg.get("decoder_iters", 1) else 2
+
+
 @dataclass
 class GridOptions:
     """What the ablation runs. ``None`` iteration/frame counts keep ``base``'s values."""
@@ -178,13 +193,11 @@ class Grid:
     notes: list[str] = field(default_factory=list)
     n_classes: dict[str, int] = field(default_factory=dict)  # scene -> GT classes present
 
-    def stages(self) -> list[list[str]]:
-        """Cell ids in dependency order: cells needing no other cell, then the rest."""
-        first = [cid for cid, c in self.cells.items() if not c.requires]
-        second = [cid for cid, c in self.cells.items() if c.requires]
-        # prerequisites first inside the first stage, so dependants can start sooner
-        first.sort(key=lambda cid: self.cells[cid].method not in PREREQUISITES)
-        return [s for s in (first, second) if s]
+    def schedule(self) -> list[str]:
+        """Cell ids in the order to hand them out (:func:`run_rank`, the grid's order within
+        a rank): the prerequisites first, since other cells wait for them, then the longest
+        cells, so that the short ones fill the workers' gaps at the end."""
+        return sorted(self.cells, key=lambda cid: run_rank(self.cells[cid]))
 
     def rows_of(self, table: str) -> list[RowRef]:
         return [r for r in self.rows if r.table == table]
