@@ -374,6 +374,57 @@ def test_eq1_step_without_autograd_gives_autograds_gradients(rows):
     assert corners_grad.abs().sum() > 0 and f_grad.abs().sum() > 0
 
 
+@pytest.mark.parametrize("rows", [slice(3, 43), torch.arange(50, 90) % 60])
+def test_eq1_step_of_the_simple_decoder_gives_autograds_gradients(rows):
+    """The simple decoder's written-out eq. (1) step (``frozen_cosine_grads``, no F, and
+    :func:`~lilmaps_cli.mapping.frame.scatter_sample_grads` into a stale buffer): the loss
+    and the corner gradients of autograd's backward through the interpolation, the MLP and
+    ``cosine_similarity`` (float64: equal to rounding), and its bfloat16 copy close to it."""
+    from lilmaps_cli.mapping.decoders.simple import SimpleDecoder
+    from lilmaps_cli.mapping.frame import (
+        FrameTables,
+        bf16_copy,
+        sample_inputs,
+        scatter_sample_grads,
+    )
+
+    g = torch.Generator().manual_seed(5)
+    dec = SimpleDecoder(12, 10, 24).to(torch.float64)
+    for p in dec.parameters():
+        p.data.normal_(0.0, 0.5, generator=g)
+        p.requires_grad_(False)
+    n_corners, n_levels, batch = 40, 3, 40
+    local = torch.randint(0, n_corners, (60, n_levels * 8), generator=g)
+    weights = torch.rand(60, n_levels * 8, generator=g, dtype=torch.float64)
+    weights[::7, :8] = 0.0  # points without a voxel on a level
+    tables = FrameTables(torch.randn(n_corners, 12, generator=g, dtype=torch.float64), [],
+                         local, weights, None, np.zeros(0, np.int64), None)
+    unit = torch.nn.functional.normalize(
+        torch.randn(60, 24, generator=g, dtype=torch.float64), dim=1)
+    corners = tables.corners.clone().requires_grad_(True)
+    e, _ = sample_inputs(tables, corners, None, rows)
+    ref = torch.nn.functional.cosine_similarity(dec(e), unit[rows], dim=1).sum()
+    (-ref / batch).backward()
+
+    scale = -(torch.ones((), dtype=torch.float64) / batch)
+    grad = torch.full_like(corners, 7.0)  # stale: overwritten
+    with torch.no_grad():
+        e, f_b = sample_inputs(tables, corners, None, rows)
+        assert f_b is None
+        cos_sum, ge, gf = dec.frozen_cosine_grads(e, None, unit[rows])
+        assert gf is None and ge.dtype == torch.float64
+        scatter_sample_grads(tables, rows, ge.mul_(scale), None, grad, None)
+    torch.testing.assert_close(cos_sum, ref.detach())
+    torch.testing.assert_close(grad, corners.grad)
+    assert grad.abs().sum() > 0
+    dec32 = dec.to(torch.float32)
+    e32 = e.float()
+    cos_bf, ge_bf, _ = bf16_copy(dec32).frozen_cosine_grads(e32, None, unit[rows].float())
+    cos_32, ge_32, _ = dec32.frozen_cosine_grads(e32, None, unit[rows].float())
+    assert ge_bf.dtype == torch.float32 and abs(float(cos_bf - cos_32)) < 0.05 * len(e32)
+    torch.testing.assert_close(ge_bf, ge_32, atol=0.05, rtol=0.05)
+
+
 @pytest.mark.parametrize("perm", [[2, 0, 3, 1], [3, 1, 0, 2], [0, 1, 2, 3], [1, 2, 0, 3]])
 def test_f_regulariser_is_cosine_loss_with_its_gradient(perm):
     """Algorithm 1's loss_F written out: value and gradient for the new F (the last row)

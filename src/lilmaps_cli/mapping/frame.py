@@ -268,12 +268,14 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     bs = min(cfg.batch_size, n_sample)
     unit = unit_targets(cfg.update, palette, pal_idx, pred, n_obs) if iters else None
     del pred
-    # a decoder may compute the cosines and their gradients itself (the full decoder):
-    # then the step needs no autograd, and the gradients land in the same two buffers
-    # every iteration (autograd would allocate and zero a table-sized gradient each time)
-    fused = getattr(frame_decoder, "frozen_cosine_grads", None) if fv is not None else None
-    if fused is not None and fv is not None:
-        corners.grad, fv.grad = torch.zeros_like(corners), torch.zeros_like(fv)
+    # a decoder may compute the cosines and their gradients itself (both built-in ones):
+    # then the step needs no autograd, and the gradients land in the same buffers every
+    # iteration (autograd would allocate and zero a table-sized gradient each time)
+    fused = getattr(frame_decoder, "frozen_cosine_grads", None)
+    if fused is not None:
+        corners.grad = torch.zeros_like(corners)
+        if fv is not None:
+            fv.grad = torch.zeros_like(fv)
     scale = -(torch.ones((), device=dev) / bs)  # d loss / d cosine sum, as autograd has it
     last_loss: torch.Tensor | None = None
     for it in range(iters):
@@ -286,8 +288,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
             with torch.no_grad():
                 e, f_b = sample_inputs(tables, corners, fv, sl)
                 cos_sum, ge, gf = fused(e, f_b, unit[sl])
-                scatter_sample_grads(tables, sl, ge.mul_(scale), gf.mul_(scale), corners.grad,
-                                     fv.grad)
+                scatter_sample_grads(tables, sl, ge.mul_(scale),
+                                     None if gf is None else gf.mul_(scale), corners.grad,
+                                     None if fv is None else fv.grad)
                 loss = -cos_sum / bs
         else:
             loss = -adaptive.cosine_sum(

@@ -1,6 +1,7 @@
 """What every language decoder shares: seeded initialisation, construction by kind
-(:func:`make_decoder`), freezing, and its weights as plain arrays (:func:`decoder_arrays`,
-never pickled) for the map file. The decoders themselves are :mod:`.full` and :mod:`.simple`,
+(:func:`make_decoder`), freezing, its weights as plain arrays (:func:`decoder_arrays`,
+never pickled) for the map file, and the cosine loss's first gradient
+(:func:`cosines_and_grad`) for the decoders' written-out backward passes. The decoders themselves are :mod:`.full` and :mod:`.simple`,
 listed in :data:`lilmaps_cli.mapping.decoders.DECODERS`.
 
 Weights are initialised from an explicit ``torch.Generator`` (PyTorch's default
@@ -73,3 +74,15 @@ def load_decoder_arrays(dec: nn.Module, arrays: dict[str, np.ndarray]) -> None:
 
 def decoder_nbytes(dec: nn.Module) -> int:
     return sum(p.numel() * p.element_size() for p in dec.parameters())
+
+
+def cosines_and_grad(p: torch.Tensor, unit: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``cos(p_k, unit_k)`` for decoder outputs ``p`` (B, D) and unit rows ``unit``, and
+    ``d cos / d p = (unit - cos * p / |p|) / |p|``, both in float32 (or ``unit``'s wider
+    dtype); ``|p|`` is clamped at 1e-8 as ``F.cosine_similarity`` does."""
+    p = p.to(torch.promote_types(unit.dtype, torch.float32))
+    norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
+    cos = torch.linalg.vecdot(p, unit) / norm
+    a = 1.0 / norm
+    return cos, torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None])

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from ...config import DecoderConfig
+from .common import cosines_and_grad
 
 
 class FullDecoder(nn.Module):
@@ -93,11 +94,7 @@ def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[
     h = torch.addmm(b1, e, w1.t()).relu_()  # (B, H)
     sv = torch.addmm(b2, h, w2.t())  # (B, L): s
     z = sv * f if keep_s else sv.mul_(f)  # s * F
-    p = torch.addmm(b3, z, w3.t()).to(torch.promote_types(unit.dtype, torch.float32))
-    norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
-    cos = torch.linalg.vecdot(p, unit) / norm
-    a = 1.0 / norm  # d cos / d p = (unit - cos * p / |p|) / |p|
-    gp = torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None])
+    cos, gp = cosines_and_grad(torch.addmm(b3, z, w3.t()), unit)
     return h, (sv if keep_s else None), z, cos, gp
 
 
