@@ -353,3 +353,20 @@ def test_build_config_from_toml_and_options(tmp_path):
         build_config({}, config_path=toml)
     with pytest.raises(LilmapsError, match="levels"):
         build_config({"levels": "8,x"})
+
+
+def test_decoding_in_chunks_gives_one_calls_features(scene, reference):
+    """``decode`` runs chunks of points (their encodings from one concatenation of the
+    corner tables) and the decoder in blocks of DECODE_BLOCK rows: the features of one
+    ``decode_tensor`` call over every point, and zero rows outside the map."""
+    from lilmaps_cli.mapping.mapfile import DECODE_BLOCK
+
+    m = load_map(reference[0])
+    pts = scene["points"]
+    assert len(pts) > DECODE_BLOCK
+    with torch.no_grad():
+        whole, inside = m.state.decode_tensor(pts)
+    for batch in (997, len(pts)):
+        np.testing.assert_allclose(m.decode(pts, batch_size=batch), whole.numpy(),
+                                   atol=1e-6, rtol=1e-5)
+    assert inside.any() and not whole[~inside].any()

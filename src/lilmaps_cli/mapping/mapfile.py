@@ -51,6 +51,9 @@ from .decoders.common import (
 from .octree import CORNER_OFFSETS, GrowArray, KeyIndex, SparseOctree
 
 VERSION = 1
+#: rows per decoder call when decoding: the (rows, L) intermediates of 2048 rows stay in
+#: the CPU's cache (the full decoder 1.7x faster than in one call of 16384 rows, one core)
+DECODE_BLOCK = 2048
 
 
 @dataclass
@@ -97,18 +100,25 @@ class MapState:
                    torch_gen=gen)
 
     # -- decoding --------------------------------------------------------------------------
-    def decode_tensor(self, points: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
-        """Decoded features (N, D) (L2-normalised, zero outside) and the inside mask."""
+    def decode_tensor(self, points: np.ndarray,
+                      features: tuple[torch.Tensor, np.ndarray] | None = None
+                      ) -> tuple[torch.Tensor, np.ndarray]:
+        """Decoded features (N, D) (L2-normalised, zero outside) and the inside mask;
+        ``features``: the octree's :meth:`~.octree.SparseOctree.features_cat`, when the
+        caller decodes chunk after chunk."""
         tree = self.octree
         vidx = tree.lookup(points)
         inside = vidx[:, tree.coarse] >= 0  # the map's support: see SparseOctree.in_support
         out = torch.zeros((len(points), self.embedding_dim), device=self.device)
         if inside.any():
             pts, vin = points[inside], vidx[inside]
-            e = tree.encode(pts, vin)
+            e = tree.encode(pts, vin, features)
             f = tree.fvectors.data[torch.from_numpy(vin[:, tree.coarse]).to(self.device)] \
                 if tree.f_size else None
-            dec = self.decoder(e, f)
+            dec = torch.empty_like(out[:len(e)])
+            for s in range(0, len(e), DECODE_BLOCK):  # the decoder block by block: see below
+                sl = slice(s, s + DECODE_BLOCK)
+                dec[sl] = self.decoder(e[sl], None if f is None else f[sl])
             dec = torch.nn.functional.normalize(dec, dim=-1, eps=1e-12)
             out[torch.from_numpy(np.flatnonzero(inside)).to(self.device)] = dec
         return out, inside
@@ -118,8 +128,9 @@ class MapState:
         step = max(1, min(int(batch_size), 16384))
         out = np.zeros((len(points), self.embedding_dim), np.float32)
         with torch.no_grad():
+            table = self.octree.features_cat() if len(points) > step else None
             for s in range(0, len(points), step):
-                feats, _ = self.decode_tensor(points[s: s + step])
+                feats, _ = self.decode_tensor(points[s: s + step], table)
                 out[s: s + step] = feats.cpu().numpy()
         return out
 

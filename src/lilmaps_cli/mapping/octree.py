@@ -282,10 +282,13 @@ class SparseOctree:
         offsets = np.cumsum([0] + [len(lv.features) for lv in self.levels])
         return torch.cat([lv.features.data for lv in self.levels]), offsets
 
-    def encode(self, points: np.ndarray, voxel_idx: np.ndarray | None = None) -> torch.Tensor:
-        """(N, m) point encodings: the sum over levels of trilinearly interpolated corners."""
+    def encode(self, points: np.ndarray, voxel_idx: np.ndarray | None = None,
+               features: tuple[torch.Tensor, np.ndarray] | None = None) -> torch.Tensor:
+        """(N, m) point encodings: the sum over levels of trilinearly interpolated corners.
+        ``features``: :meth:`features_cat`'s result, for a caller that encodes many chunks
+        of points from an unchanged map (the concatenation copies every corner feature)."""
         rows, weights = self.interpolation(points, voxel_idx)
-        table, offsets = self.features_cat()
+        table, offsets = self.features_cat() if features is None else features
         flat = np.where(rows >= 0, rows + offsets[:-1][None, :, None], 0).reshape(len(rows), -1)
         idx = torch.from_numpy(flat).to(self.device)
         w = torch.from_numpy(weights.reshape(len(rows), -1)).to(self.device)
