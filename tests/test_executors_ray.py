@@ -4,6 +4,7 @@ tasks on a local Ray instance (a toy job, and two real tiny cells of the ablatio
 from __future__ import annotations
 
 import math
+import os
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -28,6 +29,8 @@ def toy_job(payload: Mapping[str, Any], on_progress: Any) -> dict[str, Any]:
     """Deterministic: a seeded random sum, with progress reports; fails on request."""
     if payload.get("fail"):
         raise LilmapsError("asked to fail", field="fail")
+    if payload.get("die"):  # a worker killed hard (out of memory, a signal)
+        os._exit(3)
     rng = np.random.default_rng(int(payload["seed"]))
     total = 0.0
     for i in range(3):
@@ -122,6 +125,16 @@ def test_executors_respect_dependencies(make: Any) -> None:
     assert "doomed" not in started and "doomed2" not in started
     # a job starts only after the jobs it waits for (their results arrived first)
     assert started.index("late") > max(started.index("job0"), started.index("job1"))
+
+
+def test_a_dead_worker_fails_the_jobs_left_and_the_run_returns() -> None:
+    """A worker that dies breaks the pool: the job it ran and every job not run yet end as
+    errors (none is lost, the run returns), and jobs waiting for them are reported too."""
+    jobs = [("die", {"seed": 0, "die": True}), *[(f"job{i}", {"seed": i}) for i in range(4)]]
+    done, errors, _, _ = collect(ProcessExecutor(2), jobs, {"job3": ["die"]})
+    assert set(done) | set(errors) == {k for k, _ in jobs} and not set(done) & set(errors)
+    assert "die" in errors and "job3" in errors
+    assert "terminated abruptly" in errors["die"] or "BrokenProcessPool" in errors["die"]
 
 
 def test_make_executor_choices() -> None:

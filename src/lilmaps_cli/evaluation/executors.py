@@ -31,6 +31,7 @@ import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -87,10 +88,10 @@ class Dependencies:
             raise ValueError("job keys must be unique")
         after = after or {}
         self._waiting = {k: set(after.get(k, ())) for k, _ in jobs}
-        unknown = sorted(set().union(*self._waiting.values()) - set(self._payload))
-        if unknown or set(after) - set(self._payload):
+        unknown = (set(after).union(*after.values())) - set(self._payload)
+        if unknown:
             raise ValueError(f"after names jobs that are not in this run: "
-                             f"{', '.join(unknown or sorted(set(after) - set(self._payload)))}")
+                             f"{', '.join(sorted(unknown))}")
         self._queue = [k for k, _ in jobs]  # not handed out yet, in priority order
 
     def __len__(self) -> int:
@@ -227,7 +228,11 @@ class ProcessExecutor:
                 # one job per free worker, so the next one is picked when a worker frees
                 # up: a job that became ready meanwhile goes before later ones in the order
                 while len(pending) < workers and (job := deps.take()) is not None:
-                    pending[pool.submit(_pool_call, fn, job[0], job[1])] = job[0]
+                    try:
+                        pending[pool.submit(_pool_call, fn, job[0], job[1])] = job[0]
+                    except BrokenProcessPool as exc:  # a worker died: no job runs any more
+                        events.error(job[0], _error_text(exc))
+                        deps.failed(job[0], events)
 
             ended: set[str] = set()
             try:
