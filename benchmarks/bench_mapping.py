@@ -3,7 +3,8 @@
 Measures frames/s of ``run_mapping`` (Table 1 settings: tau 0.02, levels 8,9,10, 0.05 m
 leaf, m 16, L 512, N_opt 100, 100 mapping iterations per frame; 640x480 frames, pixel
 stride 2, ``gt`` input, ``ema`` update), ms per mapping iteration, Algorithm 1 decoder
-optimisation steps/s (the paper reports 4 fps), the per-frame time at the start against the
+optimisation steps/s in the precision the mapper resolved (and in fp32 beside it; the paper
+reports 4 fps), the per-frame time at the start against the
 per-frame time once the map has grown 10x (the cost must follow the frame, not the map),
 peak RSS, map bytes per mapped m^2 and, as a sanity check, the point accuracy of the map.
 
@@ -74,9 +75,11 @@ def with_clip_embeddings(src: Path, dst: Path, seed: int = 0) -> list[str]:
     return real
 
 
-def decoder_steps_per_s(dim_emb: np.ndarray, repeats: int = 3) -> dict[str, float]:
+def decoder_steps_per_s(dim_emb: np.ndarray, bf16: bool, repeats: int = 3
+                        ) -> dict[str, float]:
     """Algorithm 1 alone: N_opt = 100 steps adding features to a memory of the scene's
-    labels (the realistic size: every label known)."""
+    labels (the realistic size: every label known), in bfloat16 products with ``bf16``
+    (what the mapper runs under its resolved ``--precision``)."""
     import torch
 
     from lilmaps_cli.config import DecoderConfig
@@ -87,14 +90,15 @@ def decoder_steps_per_s(dim_emb: np.ndarray, repeats: int = 3) -> dict[str, floa
     dec = make_decoder(DecoderConfig(), 16, dim_emb.shape[1], gen)
     mem = AdaptiveMemory.empty(dim_emb.shape[1], 16, 512)
     k = len(dim_emb)
-    optimize(dec, mem, dim_emb[: k // 2], tau=0.02, iters=100, lr=1e-3, generator=gen)
+    optimize(dec, mem, dim_emb[: k // 2], tau=0.02, iters=100, lr=1e-3, generator=gen,
+             bf16=bf16)
     times = []
     rest = dim_emb[k // 2:]
     chunk = max(1, len(rest) // repeats)
     for i in range(repeats):
         feats = rest[i * chunk: (i + 1) * chunk] if i < repeats - 1 else rest[i * chunk:]
         t = time.perf_counter()
-        optimize(dec, mem, feats, tau=0.02, iters=100, lr=1e-3, generator=gen)
+        optimize(dec, mem, feats, tau=0.02, iters=100, lr=1e-3, generator=gen, bf16=bf16)
         times.append(time.perf_counter() - t)
     return {"decoder_step_s": float(np.median(times)),
             "decoder_steps_per_s": float(1.0 / np.median(times)), "memory_features": len(mem)}
@@ -170,7 +174,9 @@ def main() -> None:
     mapped_m2 = float(inside.sum() / density)
     if args.threads:
         torch.set_num_threads(args.threads)
-    dec = decoder_steps_per_s(emb)
+    precision = resolve_precision(cfg.precision, torch.device("cpu"))
+    dec = decoder_steps_per_s(emb, bf16=precision == "bf16")  # what the mapper ran
+    dec_fp32 = dec if precision == "fp32" else decoder_steps_per_s(emb, bf16=False)
 
     iters = max(summary.map_iterations, 1)
     results = {
@@ -178,7 +184,7 @@ def main() -> None:
         "pixel_stride": cfg.inputs.pixel_stride, "embedding_dim": int(emb.shape[1]),
         "labels": n_labels, "labels_with_real_clip": real_clip,
         "batch_size": cfg.batch_size, "map_iters": cfg.map_iters, "precision": cfg.precision,
-        "precision_resolved": resolve_precision(cfg.precision, torch.device("cpu")),
+        "precision_resolved": precision,
         "decoder_iters": cfg.decoder_iters, "hidden_size": cfg.decoder.hidden_size,
         "mean_points_per_frame": float(points.mean()),
         "seconds": summary.seconds, "frames_per_s": summary.fps,
@@ -188,7 +194,7 @@ def main() -> None:
                                      - summary.decoder_seconds) / max(summary.frames, 1),
         "decoder_steps_in_run": summary.decoder_steps,
         "decoder_s_per_step_in_run": summary.decoder_seconds / max(summary.decoder_steps, 1),
-        **dec,
+        **dec, "decoder_steps_per_s_fp32": dec_fp32["decoder_steps_per_s"],
         "known_features": summary.known_features,
         "voxels_per_level": summary.voxels_per_level,
         "early_frames": [early.start, early.stop - 1], "early_voxels": float(early_vox),
@@ -209,7 +215,8 @@ def main() -> None:
     }
     targets = [
         ("decoder optimisation (Algorithm 1, N_opt 100) >= 10 steps/s",
-         f"{dec['decoder_steps_per_s']:.1f} steps/s", dec["decoder_steps_per_s"] >= 10.0),
+         f"{dec['decoder_steps_per_s']:.1f} steps/s in {precision} "
+         f"(fp32: {dec_fp32['decoder_steps_per_s']:.1f})", dec["decoder_steps_per_s"] >= 10.0),
         ("mapping >= 2 frames/s at paper settings (100 iterations/frame, 640x480, stride 2)",
          f"{summary.fps:.2f} frames/s", summary.fps >= 2.0),
         ("per-frame time late (map >= 10x) / early <= 1.3",
