@@ -208,7 +208,7 @@ def test_cosine_sum_and_its_gradient_are_the_cosine_similaritys():
 def _straightforward_step(dec, mem, new, iters, lr, gen):
     """Algorithm 1's optimisation as the paper writes it, one batch of every known + new
     feature through the decoder per iteration (the reference for the batched replay)."""
-    from lilmaps_cli.mapping.adaptive import cosine_loss, make_adam
+    from lilmaps_cli.mapping.adaptive import cosine_loss
 
     n, m = len(new), mem.encodings.shape[1]
     enc = torch.randn((n, m), generator=gen).requires_grad_(True)
@@ -217,7 +217,7 @@ def _straightforward_step(dec, mem, new, iters, lr, gen):
             else mean_f.reshape(1, -1).clone()).requires_grad_(True)
     for p in dec.parameters():
         p.requires_grad_(True)
-    opt = make_adam([enc, fvec, *dec.parameters()], lr)
+    opt = torch.optim.Adam([enc, fvec, *dec.parameters()], lr=lr)  # the paper's optimiser
     feats = torch.cat([mem.features, torch.from_numpy(new)])
     f_index = torch.cat([mem.f_index, torch.full((n,), len(mem.fvectors))])
     for _ in range(iters):

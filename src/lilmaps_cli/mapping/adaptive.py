@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from ..vectors import normalize_rows
+from .adam import Stepper, make_adam
 
 # Initial scale of the random encodings of new features (Algorithm 1 line "Random(n, m)").
 ENCODING_INIT_STD = 1.0
@@ -158,15 +159,6 @@ def new_features(memory: AdaptiveMemory, in_features: np.ndarray, tau: float) ->
     return uniq[unknown_mask(uniq, memory.features, tau)]
 
 
-def make_adam(params: list[torch.Tensor] | list[dict], lr: float) -> torch.optim.Optimizer:
-    """Adam, fused where the build supports it (several times faster on CPU for the
-    decoder's ~300k weights; numerically the same algorithm)."""
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.Adam(params, lr=lr)
-
-
 def cosine_loss(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
     """Negative mean cosine similarity (the paper's Loss)."""
     return -F.cosine_similarity(pred, target, dim=-1, eps=1e-8).mean()
@@ -233,7 +225,7 @@ def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tens
     return out.float()
 
 
-def _fused_iterations(decoder: Any, optimizer: torch.optim.Optimizer, encodings: torch.Tensor,
+def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
                       fvec: torch.Tensor, enc_old: torch.Tensor, f_table: torch.Tensor,
                       old_f: torch.Tensor, unit: torch.Tensor, f_index: torch.Tensor,
                       dtype: torch.dtype, iters: int, generator: torch.Generator

@@ -15,6 +15,7 @@ from ..device import resolve_precision
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
+from .adam import make_adam
 from .decoders.common import set_trainable
 from .interp import scatter_weighted, weighted_rows
 from .mapfile import MapState
@@ -264,7 +265,7 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     if fv is not None:
         groups.append({"params": [fv.requires_grad_(True)],
                        "lr": cfg.lr_features if cfg.lr_fvectors is None else cfg.lr_fvectors})
-    opt = adaptive.make_adam(groups, cfg.lr_features)
+    opt = make_adam(groups, cfg.lr_features)
     bs = min(cfg.batch_size, n_sample)
     unit = unit_targets(cfg.update, palette, pal_idx, pred, n_obs) if iters else None
     del pred
