@@ -71,9 +71,9 @@ def test_make_adam_takes_the_fused_kernel_on_cpu_and_keeps_groups_lrs() -> None:
 
 
 @pytest.mark.slow
-def test_mapping_a_frame_does_not_import_torch_dynamo() -> None:
+def test_the_mappers_adam_does_not_import_torch_dynamo() -> None:
     """torch.optim.Adam's first construction imports torch._dynamo (about 2 s); the mapper's
-    optimisers do not, so a ``lilmaps map`` run and an ablation worker skip it."""
+    optimiser, made and stepped, does not."""
     code = (
         "import sys, torch\n"
         "from lilmaps_cli.mapping.adam import make_adam\n"

@@ -243,8 +243,9 @@ class ProcessExecutor:
                     self._drain(q, events, ended)
                     for fut in finished:
                         key = pending.pop(fut)
-                        self._drain_until_end(q, events, ended, key)
                         exc = fut.exception()
+                        if not isinstance(exc, BrokenProcessPool):  # else no worker is left
+                            self._drain_until_end(q, events, ended, key)  # to send its end
                         if exc is not None:
                             events.error(key, exc.args[0] if isinstance(exc, RuntimeError)
                                          and exc.args else _error_text(exc))
