@@ -158,6 +158,7 @@ class PlainProgress:
         self.console = console
         self.unit, self.interval, self.enabled = unit, interval, enabled
         self._tasks: dict[int, dict[str, Any]] = {}
+        self._next_id = 0  # never reused: a removed task's id must not name a later task
 
     def __enter__(self) -> PlainProgress:
         return self
@@ -167,7 +168,7 @@ class PlainProgress:
 
     def add_task(self, description: str, total: float | None = None, completed: int = 0,
                  **fields: Any) -> int:
-        tid = len(self._tasks)
+        tid, self._next_id = self._next_id, self._next_id + 1
         self._tasks[tid] = {"description": description, "total": total, "completed": completed,
                             "fields": fields, "start": time.monotonic(),
                             "last_time": time.monotonic(), "last_decile": -1}

@@ -1,0 +1,35 @@
+"""The plain-line progress of logs (``commands.common.PlainProgress``): each line names the
+task it counts, also when tasks start and end while others run (the ablation's cells)."""
+
+from __future__ import annotations
+
+import io
+
+from rich.console import Console
+
+from lilmaps_cli.commands import common
+from lilmaps_cli.commands.common import PlainProgress
+
+
+def _lines(buf: io.StringIO) -> list[str]:
+    return [ln for ln in buf.getvalue().splitlines() if ln.strip()]
+
+
+def test_a_task_started_after_one_ended_does_not_take_a_running_tasks_lines(monkeypatch):
+    buf = io.StringIO()
+    monkeypatch.setattr(common, "console", Console(file=buf, width=200, color_system=None))
+    progress = PlainProgress("frames", interval=1e9)
+    overall = progress.add_task("ablation", total=3)
+    first = progress.add_task("cell A", total=10)
+    second = progress.add_task("cell B", total=10)
+    progress.update(first, completed=10)
+    progress.remove_task(first)  # A ends while B runs ...
+    third = progress.add_task("cell C", total=10)  # ... and C starts
+    assert len({overall, second, third}) == 3
+    progress.update(second, completed=5, stats={"known": 27})
+    progress.update(third, completed=2, stats={"known": 1826})
+    lines = _lines(buf)
+    b_line = next(ln for ln in lines if ln.startswith("cell B: 5/10"))
+    c_line = next(ln for ln in lines if ln.startswith("cell C: 2/10"))
+    assert "known 27" in b_line and "known 1826" in c_line
+    assert not any(ln.startswith("cell C: 5/10") for ln in lines)  # B's count under C's name
