@@ -53,20 +53,74 @@ def machine() -> dict[str, Any]:
     }
 
 
-def write_results(name: str, results: dict[str, Any], targets: Iterable[tuple[str, str, bool]],
-                  out_dir: Path = OUT_DIR) -> Path:
-    """Write ``<name>.json`` (results + machine + targets) and ``<name>.md`` (a table).
+def machine_speed(repeats: int = 15) -> dict[str, float]:
+    """How fast this (shared, noisy) machine is right now, on one thread: the median time of
+    a 512 x 512 x 512 matrix product in float32 and in bfloat16, and the bandwidth of a
+    64 MiB copy. Taken before and after a benchmark's run (:func:`write_results`), so
+    that a run is read against the state of the machine it ran on. Where that state moves
+    within seconds (measured on one of the project's machines: the float32 product 3.6 to
+    8.3 ms in runs a minute apart) the figures mark a noisy run; they do not correct it."""
+    import torch
 
-    ``targets`` are ``(description, measured, passed)`` rows.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        out: dict[str, float] = {}
+        for dt, key in ((torch.float32, "matmul_512_fp32_ms"),
+                        (torch.bfloat16, "matmul_512_bf16_ms")):
+            a = torch.randn(512, 512, generator=gen).to(dt)
+            b = torch.randn(512, 512, generator=gen).to(dt)
+            times = []
+            for _ in range(repeats + 2):  # two warm-up products
+                t = time.perf_counter()
+                a @ b
+                times.append(time.perf_counter() - t)
+            out[key] = 1e3 * sorted(times[2:])[len(times[2:]) // 2]
+        src = torch.ones(16 * 1024 * 1024)  # 64 MiB of float32
+        dst = torch.empty_like(src)
+        dst.copy_(src)
+        times = []
+        for _ in range(5):
+            t = time.perf_counter()
+            dst.copy_(src)
+            times.append(time.perf_counter() - t)
+        out["copy_64mib_gb_per_s"] = 2 * src.numel() * 4 / sorted(times)[2] / 1e9  # read + write
+        return out
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _speed_line(before: dict[str, float] | None, after: dict[str, float]) -> str:
+    def fmt(d: dict[str, float]) -> str:
+        return (f"512^3 product {d['matmul_512_fp32_ms']:.2f} ms fp32, "
+                f"{d['matmul_512_bf16_ms']:.2f} ms bf16; copy "
+                f"{d['copy_64mib_gb_per_s']:.1f} GB/s")
+    return ("Machine speed (one thread): "
+            + (f"before the run {fmt(before)}; after it " if before else "after the run ")
+            + fmt(after))
+
+
+def write_results(name: str, results: dict[str, Any], targets: Iterable[tuple[str, str, bool]],
+                  out_dir: Path = OUT_DIR, speed_before: dict[str, float] | None = None
+                  ) -> Path:
+    """Write ``<name>.json`` (results + machine + its speed + targets) and ``<name>.md``.
+
+    ``targets`` are ``(description, measured, passed)`` rows; ``speed_before`` is
+    :func:`machine_speed` taken when the run began (it is taken again now).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     targets = list(targets)
-    payload = {"benchmark": name, "machine": machine(), "results": results,
+    speed_after = machine_speed()
+    payload = {"benchmark": name, "machine": machine(),
+               "machine_speed": {"before": speed_before, "after": speed_after},
+               "results": results,
                "targets": [{"target": t, "measured": m, "passed": bool(p)} for t, m, p in targets]}
     (out_dir / f"{name}.json").write_text(json.dumps(payload, indent=2, default=float))
     lines = [f"# Benchmark: {name}", "", f"Machine: {payload['machine']['processor']}, "
              f"{payload['machine']['cpus']} CPUs, torch {payload['machine']['torch']}, "
-             f"{payload['machine']['date']}", "", "| target | measured | passed |",
+             f"{payload['machine']['date']}", "", _speed_line(speed_before, speed_after), "",
+             "| target | measured | passed |",
              "|---|---|---|"]
     lines += [f"| {t} | {m} | {'yes' if p else 'NO'} |" for t, m, p in targets]
     lines += ["", "## All results", "", "```json", json.dumps(results, indent=2, default=float),

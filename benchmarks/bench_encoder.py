@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import peak_rss_mb, prepared_apartment, write_results  # noqa: E402
+from _util import machine_speed, peak_rss_mb, prepared_apartment, write_results  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 STAGES = ("input_s", "unique_unknown_s", "replay_s", "eq1_s", "other_s")
@@ -145,6 +145,7 @@ def main() -> None:
     ap.add_argument("--encoder", default="simulated")
     ap.add_argument("--name", default="encoder")
     args = ap.parse_args()
+    speed_before = machine_speed()
 
     import torch
 
@@ -199,7 +200,7 @@ def main() -> None:
         ("the encoder itself, s per frame (computed once per scene), reported",
          f"{encoder_s:.2f} s ({args.encoder})", True),
     ]
-    md = write_results(args.name, results, targets)
+    md = write_results(args.name, results, targets, speed_before=speed_before)
     print(md.read_text())
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import write_results  # noqa: E402
+from _util import machine_speed, write_results  # noqa: E402
 
 CORNER_ROWS = (24951, 2152, 1792)  # per level, measured on a frame of the benchmark's tour
 F_ROWS = 760
@@ -45,6 +45,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="rounds (the median is reported)")
     ap.add_argument("--name", default="iteration")
     args = ap.parse_args()
+    speed_before = machine_speed()
 
     import torch
 
@@ -153,7 +154,7 @@ def main() -> None:
          f"{results['adam_gb_per_s']:.1f} GB/s over {adam_params / 1e6:.2f} M parameters",
          True),
     ]
-    md = write_results(args.name, results, targets)
+    md = write_results(args.name, results, targets, speed_before=speed_before)
     print(md.read_text())
 
 

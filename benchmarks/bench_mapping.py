@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import OUT_DIR, peak_rss_mb, prepared_apartment, write_results  # noqa: E402
+from _util import OUT_DIR, machine_speed, peak_rss_mb, prepared_apartment, write_results  # noqa: E402
 
 from lilmaps_cli.encoders.text import builtin_table_path  # noqa: E402
 
@@ -115,6 +115,7 @@ def main() -> None:
                     help="auto: bf16 where the CPU has AMX/AVX512-BF16 (MappingConfig's default)")
     ap.add_argument("--name", default="mapping")
     args = ap.parse_args()
+    speed_before = machine_speed()
 
     import torch
 
@@ -230,7 +231,7 @@ def main() -> None:
          f"({results['peak_rss_mb']:.0f} MiB with the evaluation)", True),
         ("accuracy on observed GT points, reported", f"{accuracy:.3f}", True),
     ]
-    md = write_results(args.name, results, targets)
+    md = write_results(args.name, results, targets, speed_before=speed_before)
     print(md.read_text())
 
 

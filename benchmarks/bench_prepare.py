@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import peak_rss_mb, write_results  # noqa: E402
+from _util import machine_speed, peak_rss_mb, write_results  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -77,6 +77,7 @@ def main() -> None:
     ap.add_argument("--text-encoder", default="minilm")
     ap.add_argument("--render-frames", type=int, default=40)
     args = ap.parse_args()
+    speed_before = machine_speed()
     width, height = (int(v) for v in args.resolution.split("x"))
 
     from lilmaps_cli.config import PrepareOptions
@@ -119,7 +120,7 @@ def main() -> None:
          f"{results['render_fps']:.1f} frames/s ({results['render_mrays_per_s']:.1f} Mrays/s)",
          True),
     ]
-    md = write_results("bench_prepare", results, targets)
+    md = write_results("bench_prepare", results, targets, speed_before=speed_before)
     print(md.read_text())
 
 

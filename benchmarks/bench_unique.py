@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import peak_rss_mb, write_results  # noqa: E402
+from _util import machine_speed, peak_rss_mb, write_results  # noqa: E402
 
 
 def straightforward_unique(features: np.ndarray, tau: float) -> np.ndarray:
@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--tau", type=float, default=0.005)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
+    speed_before = machine_speed()
 
     import torch
 
@@ -104,7 +105,7 @@ def main() -> None:
          f"{ref / ours:.1f}x ({ref:.2f} s)", ref / ours >= 5.0),
         ("same features kept as the straightforward scan", f"{same} ({len(kept)} kept)", same),
     ]
-    md = write_results("unique", results, targets)
+    md = write_results("unique", results, targets, speed_before=speed_before)
     print(md.read_text())
 
 
