@@ -58,8 +58,8 @@ def machine_speed(repeats: int = 15) -> dict[str, float]:
     a 512 x 512 x 512 matrix product in float32 and in bfloat16, and the bandwidth of a
     64 MiB copy. Taken before and after a benchmark's run (:func:`write_results`), so
     that a run is read against the state of the machine it ran on. Where that state moves
-    within seconds (measured on one of the project's machines: the float32 product 3.6 to
-    8.3 ms in runs a minute apart) the figures mark a noisy run; they do not correct it."""
+    within minutes (measured on one of the project's machines: the float32 product 3.6 to
+    10.6 ms in runs minutes apart) the figures mark a noisy run; they do not correct it."""
     import torch
 
     threads = torch.get_num_threads()
