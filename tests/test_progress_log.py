@@ -33,3 +33,21 @@ def test_a_task_started_after_one_ended_does_not_take_a_running_tasks_lines(monk
     c_line = next(ln for ln in lines if ln.startswith("cell C: 2/10"))
     assert "known 27" in b_line and "known 1826" in c_line
     assert not any(ln.startswith("cell C: 5/10") for ln in lines)  # B's count under C's name
+
+
+def test_the_rate_counts_the_work_of_this_run_only(monkeypatch):
+    """A resumed run's first count includes frames mapped before it started; the printed
+    rate is over what this run did (the mapper's own ``fps`` stat counts the same)."""
+    buf = io.StringIO()
+    monkeypatch.setattr(common, "console", Console(file=buf, width=200, color_system=None))
+    now = [0.0]
+    monkeypatch.setattr(common.time, "monotonic", lambda: now[0])
+    progress = PlainProgress("frames", interval=1e9)
+    task = progress.add_task("mapping", total=300)
+    now[0] = 5.0
+    progress.update(task, completed=150)  # resumed at frame 150: its first report
+    now[0] = 15.0
+    progress.update(task, completed=180)  # 30 frames in the next 10 s
+    lines = _lines(buf)
+    assert lines[0].startswith("mapping: 150/300 frames (50%)") and "frames/s" not in lines[0]
+    assert lines[1].startswith("mapping: 180/300 frames (60%)  3.00 frames/s"), lines[1]

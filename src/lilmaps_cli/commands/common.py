@@ -150,8 +150,9 @@ class StatsColumn(ProgressColumn):
 class PlainProgress:
     """Progress as plain lines for logs (stderr not a terminal): a task prints when it
     crosses each 10 % of its total, finishes, or every ``interval`` seconds, e.g.
-    ``mapping: 30/300 frames (10%)  2.10 frames/s  loss -0.95  known 21``. The subset of
-    rich's Progress API the commands use."""
+    ``mapping: 30/300 frames (10%)  2.10 frames/s  loss -0.95  known 21``. The rate is
+    this run's: it counts from the task's first update (a resumed map's first count holds
+    the frames mapped before). The subset of rich's Progress API the commands use."""
 
     def __init__(self, unit: str = "frames", interval: float = 30.0,
                  enabled: bool = True) -> None:
@@ -170,8 +171,8 @@ class PlainProgress:
                  **fields: Any) -> int:
         tid, self._next_id = self._next_id, self._next_id + 1
         self._tasks[tid] = {"description": description, "total": total, "completed": completed,
-                            "fields": fields, "start": time.monotonic(),
-                            "last_time": time.monotonic(), "last_decile": -1}
+                            "fields": fields, "base": None, "last_time": time.monotonic(),
+                            "last_decile": -1}
         return tid
 
     def update(self, task: int, *, completed: float | None = None, total: float | None = None,
@@ -197,6 +198,8 @@ class PlainProgress:
     def _maybe_print(self, t: dict[str, Any]) -> None:
         total, done = t["total"], t["completed"]
         now = time.monotonic()
+        if t["base"] is None:  # the rate counts from the first update: a resumed run's
+            t["base"] = (done, now)  # first count includes work done before it started
         decile = int(10 * done / total) if total else -1
         if not (decile > t["last_decile"] or now - t["last_time"] >= self.interval):
             return
@@ -206,9 +209,9 @@ class PlainProgress:
         unit = t["fields"].get("unit", self.unit)
         parts = [f"{t['description'].strip()}: {int(done)}"
                  + (f"/{int(total)} {unit} ({100 * done / total:.0f}%)" if total else f" {unit}")]
-        elapsed = now - t["start"]
-        if done and elapsed > 0:
-            parts.append(f"{done / elapsed:.2f} {unit}/s")
+        base_done, base_time = t["base"]
+        if done > base_done and now > base_time:
+            parts.append(f"{(done - base_done) / (now - base_time):.2f} {unit}/s")
         stats = t["fields"].get("stats") or {}
         parts += [f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                   for k, v in stats.items() if not (isinstance(v, float) and v != v)]
