@@ -53,6 +53,18 @@ def machine() -> dict[str, Any]:
     }
 
 
+def _median_seconds(fn: Any, repeats: int, warmup: int) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return sorted(times)[len(times) // 2]
+
+
 def machine_speed(repeats: int = 15) -> dict[str, float]:
     """How fast this (shared, noisy) machine is right now, on one thread: the median time of
     a 512 x 512 x 512 matrix product in float32 and in bfloat16, and the bandwidth of a
@@ -71,21 +83,11 @@ def machine_speed(repeats: int = 15) -> dict[str, float]:
                         (torch.bfloat16, "matmul_512_bf16_ms")):
             a = torch.randn(512, 512, generator=gen).to(dt)
             b = torch.randn(512, 512, generator=gen).to(dt)
-            times = []
-            for _ in range(repeats + 2):  # two warm-up products
-                t = time.perf_counter()
-                a @ b
-                times.append(time.perf_counter() - t)
-            out[key] = 1e3 * sorted(times[2:])[len(times[2:]) // 2]
+            out[key] = 1e3 * _median_seconds(lambda a=a, b=b: a @ b, repeats, warmup=2)
         src = torch.ones(16 * 1024 * 1024)  # 64 MiB of float32
         dst = torch.empty_like(src)
-        dst.copy_(src)
-        times = []
-        for _ in range(5):
-            t = time.perf_counter()
-            dst.copy_(src)
-            times.append(time.perf_counter() - t)
-        out["copy_64mib_gb_per_s"] = 2 * src.numel() * 4 / sorted(times)[2] / 1e9  # read + write
+        copy_s = _median_seconds(lambda: dst.copy_(src), 5, warmup=1)
+        out["copy_64mib_gb_per_s"] = 2 * src.numel() * 4 / copy_s / 1e9  # read + write
         return out
     finally:
         torch.set_num_threads(threads)
