@@ -98,17 +98,33 @@ def test_grid_rows_and_cells(scene: Path) -> None:
     assert {cid for cid, c in grid.cells.items() if "features" in c.requires} == enc_cells
     assert {c.requires["features"] for cid, c in grid.cells.items() if cid in enc_cells} == {
         enc_row.cell_id}
+    # the three updates of one input share one Algorithm 1: LiLMaps* records its decoder
+    # track, LiLMaps and LiLMaps^mean replay it
+    for inp in ("GT", "SEM", "ENC"):
+        leader = grid.cells[by_label[f"LiLMaps*_{inp}"]]
+        assert leader.record_track and "decoder_track" not in leader.requires
+        for label in (f"LiLMaps_{inp}", f"LiLMaps^mean_{inp}"):
+            follower = grid.cells[by_label[label]]
+            assert follower.requires["decoder_track"] == by_label[f"LiLMaps*_{inp}"]
+            assert not follower.record_track
+    assert sum(c.record_track for c in grid.cells.values()) == 3  # nothing else records
+    followers = {by_label[f"{u}_{i}"] for u in ("LiLMaps", "LiLMaps^mean")
+                 for i in ("GT", "SEM", "ENC")}
     assert {cid for cid, c in grid.cells.items() if c.requires} == {by_label[
         "LiLMaps^simple_Pretrained[scannet20]"], by_label["LiLMaps^simple_Pretrained[nuscenes16]"],
-        *enc_cells}
-    # hand-out order: prerequisites, the ENC cells that run Algorithm 1, the other cells
+        *enc_cells, *followers}
+    # hand-out order: prerequisites, the ENC cell that runs Algorithm 1 for its input's
+    # updates (the sweep's ENC cells off the default tau run their own), the other cells
     # that optimise a map, then the baselines (and the tau sweep's counting cells)
     order = grid.schedule()
     assert sorted(order) == sorted(grid.cells)
     ranks = [run_rank(grid.cells[cid]) for cid in order]
     assert ranks == sorted(ranks) and ranks.count(0) == 3
-    lil_enc = {cid for cid in enc_cells if grid.cells[cid].method == "lilmaps"}
+    lil_enc = {cid for cid in enc_cells if grid.cells[cid].method == "lilmaps"
+               and "decoder_track" not in grid.cells[cid].requires}
+    assert len(lil_enc) == 1 + 4 and by_label["LiLMaps*_ENC"] in lil_enc
     assert set(order[3:3 + len(lil_enc)]) == lil_enc and ranks.count(1) == len(lil_enc)
+    assert run_rank(grid.cells[by_label["LiLMaps_ENC"]]) == 2
     assert run_rank(grid.cells[by_label["LiLMaps^simple_Adaptive"]]) == 2
     assert run_rank(grid.cells[by_label["Fusion3D_ENC"]]) == 3
     counting = build_grid([scene], GridOptions(sweep_counts_only=True))

@@ -112,7 +112,11 @@ def _summary_table(summary: Any) -> Any:
     t.add_row("frames", f"{summary.frames}{resumed}")
     t.add_row("wall time", f"{summary.seconds:.1f} s")
     t.add_row("frames/s", f"{summary.fps:.2f}")
-    t.add_row("decoder steps", f"{summary.decoder_steps} ({summary.decoder_seconds:.1f} s)")
+    track = {"recorded": ", decoder track recorded",
+             "replayed": f", from the decoder track (recorded in "
+                         f"{summary.track_decoder_seconds:.1f} s)"}.get(summary.decoder_track, "")
+    t.add_row("decoder steps",
+              f"{summary.decoder_steps} ({summary.decoder_seconds:.1f} s{track})")
     t.add_row("known features", str(summary.known_features))
     t.add_row("voxels per level", " / ".join(str(v) for v in summary.voxels_per_level))
     t.add_row("map size", f"{summary.map_bytes / 1e6:.2f} MB")
@@ -171,6 +175,13 @@ def map_command(
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint "
                                 "(MAP.partial, else MAP itself) to the end or a new "
                                 "--max-frames (settings kept; given options must agree)."),
+    record_track: Path | None = typer.Option(
+        None, "--record-track", help="Also write Algorithm 1's decoder track (.h5): runs "
+        "with other --update and otherwise the same settings replay it with "
+        "--decoder-track instead of computing Algorithm 1, and give the same maps."),
+    decoder_track: Path | None = typer.Option(
+        None, "--decoder-track", help="Take Algorithm 1 from a track of --record-track "
+        "(recorded with the same settings but --update)."),
 ) -> None:
     """Build a LiLMaps map frame by frame (Algorithm 1 + octree optimisation)."""
     from rich.markup import escape
@@ -203,9 +214,10 @@ def map_command(
                                "existing map file", path=init)
     features = (features_file(cfg.inputs.encoder) or None) if cfg.inputs.variant == "encoder" \
         else None
-    check_outputs({"-o": output, "-o's checkpoint": partial_path(output)},
+    check_outputs({"-o": output, "-o's checkpoint": partial_path(output),
+                   "--record-track": record_track},
                   {"the dataset": dataset, "--config": config, "--decoder-init": init,
-                   "--encoder's features file": features})
+                   "--encoder's features file": features, "--decoder-track": decoder_track})
     with open_dataset(dataset) as ds:  # a missing or malformed dataset fails here, too
         n_frames = ds.n_frames
         if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it
@@ -221,5 +233,6 @@ def map_command(
                       f"{total} frames done, continuing at frame {point.next_frame}",
                       highlight=False)
     with progress_task("mapping", unit="frames") as on_progress:
-        summary = run_mapping(dataset, output, cfg, on_progress=on_progress, resume=resume)
+        summary = run_mapping(dataset, output, cfg, on_progress=on_progress, resume=resume,
+                              record_track=record_track, replay_track=decoder_track)
     out.print(_summary_table(summary))

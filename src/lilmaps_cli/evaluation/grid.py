@@ -12,6 +12,10 @@ Per scene the grid holds (``build_grid``):
   (the analogue of OpenScene's heads trained on other datasets; a ``vocab-decoder`` cell
   builds that decoder first and the mapping cell loads it frozen).
 - **tau sweep** (the feature-count figure): LiLMaps (ema) on GT and ENC for every tau.
+- **one Algorithm 1 per input**: the map-quality cells of one input differ only in the
+  measurement update, which Algorithm 1 never reads (:mod:`lilmaps_cli.mapping.track`):
+  the first update's cell records its decoder track, the others require it
+  (``decoder_track``) and replay it, giving the maps they would compute.
 - **encoder features**: one ``encode`` cell per scene runs the per-pixel encoder once over
   the frames the ENC cells map and stores its features (float32, so every ENC cell gives
   exactly the map it gave when it ran the encoder itself); every ENC cell (LiLMaps,
@@ -74,14 +78,16 @@ def run_rank(spec: CellSpec) -> int:
     cells, see README): 0 a prerequisite (seconds; other cells wait for it); 1 a LiLMaps
     cell on encoder features that runs Algorithm 1 (it replays hundreds of known features
     every step: about twice any other cell); 2 any other LiLMaps cell that optimises the
-    map; 3 the rest (the explicit baselines and the tau sweep's counting cells: seconds)."""
+    map (also an ENC cell that replays another's decoder track); 3 the rest (the explicit
+    baselines and the tau sweep's counting cells: seconds)."""
     if spec.method in PREREQUISITES:
         return 0
     cfg = spec.config
     if spec.method != "lilmaps" or not cfg.get("map_iters", 1):
         return 3
     variant = (cfg.get("inputs") or {}).get("variant")
-    return 1 if variant == "encoder" and cfg.get("decoder_iters", 1) else 2
+    replays = "decoder_track" in spec.requires
+    return 1 if variant == "encoder" and cfg.get("decoder_iters", 1) and not replays else 2
 
 
 @dataclass
@@ -289,11 +295,13 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
 
         def spec(method: str, cfg: Any, requires: dict[str, str] | None = None,
                  vocab: dict[str, Any] | None = None, *, evaluate: bool = True,
+                 record_track: bool = False,
                  _p: str = path, _s: int = size, _m: int = mtime) -> CellSpec:
             return CellSpec(scene=_p, scene_size=_s, scene_mtime_ns=_m, method=method,
                             config=cfg if isinstance(cfg, dict) else to_dict(cfg),
                             requires=dict(requires or {}), vocab=vocab,
-                            seed=int(opts.seed), evaluate=evaluate)
+                            seed=int(opts.seed), evaluate=evaluate,
+                            record_track=record_track)
 
         def usable(variant: str, _name: str = name, _has_sem: bool = has_sem) -> bool:
             if variant == "sem" and not _has_sem:
@@ -326,13 +334,22 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                                             ""))
             return dict(enc_requires)
 
-        # Table 1: map quality
+        # Table 1: map quality. The updates of one input share one Algorithm 1 (it never
+        # reads the map, mapping/track.py): the first records its decoder track, the
+        # others replay it
+        quality: dict[tuple[str, str], str] = {}
         for variant in opts.inputs:
             if not usable(variant):
                 continue
+            leader: str | None = None
             for update in opts.updates:
-                cid = add(spec("lilmaps", opts.mapping_config(variant, update),
-                               needs(variant)))
+                requires = needs(variant)
+                if leader is not None:
+                    requires["decoder_track"] = leader
+                cid = add(spec("lilmaps", opts.mapping_config(variant, update), requires,
+                               record_track=leader is None and len(opts.updates) > 1))
+                leader = leader or cid
+                quality[variant, update] = cid
                 text, latex = lilmaps_label(update, variant)
                 grid.rows.append(RowRef("quality", name, text, latex, cid, "LiLMaps",
                                         INPUT_NAMES[variant], update=update,
@@ -372,8 +389,10 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             for tau in opts.taus:
                 sweep = abs(float(tau) - opts.base.tau) > 1e-12
                 cfg = opts.mapping_config(variant, "ema", tau, sweep=sweep)
-                cid = add(spec("lilmaps", cfg, needs(variant),
-                               evaluate=not (sweep and opts.sweep_counts_only)))
+                cid = None if sweep else quality.get((variant, "ema"))  # the same cell
+                if cid is None:
+                    cid = add(spec("lilmaps", cfg, needs(variant),
+                                   evaluate=not (sweep and opts.sweep_counts_only)))
                 grid.rows.append(RowRef("tau", name, f"tau={tau:g}_{INPUT_NAMES[variant]}",
                                         f"$\\tau={tau:g}$, {INPUT_NAMES[variant]}", cid,
                                         "LiLMaps", INPUT_NAMES[variant], update="ema",

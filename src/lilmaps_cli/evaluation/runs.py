@@ -51,7 +51,9 @@ class CellSpec:
     ``to_dict(BaselineConfig)`` for the baselines. ``requires`` maps a role to the id of a
     cell whose map file this cell needs (``{"decoder_init": <vocab-decoder cell id>}``); it
     is resolved to a path inside the work directory when the cell runs, so ids do not depend
-    on where the output directory lives. ``vocab`` describes the other label vocabulary of a
+    on where the output directory lives. ``{"decoder_track": <cell id>}`` takes Algorithm 1
+    from that cell's decoder track (it has ``record_track``; the same settings but for the
+    update): the same map as computing it, in a third of an ENC cell's time. ``vocab`` describes the other label vocabulary of a
     ``vocab-decoder`` cell: ``{"name", "labels"}`` (embedded with the scene's text encoder)
     or ``{"name", "path", "sha256"}`` (an ``.npz`` table or a prepared dataset).
     """
@@ -65,6 +67,9 @@ class CellSpec:
     vocab: dict[str, Any] | None = None
     seed: int = 0  # seeds the input variant of the baselines (LiLMaps: config["seed"])
     evaluate: bool = True  # False: build only (tau-sweep cells that only count features)
+    # also write Algorithm 1's decoder track (mapping/track.py) for the cells that require
+    # it as "decoder_track": the same input's other measurement updates
+    record_track: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True))
@@ -75,7 +80,8 @@ class CellSpec:
                    scene_mtime_ns=int(data["scene_mtime_ns"]), method=str(data["method"]),
                    config=dict(data["config"]), requires=dict(data.get("requires") or {}),
                    vocab=data.get("vocab"), seed=int(data.get("seed", 0)),
-                   evaluate=bool(data.get("evaluate", True)))
+                   evaluate=bool(data.get("evaluate", True)),
+                   record_track=bool(data.get("record_track", False)))
 
 
 def scene_fingerprint(path: str | Path) -> tuple[str, int, int]:
@@ -274,6 +280,20 @@ def _features_spec(cell: CellSpec, workdir: str | Path, encoder: str) -> str:
     return f"features:{dep}"
 
 
+def _track_options(cell: CellSpec, workdir: str | Path, out: Path) -> dict[str, Path]:
+    """``run_mapping``'s decoder-track options of a LiLMaps cell: record it next to the map,
+    or replay the required cell's. A required track that is gone (deleted since its cell
+    ran) is computed again instead: Algorithm 1 gives the same decoder either way."""
+    from ..mapping.track import track_path
+
+    if cell.record_track:
+        return {"record_track": track_path(out)}
+    rid = cell.requires.get("decoder_track")
+    if rid is not None and track_path(map_path(workdir, rid)).is_file():
+        return {"replay_track": track_path(map_path(workdir, rid))}
+    return {}
+
+
 def _known_features(summary: Any) -> int | None:
     value = getattr(summary, "known_features", None)
     return None if value is None else int(value)
@@ -318,7 +338,8 @@ def _run_cell(cell: CellSpec, workdir: str | Path, on_progress: ProgressCallback
                 raise LilmapsError("decoder map of a required cell is missing", path=dep)
             cfg.decoder_init = str(dep)
         cfg.inputs.encoder = _features_spec(cell, workdir, cfg.inputs.encoder)
-        summary = run_mapping(cell.scene, out, cfg, on_progress=on_progress)
+        summary = run_mapping(cell.scene, out, cfg, on_progress=on_progress,
+                              **_track_options(cell, workdir, out))
     elif cell.method == "vocab-decoder":
         summary = build_vocab_decoder(cell, out, on_progress=on_progress)
     elif cell.method == "encode":

@@ -340,7 +340,17 @@ def cost_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Tab
         "Peak RSS (MB)": [None if pd.isna(v) else round(v) for v in c["peak_rss_mb"]],
         "Map bytes": c["map_bytes"],
         "Fusion3D / map": (c["ref"] / c["map_bytes"]).where(ok)})
+    notes = ["Peak RSS: the job's own peak resident memory (Linux VmHWM reset at the job's "
+             "start). Map bytes: the map's stored representation."]
+    replayed = []
+    for text, cid in zip(label, c["cell_id"], strict=True):
+        summary = results[cid].summary if cid in results else {}
+        if summary.get("decoder_track") == "replayed":
+            replayed.append(f"{text} ({float(summary.get('track_decoder_seconds', 0)):.1f} s)")
+    if replayed:
+        notes.append("Algorithm 1 replayed from the decoder track of the same input's first "
+                     "update (the same decoder, mapping/track.py), so its time is in that "
+                     "cell's seconds, not in these: " + ", ".join(replayed) + ".")
     return Table(name="cost", title="Cost per variant", frame=frame,
                  formats=["str", "str", "int", "f1", "f2", "int", "bytes", "ratio"],
-                 notes=["Peak RSS: the job's own peak resident memory (Linux VmHWM reset "
-                        "at the job's start). Map bytes: the map's stored representation."])
+                 notes=notes)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -20,6 +21,9 @@ from .decoders.common import set_trainable
 from .interp import scatter_weighted, weighted_rows
 from .mapfile import MapState
 from .update import unit_update_targets
+
+if TYPE_CHECKING:
+    from .track import DecoderStage
 
 
 @dataclass
@@ -187,9 +191,27 @@ def require_finite(stage: str, what: str, *tensors: torch.Tensor) -> None:
         raise NumericalError(f"{stage} produced a non-finite {what} (NaN or inf)")
 
 
-def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
+def algorithm1(state: MapState, cands: np.ndarray, points: int, bf16: bool) -> int:
+    """Algorithm 1 on a frame's candidate features (``points``: the frame's point count,
+    unused here; :data:`.track.DecoderStage`): updates the decoder and the memory, returns
+    the number of features added."""
+    cfg = state.cfg
+    res = adaptive.optimize(state.decoder, state.memory, cands, tau=cfg.tau,
+                            iters=cfg.decoder_iters, lr=cfg.lr_decoder,
+                            generator=state.torch_gen, encoding_std=cfg.encoding_std,
+                            bf16=bf16)
+    if res.new_features:
+        require_finite("Algorithm 1 (decoder optimisation)", "decoder weight or F vector",
+                       *state.decoder.parameters(), state.memory.encodings,
+                       state.memory.fvectors)
+    return res.new_features
+
+
+def map_frame(state: MapState, lpc: LanguagePointCloud,
+              decoder_stage: DecoderStage | None = None) -> FrameStats:
     """Add one language point cloud to the map (Algorithm 1, allocation, measurement
-    update, eq. (1) optimisation). Updates ``state`` in place."""
+    update, eq. (1) optimisation). Updates ``state`` in place. ``decoder_stage`` stands in
+    for :func:`algorithm1` (a :mod:`.track` that records or replays it)."""
     cfg, tree, dev = state.cfg, state.octree, state.device
     n = len(lpc)
     if n == 0:
@@ -207,16 +229,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud) -> FrameStats:
     new = 0
     if not state.decoder_frozen:
         cands = candidate_features(lpc, cfg.unique_samples, state.rng)
-        res = adaptive.optimize(state.decoder, state.memory, cands, tau=cfg.tau,
-                                iters=cfg.decoder_iters, lr=cfg.lr_decoder,
-                                generator=state.torch_gen, encoding_std=cfg.encoding_std,
-                                bf16=bf16)
-        new = res.new_features
+        new = (decoder_stage or algorithm1)(state, cands, n, bf16)
         if new:
             state.decoder_steps += 1
-            require_finite("Algorithm 1 (decoder optimisation)", "decoder weight or F vector",
-                           *state.decoder.parameters(), state.memory.encodings,
-                           state.memory.fvectors)
     t_dec = time.perf_counter() - t0
 
     # 2. allocation (every point) and the frame's sample

@@ -43,6 +43,7 @@ other jobs share the cores.
 
 from __future__ import annotations
 
+import contextlib
 import resource
 import time
 from dataclasses import dataclass, field
@@ -53,13 +54,13 @@ import torch
 from ..config import MappingConfig, to_dict
 from ..datasets.schedule import frame_schedule
 from ..datasets.store import Dataset
-from ..device import resolve_device
+from ..device import resolve_device, resolve_precision
 from ..errors import InputFormatError, LilmapsError, NumericalError
 from ..mapheader import LILMAPS_KIND, MapHeader
 from ..memory import release_free_memory
 from ..progress import ProgressCallback, report
-from . import adaptive
-from .frame import map_frame
+from . import adaptive, track
+from .frame import algorithm1, map_frame
 from .mapfile import MapState, load_decoder_from_map
 from .resume import check_resumable, partial_path, resume_point
 from .validate import validate_config
@@ -86,6 +87,10 @@ class MappingSummary:
     frame_seconds: list[float] = field(default_factory=list)  # this run, per frame
     frame_points: list[int] = field(default_factory=list)  # this run: points per frame
     resumed_from: int = 0  # frames already done when this run started
+    # "recorded" | "replayed" (mapping/track.py) | "" ; for a replay, the recording run's
+    # Algorithm 1 seconds of the frames this run took from it (not in decoder_seconds)
+    decoder_track: str = ""
+    track_decoder_seconds: float = 0.0
 
 
 def _initial_state(cfg: MappingConfig, ds: Dataset, device: torch.device) -> MapState:
@@ -129,7 +134,8 @@ def _stats(state: MapState) -> dict:
 
 def run_mapping(dataset_path: str | Path, out_path: str | Path, cfg: MappingConfig, *,
                 on_progress: ProgressCallback | None = None, resume: bool = False,
-                allow_empty: bool = False) -> MappingSummary:
+                allow_empty: bool = False, record_track: str | Path | None = None,
+                replay_track: str | Path | None = None) -> MappingSummary:
     """Map a prepared dataset into a LiLMaps map file at ``out_path``.
 
     With ``resume=True``, continue from the last checkpoint (``out_path`` + ``.partial``,
@@ -139,8 +145,18 @@ def run_mapping(dataset_path: str | Path, out_path: str | Path, cfg: MappingConf
     ``out_path.partial`` is an error too (resume it or delete it). A run in which no frame
     gives a point is an :class:`InputFormatError` unless ``allow_empty``; a non-finite
     value stops it with a :class:`NumericalError` naming the frame and the stage.
+
+    ``record_track`` writes Algorithm 1's decoder track to that path (from the first frame:
+    not with ``resume``); ``replay_track`` takes Algorithm 1 from such a track, recorded by
+    a run with the same settings but for ``update`` and the run-only fields, and gives the
+    map that run would give with this ``update`` (:mod:`.track`).
     """
     validate_config(cfg)
+    if record_track is not None and replay_track is not None:
+        raise LilmapsError("a run either records a decoder track or replays one, not both")
+    if record_track is not None and resume:
+        raise LilmapsError("a decoder track is recorded from the first frame: record it in a "
+                           "run without --resume", path=record_track)
     out_path = Path(out_path)
     if out_path.is_dir():
         raise LilmapsError("the output path is a directory; give a map file name",
@@ -158,17 +174,32 @@ def run_mapping(dataset_path: str | Path, out_path: str | Path, cfg: MappingConf
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:
-        return _run(dataset_path, out_path, cfg, device, on_progress, resume, allow_empty)
+        return _run(dataset_path, out_path, cfg, device, on_progress, resume, allow_empty,
+                    record_track, replay_track)
     finally:
         torch.set_num_threads(threads_before)
 
 
+def _decoder_stage(stack: contextlib.ExitStack, state: MapState, ds: Dataset,
+                   record: str | Path | None, replay: str | Path | None
+                   ) -> track.TrackRecorder | track.TrackReplay | None:
+    """The run's stand-in for Algorithm 1, if it records or replays a decoder track."""
+    if record is None and replay is None:
+        return None
+    precision = resolve_precision(state.cfg.precision, state.device)
+    if record is not None:
+        return stack.enter_context(track.TrackRecorder(record, state, precision, ds.source,
+                                                       algorithm1))
+    return stack.enter_context(track.TrackReplay(replay, state, precision, ds.source))
+
+
 def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: torch.device,
-         on_progress: ProgressCallback | None, resume: bool, allow_empty: bool
+         on_progress: ProgressCallback | None, resume: bool, allow_empty: bool,
+         record_track: str | Path | None = None, replay_track: str | Path | None = None
          ) -> MappingSummary:
     part = partial_path(out_path)
     src = out_path
-    with Dataset(dataset_path) as ds:
+    with Dataset(dataset_path) as ds, contextlib.ExitStack() as stack:
         from ..encoders.input_variants import make_input_source
 
         if resume:
@@ -185,6 +216,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
         else:
             state = _initial_state(cfg, ds, device)
         resumed_from = state.frames_done
+        stage = _decoder_stage(stack, state, ds, record_track, replay_track)
         source = make_input_source(ds, cfg.inputs, seed=cfg.seed)
         schedule = frame_schedule(ds.n_frames, cfg.frame_step, cfg.max_frames)
         total = len(schedule)
@@ -196,7 +228,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
             index = schedule[pos]
             lpc = source(ds.frame(index))
             try:
-                st = map_frame(state, lpc)
+                st = map_frame(state, lpc, stage)
             except NumericalError as e:
                 kept = (f"; the last good checkpoint {part.name} is kept" if part.exists()
                         else "; nothing was written") + " (is a learning rate too high?)"
@@ -246,4 +278,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
         opt_seconds=state.opt_seconds,
         map_iterations=state.map_iterations, frame_seconds=frame_seconds,
         frame_points=frame_points,
-        resumed_from=resumed_from)
+        resumed_from=resumed_from,
+        decoder_track="" if stage is None else (
+            "recorded" if isinstance(stage, track.TrackRecorder) else "replayed"),
+        track_decoder_seconds=getattr(stage, "recorded_seconds", 0.0))
