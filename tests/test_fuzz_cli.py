@@ -711,11 +711,11 @@ def test_nan_mid_run_keeps_the_last_good_checkpoint(base: Path, tmp_path: Path,
     real = mapper.map_frame
     seen: list[int] = []
 
-    def diverge_at_frame_2(state, lpc):  # type: ignore[no-untyped-def]
+    def diverge_at_frame_2(state, lpc, stage=None):  # type: ignore[no-untyped-def]
         seen.append(1)
         if len(seen) == 3:
             state.cfg.lr_features = 1e38
-        return real(state, lpc)
+        return real(state, lpc, stage)
 
     monkeypatch.setattr(mapper, "map_frame", diverge_at_frame_2)
     before = snapshot(d)

@@ -136,3 +136,34 @@ def test_a_signal_swallowed_by_a_finaliser_still_stops_the_run(tmp_path: Path, s
     finally:
         signals.clear()
     report(None, 1, 3)  # once handled, the request is forgotten
+
+
+def test_a_swallowed_stop_prints_no_traceback_and_other_errors_still_do(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A stop request raised inside a finaliser is pending, so its "Exception ignored"
+    report (a traceback on stderr) is left out; any other unraisable error is reported."""
+    import sys
+
+    from lilmaps_cli import signals
+
+    class _Fails:
+        def __del__(self) -> None:
+            raise ValueError("a real finaliser bug")
+
+    seen: list[type[BaseException]] = []
+    before = sys.unraisablehook
+    def record(u: object) -> None:
+        seen.append(type(u.exc_value))  # type: ignore[attr-defined]
+
+    sys.unraisablehook = record
+    try:
+        with signals.quiet_swallowed_stops():
+            obj = _SignalledInFinaliser(signal.SIGTERM)
+            del obj  # swallowed, pending: not reported
+            bad = _Fails()
+            del bad  # reported to the previous hook
+            assert seen == [ValueError]
+        assert sys.unraisablehook is record  # restored on exit
+    finally:
+        signals.clear()
+        sys.unraisablehook = before

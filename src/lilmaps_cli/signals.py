@@ -6,12 +6,17 @@ the exception the handler raises is printed as "Exception ignored" and swallowed
 run would go on to write its results as if nothing had happened. So the handler also
 records the request, and the library's safe points (:func:`raise_if_stopped`: every
 progress report and every atomic rename) raise it again: a stop request always stops the
-run before it writes another output.
+run before it writes another output. Python would also print the swallowed raise with its
+traceback; :func:`quiet_swallowed_stops` (installed with the handlers) leaves that out, as
+the request is not lost, and passes every other unraisable exception on.
 """
 
 from __future__ import annotations
 
 import signal
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 
@@ -44,3 +49,22 @@ def clear() -> None:
     """Forget the request once it has been handled (the command's exit)."""
     global _pending
     _pending = None
+
+
+@contextmanager
+def quiet_swallowed_stops() -> Iterator[None]:
+    """While active, a stop request that a finaliser swallowed (a KeyboardInterrupt raised
+    by :func:`on_stop_signal` and recorded as pending) is not printed as "Exception
+    ignored" with a traceback; anything else goes to the previous ``sys.unraisablehook``."""
+    previous: Callable[[Any], object] = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        if _pending is not None and isinstance(unraisable.exc_value, KeyboardInterrupt):
+            return  # raised again at the next safe point
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        yield
+    finally:
+        sys.unraisablehook = previous

@@ -73,7 +73,8 @@ def guarded(fn: F) -> F:
                 # (a SIGINT ignored, as in a background job, stays ignored)
                 previous[signal.SIGINT] = signal.signal(signal.SIGINT, signals.on_stop_signal)
         try:
-            return fn(*args, **kwargs)
+            with signals.quiet_swallowed_stops():
+                return fn(*args, **kwargs)
         except LilmapsError as e:
             if debug_enabled():
                 console.print_exception()
