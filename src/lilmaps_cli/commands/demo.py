@@ -53,12 +53,16 @@ REDUCED = DemoSize(name="reduced", frames=48, width=160, height=120, density=400
 QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
                  map_iters=16, decoder_iters=40, pixel_stride=1, taus=(0.01, 0.02, 0.05),
                  other_vocabularies=("nuscenes16",))
-#: the paper's settings (300 frames of 640x480, 100 iterations): hours on a CPU. The tau
-#: sweep's off-default cells only count features, which gives exactly the counts of full
-#: iterations (see GridOptions.sweep_counts_only)
+#: the paper's settings (300 frames of 640x480, 100 iterations): about an hour on a 2-core
+#: CPU. The tau sweep's off-default cells only count features, which gives exactly the
+#: counts of full iterations (see GridOptions.sweep_counts_only). Its taus start at 0.01:
+#: tau = 0.005 lies below the simulated encoder's own cell-to-cell distance (noise^2 =
+#: 0.01), where nearly every cell of every frame is a new feature (about 2800 a frame, over
+#: 100000 after 37 frames), and its ENC count alone takes longer than the rest of the run
+#: (README, "demo --full"); ``eval --ablation --taus 0.005,...`` runs it
 FULL = DemoSize(name="full", frames=None, width=640, height=480, density=2500.0,
                 map_iters=None, decoder_iters=None, pixel_stride=None,
-                updates=("none", "ema", "mean"))
+                taus=(0.01, 0.02, 0.05, 0.1), updates=("none", "ema", "mean"))
 
 QUERY_TEXT = "a sofa"
 
@@ -128,9 +132,9 @@ def demo_command(
                                 help="Where the scene, maps, tables and plots go."),
     full: bool = typer.Option(False, "--full",
                               help="The paper's settings (300 frames 640x480, 100 iterations)"
-                              ": hours on a CPU."),
+                              ": about an hour on 2 CPU cores."),
     quick: bool = typer.Option(False, "--quick",
-                               help="A smaller smoke run (16 frames, 10 iterations)."),
+                               help="A smaller smoke run (12 frames 160x120, 16 iterations)."),
     jobs: int = typer.Option(2, "--jobs", "-j",
                              help="Local worker processes (each with cores/jobs threads)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]."),
