@@ -241,3 +241,21 @@ def test_map_command_records_and_replays(recorded, tmp_path: Path) -> None:
     # the track is an input: no output may replace it
     res = runner.invoke(app, [*base, "-o", str(track), "--decoder-track", str(track)])
     assert res.exit_code == 2 and "same file as --decoder-track" in res.output
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--record-track", "t1.h5", "--decoder-track", "t2.h5"], "exclude each other"),
+    (["--record-track", "t1.h5", "--decoder-init", "pretrained"], "need Algorithm 1 online"),
+    (["--decoder-track", "t2.h5", "--decoder-init", "pretrained"], "need Algorithm 1 online"),
+])
+def test_map_command_refuses_track_options_that_cannot_work(recorded, tmp_path: Path, extra,
+                                                             message) -> None:
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+
+    scene, _, _ = recorded
+    args = [str(tmp_path / a) if a.endswith(".h5") else a for a in extra]
+    res = CliRunner().invoke(app, ["map", str(scene), "-o", str(tmp_path / "m.h5"), *args])
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -212,6 +212,16 @@ def map_command(
     if init is not None and not Path(init).is_file():
         raise InputFormatError("--decoder-init is neither 'adaptive', 'pretrained' nor an "
                                "existing map file", path=init)
+    if record_track is not None or decoder_track is not None:
+        if record_track is not None and decoder_track is not None:
+            raise LilmapsError("--record-track and --decoder-track exclude each other: a run "
+                               "records Algorithm 1 or replays it")
+        if cfg.decoder_init != "adaptive":
+            raise LilmapsError("--record-track / --decoder-track need Algorithm 1 online "
+                               f"(--decoder-init adaptive), not {cfg.decoder_init!r}")
+        if record_track is not None and resume:
+            raise LilmapsError("--record-track records from the first frame: not with "
+                               "--resume")
     features = (features_file(cfg.inputs.encoder) or None) if cfg.inputs.variant == "encoder" \
         else None
     check_outputs({"-o": output, "-o's checkpoint": partial_path(output),
