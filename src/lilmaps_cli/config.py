@@ -107,6 +107,25 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
+def differing_settings(a: dict[str, Any], b: dict[str, Any]
+                       ) -> list[tuple[str, Any, Any]]:
+    """``(dotted key, value in a, value in b)`` of every setting that differs between two
+    :func:`to_dict` configs (nested dicts flattened; a missing key is None), sorted."""
+    fa, fb = _flatten(a), _flatten(b)
+    return [(k, fa.get(k), fb.get(k)) for k in sorted(set(fa) | set(fb))
+            if fa.get(k) != fb.get(k)]
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def from_dict(cls: type[T], data: dict[str, Any]) -> T:
     """Plain dict -> dataclass, recursing into nested dataclass fields; unknown keys are an
     error so that a typo in a TOML file does not pass silently."""

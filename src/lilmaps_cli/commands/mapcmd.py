@@ -191,6 +191,7 @@ def map_command(
     from ..fileio import check_outputs
     from ..mapping.mapper import run_mapping
     from ..mapping.resume import check_resumable, partial_path, resume_point
+    from ..mapping.track import check_track_options
     from ..mapping.validate import validate_config
 
     options = dict(tau=tau, levels=levels, leaf_size=leaf_size, feature_size=feature_size,
@@ -212,16 +213,7 @@ def map_command(
     if init is not None and not Path(init).is_file():
         raise InputFormatError("--decoder-init is neither 'adaptive', 'pretrained' nor an "
                                "existing map file", path=init)
-    if record_track is not None or decoder_track is not None:
-        if record_track is not None and decoder_track is not None:
-            raise LilmapsError("--record-track and --decoder-track exclude each other: a run "
-                               "records Algorithm 1 or replays it")
-        if cfg.decoder_init != "adaptive":
-            raise LilmapsError("--record-track / --decoder-track need Algorithm 1 online "
-                               f"(--decoder-init adaptive), not {cfg.decoder_init!r}")
-        if record_track is not None and resume:
-            raise LilmapsError("--record-track records from the first frame: not with "
-                               "--resume")
+    check_track_options(cfg, record_track, decoder_track, resume)
     features = (features_file(cfg.inputs.encoder) or None) if cfg.inputs.variant == "encoder" \
         else None
     check_outputs({"-o": output, "-o's checkpoint": partial_path(output),

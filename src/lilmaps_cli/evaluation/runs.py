@@ -289,9 +289,8 @@ def _track_options(cell: CellSpec, workdir: str | Path, out: Path) -> dict[str, 
     if cell.record_track:
         return {"record_track": track_path(out)}
     rid = cell.requires.get("decoder_track")
-    if rid is not None and track_path(map_path(workdir, rid)).is_file():
-        return {"replay_track": track_path(map_path(workdir, rid))}
-    return {}
+    recorded = None if rid is None else track_path(map_path(workdir, rid))
+    return {"replay_track": recorded} if recorded is not None and recorded.is_file() else {}
 
 
 def _known_features(summary: Any) -> int | None:

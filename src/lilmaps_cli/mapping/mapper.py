@@ -152,11 +152,7 @@ def run_mapping(dataset_path: str | Path, out_path: str | Path, cfg: MappingConf
     map that run would give with this ``update`` (:mod:`.track`).
     """
     validate_config(cfg)
-    if record_track is not None and replay_track is not None:
-        raise LilmapsError("a run either records a decoder track or replays one, not both")
-    if record_track is not None and resume:
-        raise LilmapsError("a decoder track is recorded from the first frame: record it in a "
-                           "run without --resume", path=record_track)
+    track.check_track_options(cfg, record_track, replay_track, resume)
     out_path = Path(out_path)
     if out_path.is_dir():
         raise LilmapsError("the output path is a directory; give a map file name",

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import MappingConfig, from_dict, to_dict
+from ..config import MappingConfig, differing_settings, from_dict, to_dict
 from ..errors import InputFormatError, LilmapsError
 from ..fileio import open_h5
 
@@ -26,16 +26,6 @@ def _algorithm_fields(cfg: MappingConfig) -> dict:
     for k in RUN_FIELDS:
         d.pop(k, None)
     return d
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 def partial_path(out_path: str | Path) -> Path:
@@ -80,8 +70,7 @@ def check_resume(path: str | Path, cfg: MappingConfig) -> ResumePoint:
 
 
 def check_resumable(stored: MappingConfig, cfg: MappingConfig, path: Path) -> None:
-    a, b = _flatten(_algorithm_fields(stored)), _flatten(_algorithm_fields(cfg))
-    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    diff = differing_settings(_algorithm_fields(stored), _algorithm_fields(cfg))
     if diff:
-        shown = ", ".join(f"{k} ({a.get(k)} in the map, {b.get(k)} now)" for k in diff[:3])
+        shown = ", ".join(f"{k} ({a} in the map, {b} now)" for k, a, b in diff[:3])
         raise LilmapsError(f"cannot resume with different settings: {shown}", path=path)

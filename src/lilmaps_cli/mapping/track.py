@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
@@ -91,10 +92,23 @@ def candidates_digest(cands: np.ndarray) -> np.ndarray:
     return np.frombuffer(h.digest(), np.uint8).copy()
 
 
-def _require_adaptive(cfg: MappingConfig) -> None:
+def check_track_options(cfg: MappingConfig, record: object, replay: object,
+                        resume: bool) -> None:
+    """Refuse decoder-track options that cannot work (:class:`LilmapsError`): recording and
+    replaying at once, a track without Algorithm 1 online, recording on a resumed run. The
+    ``map`` command calls it before any work, :func:`.mapper.run_mapping` again."""
+    if record is None and replay is None:
+        return
+    if record is not None and replay is not None:
+        raise LilmapsError("--record-track and --decoder-track exclude each other: a run "
+                           "records Algorithm 1 or replays it, not both")
     if cfg.decoder_init != "adaptive":
-        raise LilmapsError("a decoder track needs an adaptive decoder (decoder_init "
-                           f"'adaptive'), this run's is {cfg.decoder_init!r}")
+        raise LilmapsError("a decoder track needs an adaptive decoder: --record-track / "
+                           "--decoder-track need Algorithm 1 online (--decoder-init "
+                           f"adaptive), not {cfg.decoder_init!r}")
+    if record is not None and resume:
+        raise LilmapsError("--record-track records from the first frame: record it in a run "
+                           "without --resume")
 
 
 class TrackRecorder:
@@ -105,7 +119,6 @@ class TrackRecorder:
     def __init__(self, path: str | Path, state: MapState, precision: str,
                  dataset_source: str, algorithm1: DecoderStage) -> None:
         cfg = state.cfg
-        _require_adaptive(cfg)
         self.path = Path(path)
         self._algorithm1 = algorithm1
         self._attrs = {"format": TRACK_FORMAT, "version": TRACK_VERSION,
@@ -118,7 +131,7 @@ class TrackRecorder:
         self._steps = 0
         self._stack = contextlib.ExitStack()
         self._h5: Any = None
-        self._memory: AdaptiveMemory = state.memory
+        self._state = state  # its memory is written at the end
 
     def __enter__(self) -> TrackRecorder:
         import h5py
@@ -134,8 +147,6 @@ class TrackRecorder:
         return self._stack.__exit__(exc_type, exc, tb)
 
     def __call__(self, state: MapState, cands: np.ndarray, points: int, bf16: bool) -> int:
-        import time
-
         t0 = time.perf_counter()
         new = self._algorithm1(state, cands, points, bf16)
         seconds = time.perf_counter() - t0
@@ -154,7 +165,6 @@ class TrackRecorder:
         row["step"].append(step)
         row["seconds"].append(seconds)
         row["torch_gen"].append(state.torch_gen.get_state().numpy().copy())
-        self._memory = mem
         return new
 
     def _append_decoder(self, decoder: torch.nn.Module) -> None:
@@ -190,7 +200,7 @@ class TrackRecorder:
             f.create_dataset(f"calls/{k}", data=v)
         for k in ("features", "encodings", "fvectors", "f_index"):
             f.create_dataset(f"memory/{k}",
-                             data=getattr(self._memory, k).detach().cpu().numpy())
+                             data=getattr(self._state.memory, k).detach().cpu().numpy())
 
 
 class TrackReplay:
@@ -203,7 +213,6 @@ class TrackReplay:
         from ..validate.track import validate_track
 
         cfg = state.cfg
-        _require_adaptive(cfg)
         self.path = Path(path)
         self._f = open_h5(self.path, "decoder track")
         try:

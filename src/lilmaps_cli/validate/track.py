@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..config import differing_settings
 from . import rules as r
 from .core import Array, Attr, Checked, Spec
 
@@ -47,17 +48,6 @@ TRACK = Spec(
 )
 
 
-def _differences(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
-    out: list[str] = []
-    for k in sorted(set(a) | set(b)):
-        x, y = a.get(k), b.get(k)
-        if isinstance(x, dict) and isinstance(y, dict):
-            out += _differences(x, y, f"{prefix}{k}.")
-        elif x != y:
-            out.append(f"{prefix}{k} ({x} in the track, {y} now)")
-    return out
-
-
 def validate_track(f: Any, path: str | Path, *, config: Mapping[str, Any], precision: str,
                    dataset_source: str, decoder: Mapping[str, torch.Tensor],
                    memory: Any, generator_size: int
@@ -68,9 +58,10 @@ def validate_track(f: Any, path: str | Path, *, config: Mapping[str, Any], preci
     ``generator_size`` its torch generator's state size. Returns the ``calls/*`` arrays and
     the ``memory/*`` arrays (read once, rules applied)."""
     chk = Checked(f, path, TRACK)
-    diff = _differences(chk.value("config"), dict(config))
+    diff = differing_settings(chk.value("config"), dict(config))
     if diff:
-        chk.fail("recorded with other settings: " + ", ".join(diff[:3]), field="attrs[config]")
+        chk.fail("recorded with other settings: " + ", ".join(
+            f"{k} ({a} in the track, {b} now)" for k, a, b in diff[:3]), field="attrs[config]")
     if chk.value("precision") != precision:
         chk.fail(f"recorded in {chk.value('precision')}, this run computes in {precision} "
                  "(set --precision to match)", field="attrs[precision]")
