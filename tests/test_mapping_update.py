@@ -81,3 +81,37 @@ def test_unit_targets_are_the_normalised_update(rule):
                                torch.nn.functional.normalize(meas, dim=1))
     torch.testing.assert_close(unit_update_targets(rule, meas, None, n_obs, meas_sq),
                                torch.nn.functional.normalize(meas, dim=1))
+
+
+@pytest.mark.parametrize("rule", ["ema", "mean", "none"])
+def test_frame_targets_blockwise_equal_the_whole_update(rule):
+    """eq. (1)'s targets as the mapper forms them (the prediction asked block by block for
+    the rows observed before, into a reused array) equal the update of the whole sample,
+    normalised: rows never observed take their measurement, the others mix it with the
+    prediction; blocks and the split into seen and unseen rows change nothing."""
+    from lilmaps_cli.mapping import frame
+
+    g = torch.Generator().manual_seed(1)
+    rows, dim = 2 * frame._TARGET_CHUNK + 123, 6
+    palette = torch.randn(9, dim, generator=g) * 2.0
+    pal_idx = torch.randint(0, 9, (rows,), generator=g)
+    n_obs = torch.randint(1, 4, (rows,), generator=g)
+    pred = torch.randn(rows, dim, generator=g)
+    asked: list[int] = []
+
+    def predict(r: torch.Tensor) -> torch.Tensor:
+        assert bool((n_obs[r] > 1).all()), "asked for a row never observed"
+        asked.append(len(r))
+        return pred[r]
+
+    out = torch.full((rows, dim), float("nan"))
+    got = frame.unit_targets(rule, palette, pal_idx, n_obs, predict, out)
+    meas = palette[pal_idx]
+    want = torch.nn.functional.normalize(
+        update_targets(rule, meas, pred * (n_obs > 1)[:, None], n_obs), dim=1)
+    torch.testing.assert_close(got, want)
+    assert got.data_ptr() == out.data_ptr()
+    assert sum(asked) == int((n_obs > 1).sum())
+    assert max(asked) == frame._TARGET_CHUNK  # one product shape for every full block
+    none = frame.unit_targets(rule, palette, pal_idx, n_obs, None, torch.empty(rows, dim))
+    torch.testing.assert_close(none, torch.nn.functional.normalize(meas, dim=1))

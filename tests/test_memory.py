@@ -36,3 +36,27 @@ def test_elsewhere_it_does_nothing(monkeypatch):
         assert memory.release_free_memory() is False
     finally:
         memory._malloc_trim.cache_clear()
+
+
+@pytest.mark.skipif(memory._malloc_trim() is None, reason="needs glibc's malloc_trim")
+def test_the_cap_trims_only_once_memory_grew_by_its_margin():
+    """Between frames the mapper trims only when the resident memory grew by the margin
+    since the last trim: small growth is left alone (its pages would only fault back in),
+    a large one is returned."""
+    cap = memory.MemoryCap(margin_mib=100.0)
+    assert cap.after_frame() is False  # the first frame sets the base
+    assert cap.after_frame() is False  # nothing grew
+    blocks = [np.ones(8192) for _ in range(3200)]  # 200 MiB in 64 KiB heap blocks
+    keep = blocks[::64]
+    del blocks
+    before = _rss_mib()
+    assert cap.after_frame() is True
+    assert before - _rss_mib() > 100, (before, _rss_mib())
+    assert cap.after_frame() is False  # the base is now the trimmed size
+    assert len(keep) == 50
+
+
+def test_resident_memory_is_read_on_linux():
+    rss = memory.resident_mib()
+    if sys.platform.startswith("linux"):
+        assert rss is not None and 10 < rss < 1e6

@@ -4,17 +4,25 @@ Each mapped frame allocates and frees hundreds of MB of short-lived arrays (the 
 tables, targets, gradients, Adam's state over them) of sizes that change from frame to
 frame. glibc's allocator keeps most of what is freed in its arenas, fragmented, so a
 process's resident memory grows frame by frame far beyond what it uses (measured: about
-300 MiB held after 40 frames at 640x480, returned by one ``malloc_trim``). Calling
-:func:`release_free_memory` between frames caps that at one frame's working set.
-Elsewhere (macOS, Windows, musl) it does nothing.
+300 MiB held after 40 frames at 640x480, returned by one ``malloc_trim``).
+:func:`release_free_memory` returns it. Elsewhere (macOS, Windows, musl) it does nothing.
+
+Trimming is not free: every page it returns faults back in (zeroed by the kernel) when
+the next frame allocates there. Trimmed after every frame, a 640x480 frame paid about 2.3 M
+extra page faults per 150 frames (a tenth of its time on the 2-core CPUs here) to save a
+tenth of the peak. :class:`MemoryCap` trims only when the resident memory has grown by
+``margin_mib`` since the last trim, which bounds the growth without the faults.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
+from dataclasses import dataclass
 from functools import cache
+from pathlib import Path
 from typing import Any
 
 
@@ -38,3 +46,35 @@ def release_free_memory() -> bool:
         return False
     trim(0)
     return True
+
+
+def resident_mib() -> float | None:
+    """This process's resident memory in MiB (Linux ``/proc``), None where unknown."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@dataclass
+class MemoryCap:
+    """Between frames: give the allocator's free pages back once the resident memory has
+    grown by ``margin_mib`` since the last time (or since the start)."""
+
+    margin_mib: float = 128.0
+    _base: float | None = None
+
+    def after_frame(self) -> bool:
+        """Trim if the memory grew past the margin; True when it trimmed."""
+        rss = resident_mib()
+        if rss is None or _malloc_trim() is None:
+            return False
+        if self._base is None:
+            self._base = rss
+            return False
+        if rss - self._base < self.margin_mib:
+            return False
+        release_free_memory()
+        self._base = resident_mib() or rss
+        return True

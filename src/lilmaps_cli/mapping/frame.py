@@ -6,7 +6,9 @@ the whole per-frame sequence and its determinism)."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -157,25 +159,35 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
                    None if f_b is None else f_b.to(torch.bfloat16)).float()
 
 
-#: rows per chunk of :func:`unit_targets` (the fastest of 512 / 2048 / 16384 on one core)
+#: rows per block of :func:`unit_targets` (a block's prediction and targets stay in cache)
 _TARGET_CHUNK = 2048
 
 
 def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
-                 pred: torch.Tensor | None, n_obs: torch.Tensor) -> torch.Tensor:
-    """eq. (1)'s target of every sampled point, as unit rows (the loss is a cosine): the
-    measurement update of its measured feature ``palette[pal_idx]`` and the map's
-    prediction ``pred`` (:func:`.update.unit_update_targets`). Constant during the frame's
-    iterations, so computed once, chunk by chunk into one (S, D) array."""
-    out = torch.empty((len(pal_idx), palette.shape[1]), dtype=torch.float32,
-                      device=palette.device)
+                 n_obs: torch.Tensor, predict: Callable[[torch.Tensor], torch.Tensor] | None,
+                 out: torch.Tensor) -> torch.Tensor:
+    """eq. (1)'s target of every sampled point, as unit rows (the loss is a cosine), into
+    ``out`` (S, D): the measurement update of its measured feature ``palette[pal_idx]``
+    and the map's prediction (:func:`.update.unit_update_targets`). ``predict(rows)``
+    gives the prediction (k, D) at the sample rows ``rows`` (an index tensor); it is asked
+    for the rows whose voxel was observed before (``n_obs > 1``; the others have none and
+    take their measurement) in blocks of :data:`_TARGET_CHUNK` rows, so the prediction
+    never exists as one (S, D) array, each block's rows are still in cache when their
+    targets are formed, and the products keep one shape (a new row count is a new
+    matrix-product primitive that oneDNN keeps). ``predict`` None: no prediction (rule
+    ``none``, or no point observed before). Constant during the frame's iterations, so
+    computed once."""
     palette_sq = torch.linalg.vecdot(palette, palette)  # |meas|^2 once per palette entry
-    for s in range(0, len(pal_idx), _TARGET_CHUNK):
-        sl = slice(s, s + _TARGET_CHUNK)
-        idx = pal_idx[sl]
-        out[sl] = unit_update_targets(rule, palette.index_select(0, idx),
-                                      None if pred is None else pred[sl], n_obs[sl],
-                                      palette_sq.index_select(0, idx))
+    seen = n_obs > 1 if predict is not None else torch.zeros_like(n_obs, dtype=torch.bool)
+    for rows, with_pred in ((torch.nonzero(seen).reshape(-1), True),
+                            (torch.nonzero(~seen).reshape(-1), False)):
+        for s in range(0, len(rows), _TARGET_CHUNK):
+            r = rows[s:s + _TARGET_CHUNK]
+            idx = pal_idx.index_select(0, r)
+            pred = predict(r) if with_pred and predict is not None else None
+            out[r] = unit_update_targets(rule, palette.index_select(0, idx), pred,
+                                         n_obs.index_select(0, r),
+                                         palette_sq.index_select(0, idx))
     return out
 
 
@@ -255,21 +267,21 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
     # that require grad)
     frame_decoder = bf16_copy(state.decoder) if bf16 else state.decoder
 
-    # 3. measurement update: the map's prediction before this frame's optimisation, on the
-    #    sampled points whose finest voxel was observed before (targets are mixed per batch)
+    # 3. measurement update: eq. (1)'s targets from the measurements and the map's
+    #    prediction before this frame's optimisation at the sampled points whose finest
+    #    voxel was observed before (targets are mixed per batch)
     palette = torch.from_numpy(np.ascontiguousarray(lpc.palette, np.float32)).to(dev)
     pal_idx = torch.from_numpy(lpc.index[sample].astype(np.int64)).to(dev)
     n_obs = torch.from_numpy(n_obs_np).to(dev)
-    observed = np.flatnonzero(n_obs_np > 1)
-    pred: torch.Tensor | None = None
-    if cfg.update != "none" and len(observed):
-        pred = torch.zeros((n_sample, state.embedding_dim), device=dev)
-        obs_t = torch.from_numpy(observed).to(dev)
+    predict = None
+    if cfg.update != "none" and bool((n_obs_np > 1).any()):
+        predict = partial(decode_rows, frame_decoder, tables, tables.corners, tables.fvectors,
+                          bf16=bf16)
+    unit = None
+    if iters:
         with torch.no_grad():
-            for s in range(0, len(observed), 8192):
-                sl = obs_t[s: s + 8192]
-                pred[sl] = decode_rows(frame_decoder, tables, tables.corners,
-                                       tables.fvectors, sl, bf16)
+            unit = unit_targets(cfg.update, palette, pal_idx, n_obs, predict,
+                                state.scratch.rows("targets", n_sample, state.embedding_dim, dev))
 
     # 4. eq. (1): optimise the frame's corner features and F vectors, decoder frozen
     t2 = time.perf_counter()
@@ -282,8 +294,6 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
                        "lr": cfg.lr_features if cfg.lr_fvectors is None else cfg.lr_fvectors})
     opt = make_adam(groups, cfg.lr_features)
     bs = min(cfg.batch_size, n_sample)
-    unit = unit_targets(cfg.update, palette, pal_idx, pred, n_obs) if iters else None
-    del pred
     # a decoder may compute the cosines and their gradients itself (both built-in ones):
     # then the step needs no autograd, and the gradients land in the same buffers every
     # iteration (autograd would allocate and zero a table-sized gradient each time)

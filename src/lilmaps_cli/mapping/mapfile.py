@@ -49,6 +49,7 @@ from .decoders.common import (
     set_trainable,
 )
 from .octree import CORNER_OFFSETS, GrowArray, KeyIndex, SparseOctree
+from .scratch import Scratch
 
 VERSION = 1
 #: rows per decoder call when decoding: the (rows, L) intermediates of 2048 rows stay in
@@ -79,6 +80,8 @@ class MapState:
     map_iterations: int = 0
     last_loss: float = float("nan")
     extra: dict[str, Any] = field(default_factory=dict)
+    # work arrays reused from frame to frame (never saved)
+    scratch: Scratch = field(default_factory=Scratch, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:

@@ -57,7 +57,7 @@ from ..datasets.store import Dataset
 from ..device import resolve_device, resolve_precision
 from ..errors import InputFormatError, LilmapsError, NumericalError
 from ..mapheader import LILMAPS_KIND, MapHeader
-from ..memory import release_free_memory
+from ..memory import MemoryCap
 from ..progress import ProgressCallback, report
 from . import adaptive, track
 from .frame import algorithm1, map_frame
@@ -218,6 +218,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
         total = len(schedule)
         frame_seconds: list[float] = []
         frame_points: list[int] = []
+        memory_cap = MemoryCap()
         run_start = time.perf_counter()
         for pos in range(state.frames_done, total):
             t0 = time.perf_counter()
@@ -234,7 +235,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
                     raise
                 raise InputFormatError(e.message, path=e.path or ds.path, frame=index,
                                        field=e.field) from e
-            release_free_memory()  # the frame's freed arrays back to the system
+            memory_cap.after_frame()  # freed arrays back to the system once they add up
             state.frames_done = pos + 1
             state.next_frame = schedule[pos + 1] if pos + 1 < total else ds.n_frames
             state.decoder_seconds += st.decoder_seconds
