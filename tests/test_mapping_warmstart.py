@@ -78,3 +78,24 @@ def test_targets_are_the_replay_encodings_of_the_nearest_known_features():
     np.testing.assert_array_equal(nearest_known(mem, palette), [1, 0, 1])
     t = point_targets(mem, palette, np.array([2, 0, 1, 0]))
     np.testing.assert_array_equal(t.numpy()[:, 0], [20.0, 20.0, 10.0, 20.0])
+
+
+def test_touches_new_finds_every_point_whose_voxel_got_a_new_corner():
+    """Only voxels allocated for the frame can have new corners (a voxel's corners come with
+    it): the fast test over those voxels equals looking at every point's 8 corners, for a
+    frame that sees old surface, new surface, and new voxels whose corners all existed."""
+    from lilmaps_cli.mapping.warmstart import touches_new
+
+    rng = np.random.default_rng(3)
+    tree = SparseOctree(CFG, feature_size=2)
+    tree.allocate(rng.random((4000, 3)).astype(np.float32) * 2.0)  # earlier frames
+    first_new = [len(lv.features) for lv in tree.levels]
+    first_voxel = tree.voxels_per_level()
+    pts = (rng.random((3000, 3)) * 3.0).astype(np.float32)  # overlaps and extends the map
+    vidx, _ = tree.allocate(pts)
+    brute = np.zeros(len(pts), bool)
+    for li, lv in enumerate(tree.levels):
+        brute |= (lv.voxel_corners.data[vidx[:, li]] >= first_new[li]).any(axis=1)
+    got = touches_new(tree, vidx, first_new, first_voxel)
+    np.testing.assert_array_equal(got, brute)
+    assert 0 < got.sum() < len(pts)

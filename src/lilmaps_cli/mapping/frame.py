@@ -91,10 +91,11 @@ def frame_tables(state: MapState, points: np.ndarray, vidx: np.ndarray) -> Frame
     rows_per_level, parts, base = [], [], 0
     for li, lv in enumerate(tree.levels):
         ok = vidx[:, li] >= 0
-        uv, vinv = np.unique(vidx[ok, li], return_inverse=True)
+        at: slice | np.ndarray = slice(None) if ok.all() else ok  # a slice copies less
+        uv, vinv = np.unique(vidx[at, li], return_inverse=True)
         uc, cinv = np.unique(lv.voxel_corners.data[uv].reshape(-1), return_inverse=True)
-        local[ok, li] = cinv.reshape(len(uv), 8)[vinv.reshape(-1)] + base
-        weights[ok, li] = lv.trilinear_weights(points[ok])
+        local[at, li] = cinv.reshape(len(uv), 8)[vinv.reshape(-1)] + base
+        weights[at, li] = lv.trilinear_weights(points[at])
         rows_per_level.append(uc)
         parts.append(lv.features.data[torch.from_numpy(uc).to(dev)])
         base += len(uc)
@@ -248,11 +249,12 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
 
     # 2. allocation (every point) and the frame's sample
     t1 = time.perf_counter()
-    first_new = [len(lv.features) for lv in tree.levels]
+    first_new = [len(lv.features) for lv in tree.levels]  # corner rows before
+    first_voxel = tree.voxels_per_level()
     vidx_all, _ = tree.allocate(lpc.points, initial_f(state))
     if cfg.corner_init == "replay":
         warmstart.warm_start(tree, state.memory, lpc.points, lpc.palette, lpc.index, vidx_all,
-                             first_new)
+                             first_new, first_voxel)
     fine_all = vidx_all[:, tree.fine]
     state.counts.append(np.zeros(len(tree.levels[tree.fine].voxels) - len(state.counts),
                                  np.int64))

@@ -167,11 +167,17 @@ class OctreeLevel:
     def trilinear_weights(self, points: np.ndarray) -> np.ndarray:
         """(N, 8) float32 trilinear weights of each point's voxel corners (sum 1)."""
         scaled = np.asarray(points, np.float64) / self.voxel_size
-        frac = (scaled - np.floor(scaled)).astype(np.float32)  # (N, 3) in [0, 1)
-        # weight of corner c = 4 dx + 2 dy + dz: prod over axes of (frac if d = 1 else 1 - frac)
-        both = np.stack([1.0 - frac, frac], axis=1)  # (N, 2, 3): [d, axis]
-        w = (both[:, :, None, None, 0] * both[:, None, :, None, 1]) * both[:, None, None, :, 2]
-        return w.reshape(len(frac), 8)
+        frac = np.subtract(scaled, np.floor(scaled), out=scaled).astype(np.float32)
+        # weight of corner c = 4 dx + 2 dy + dz: (wx * wy) * wz, w = frac where d = 1 and
+        # 1 - frac where d = 0; one axis at a time over contiguous columns
+        axes = [(1.0 - f, f) for f in np.ascontiguousarray(frac.T)]
+        out = np.empty((len(frac), 8), np.float32)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                xy = axes[0][dx] * axes[1][dy]
+                for dz in (0, 1):
+                    np.multiply(xy, axes[2][dz], out=out[:, 4 * dx + 2 * dy + dz])
+        return out
 
     def add_voxel_coords(self, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Insert voxels (and their missing corners, zero features). Returns (voxel index of

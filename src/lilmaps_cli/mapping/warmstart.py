@@ -58,24 +58,32 @@ def point_targets(memory: AdaptiveMemory, palette: np.ndarray, index: np.ndarray
     return enc[torch.from_numpy(k[inv.reshape(-1)])]
 
 
-def touches_new(tree: SparseOctree, vidx: np.ndarray, first_new: list[int]) -> np.ndarray:
-    """(N,) bool: the point's voxel has a corner allocated for this frame on some level."""
+def touches_new(tree: SparseOctree, vidx: np.ndarray, first_new: list[int],
+                first_voxel: list[int]) -> np.ndarray:
+    """(N,) bool: the point's voxel has a corner allocated for this frame on some level
+    (rows >= ``first_new``). A voxel's corners are allocated with it, so only a voxel
+    allocated for this frame (index >= ``first_voxel``) can have one: only those points'
+    corners are looked at (late in a run, the few on newly seen surface)."""
     out = np.zeros(len(vidx), bool)
     for li, lv in enumerate(tree.levels):
-        out |= (lv.voxel_corners.data[vidx[:, li]] >= first_new[li]).any(axis=1)
+        cand = np.flatnonzero(vidx[:, li] >= first_voxel[li])
+        if len(cand):
+            out[cand] |= (lv.voxel_corners.data[vidx[cand, li]] >= first_new[li]).any(axis=1)
     return out
 
 
 def warm_start(tree: SparseOctree, memory: AdaptiveMemory, points: np.ndarray,
                palette: np.ndarray, index: np.ndarray, vidx: np.ndarray,
-               first_new: list[int], max_points: int = MAX_POINTS) -> int:
-    """Warm-start the corners allocated for this frame from the frame's points (palette
-    entries ``palette[index]``); only the points that touch a new corner take part (in
-    later frames: the newly seen surface), at most about ``max_points`` of them. Returns the
-    number of corners set."""
+               first_new: list[int], first_voxel: list[int], max_points: int = MAX_POINTS
+               ) -> int:
+    """Warm-start the corners allocated for this frame (each level's corner rows from
+    ``first_new``, voxels from ``first_voxel``: the sizes before the allocation) from the
+    frame's points (palette entries ``palette[index]``); only the points that touch a new
+    corner take part (in later frames: the newly seen surface), at most about
+    ``max_points`` of them. Returns the number of corners set."""
     if len(memory) == 0:
         return 0
-    keep = np.flatnonzero(touches_new(tree, vidx, first_new))
+    keep = np.flatnonzero(touches_new(tree, vidx, first_new, first_voxel))
     if len(keep) == 0:
         return 0
     if len(keep) > max_points:  # every k-th in image order: spread over the new surface
