@@ -127,11 +127,17 @@ def sample_inputs(tables: FrameTables, corners: torch.Tensor, fvectors: torch.Te
     without F vectors)."""
     # a sparse product; its backward is index_add (deterministic on CPU), as is
     # index_select's (advanced indexing's, index_put with accumulate, is not)
-    e = weighted_rows(corners, tables.local[sl], tables.weights[sl])
+    e = weighted_rows(corners, _rows(tables.local, sl), _rows(tables.weights, sl))
     f_b = None
     if fvectors is not None and tables.f_local is not None:
-        f_b = fvectors.index_select(0, tables.f_local[sl])
+        f_b = fvectors.index_select(0, _rows(tables.f_local, sl))
     return e, f_b
+
+
+def _rows(t: torch.Tensor, sl: slice | torch.Tensor) -> torch.Tensor:
+    """Rows ``sl`` of ``t``: a view for a slice, ``index_select`` for an index tensor (a
+    third of advanced indexing's time)."""
+    return t[sl] if isinstance(sl, slice) else t.index_select(0, sl)
 
 
 def scatter_sample_grads(tables: FrameTables, sl: slice | torch.Tensor, ge: torch.Tensor,
@@ -152,7 +158,8 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
                 ) -> torch.Tensor:
     """Decoder output (float32) for sample rows ``sl`` from frame-local parameters; with
     ``bf16`` ``decoder`` is a :func:`bf16_copy` and runs on the encodings and F vectors cast
-    to bfloat16 (gradients flow back to the float32 parameters through the casts)."""
+    to bfloat16 (``fvectors`` may be given in it; gradients flow back to float32
+    parameters through the casts)."""
     e, f_b = sample_inputs(tables, corners, fvectors, sl)
     if not bf16:
         return decoder(e, f_b)
@@ -277,7 +284,11 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
     n_obs = torch.from_numpy(n_obs_np).to(dev)
     predict = None
     if cfg.update != "none" and bool((n_obs_np > 1).any()):
-        predict = partial(decode_rows, frame_decoder, tables, tables.corners, tables.fvectors,
+        # the F table cast once for the whole prediction (it changes only in eq. (1))
+        fv_pred = tables.fvectors
+        if bf16 and fv_pred is not None:
+            fv_pred = fv_pred.to(torch.bfloat16)
+        predict = partial(decode_rows, frame_decoder, tables, tables.corners, fv_pred,
                           bf16=bf16)
     unit = None
     if iters:
