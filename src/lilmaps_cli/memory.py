@@ -8,10 +8,11 @@ process's resident memory grows frame by frame far beyond what it uses (measured
 :func:`release_free_memory` returns it. Elsewhere (macOS, Windows, musl) it does nothing.
 
 Trimming is not free: every page it returns faults back in (zeroed by the kernel) when
-the next frame allocates there. Trimmed after every frame, a 640x480 frame paid about 2.3 M
-extra page faults per 150 frames (a tenth of its time on the 2-core CPUs here) to save a
-tenth of the peak. :class:`MemoryCap` trims only when the resident memory has grown by
-``margin_mib`` since the last trim, which bounds the growth without the faults.
+the next frame allocates there. Trimmed after every frame, 150 frames at 640x480 paid
+2.6 M minor page faults (0.43 M with :class:`MemoryCap`) and about 10 ms a frame for the
+trim itself, to save a tenth of the peak. :class:`MemoryCap` trims only when the resident
+memory has grown by ``margin_mib`` since the last trim, which bounds the growth without
+most of the faults.
 """
 
 from __future__ import annotations
