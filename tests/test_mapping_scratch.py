@@ -22,3 +22,13 @@ def test_rows_reuse_the_memory_while_they_fit():
     assert s.rows("grads", 10, 4, "cpu").dtype == torch.float32  # another dtype: new
     s.clear()
     assert s.rows("targets", 10, 4, "cpu").shape == (10, 4)
+
+
+def test_a_device_without_index_matches_the_array_on_it():
+    from lilmaps_cli.mapping.scratch import _same_device
+
+    assert _same_device(torch.device("cuda", 0), torch.device("cuda"))
+    assert _same_device(torch.device("cuda", 1), torch.device("cuda", 1))
+    assert not _same_device(torch.device("cuda", 0), torch.device("cuda", 1))
+    assert not _same_device(torch.device("cpu"), torch.device("cuda"))
+    assert _same_device(torch.device("cpu"), torch.device("cpu"))

@@ -26,10 +26,16 @@ class Scratch:
         when that was at least as long (and of the same width, dtype and device)."""
         buf = self._arrays.get(name)
         if (buf is None or buf.shape[0] < n or buf.shape[1] != width or buf.dtype != dtype
-                or buf.device != torch.device(device)):
+                or not _same_device(buf.device, torch.device(device))):
             buf = torch.empty((n, width), dtype=dtype, device=device)
             self._arrays[name] = buf
         return buf[:n]
 
     def clear(self) -> None:
         self._arrays.clear()
+
+
+def _same_device(have: torch.device, want: torch.device) -> bool:
+    """Whether an array on ``have`` serves ``want``; ``want`` without an index ("cuda")
+    takes any of its type (a run keeps its arrays on one device)."""
+    return have.type == want.type and (want.index is None or have.index == want.index)
