@@ -56,11 +56,17 @@ def candidate_features(lpc: LanguagePointCloud, max_points: int, rng: np.random.
                        ) -> np.ndarray:
     """The palette entries the frame's points use (Algorithm 1's inFeatures); when more than
     ``max_points`` are used, those of ``max_points`` randomly drawn points."""
-    used = np.unique(lpc.index)
+    used = _used_entries(lpc.index, len(lpc.palette))
     if len(used) > max_points:
         pick = rng.choice(len(lpc), size=max_points, replace=False)
-        used = np.unique(lpc.index[pick])
+        used = _used_entries(lpc.index[pick], len(lpc.palette))
     return lpc.palette[used]
+
+
+def _used_entries(index: np.ndarray, n: int) -> np.ndarray:
+    """``np.unique(index)`` for indices into ``n`` entries, by counting (numpy's unique of
+    a frame's 76800 indices takes ten times as long)."""
+    return np.flatnonzero(np.bincount(index, minlength=n))
 
 
 @dataclass
@@ -352,5 +358,7 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
             base += len(u)
         if fv is not None and len(tables.f_rows):
             tree.fvectors.data[torch.from_numpy(tables.f_rows).to(dev)] = fv.detach()
-    state.counts.data[np.unique(fine_all)] += 1
+    seen = np.zeros(len(state.counts), bool)  # each finest voxel the frame saw, once
+    seen[fine_all] = True
+    state.counts.data[seen] += 1
     return FrameStats(n, new, t_dec, time.perf_counter() - t1, t_opt, iters, loss_v)
