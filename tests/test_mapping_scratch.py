@@ -20,8 +20,6 @@ def test_rows_reuse_the_memory_while_they_fit():
     other = s.rows("grads", 10, 4, "cpu", torch.bfloat16)
     assert other.dtype == torch.bfloat16
     assert s.rows("grads", 10, 4, "cpu").dtype == torch.float32  # another dtype: new
-    s.clear()
-    assert s.rows("targets", 10, 4, "cpu").shape == (10, 4)
 
 
 def test_a_device_without_index_matches_the_array_on_it():

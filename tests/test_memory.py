@@ -60,3 +60,4 @@ def test_resident_memory_is_read_on_linux():
     rss = memory.resident_mib()
     if sys.platform.startswith("linux"):
         assert rss is not None and 10 < rss < 1e6
+        assert abs(rss - _rss_mib()) < 16  # the same /proc figure the tests read

@@ -68,8 +68,10 @@ class MemoryCap:
 
     def after_frame(self) -> bool:
         """Trim if the memory grew past the margin; True when it trimmed."""
+        if _malloc_trim() is None:
+            return False
         rss = resident_mib()
-        if rss is None or _malloc_trim() is None:
+        if rss is None:
             return False
         if self._base is None:
             self._base = rss

@@ -193,12 +193,12 @@ def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
     computed once."""
     palette_sq = torch.linalg.vecdot(palette, palette)  # |meas|^2 once per palette entry
     seen = n_obs > 1 if predict is not None else torch.zeros_like(n_obs, dtype=torch.bool)
-    for rows, with_pred in ((torch.nonzero(seen).reshape(-1), True),
-                            (torch.nonzero(~seen).reshape(-1), False)):
+    for rows, ask in ((torch.nonzero(seen).reshape(-1), predict),
+                      (torch.nonzero(~seen).reshape(-1), None)):
         for s in range(0, len(rows), _TARGET_CHUNK):
             r = rows[s:s + _TARGET_CHUNK]
             idx = pal_idx.index_select(0, r)
-            pred = predict(r) if with_pred and predict is not None else None
+            pred = None if ask is None else ask(r)
             out[r] = unit_update_targets(rule, palette.index_select(0, idx), pred,
                                          n_obs.index_select(0, r),
                                          palette_sq.index_select(0, idx))

@@ -31,9 +31,6 @@ class Scratch:
             self._arrays[name] = buf
         return buf[:n]
 
-    def clear(self) -> None:
-        self._arrays.clear()
-
 
 def _same_device(have: torch.device, want: torch.device) -> bool:
     """Whether an array on ``have`` serves ``want``; ``want`` without an index ("cuda")
