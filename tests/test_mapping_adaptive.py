@@ -278,6 +278,30 @@ def test_bf16_replay_keeps_the_reconstruction(matterport_clip):
     assert abs(bf16.mean() - fp32.mean()) < 0.002 and bf16.min() > fp32.min() - 0.01
 
 
+def test_bf16_applies_only_to_steps_with_enough_rows(matterport_clip):
+    """A step replaying fewer than BF16_MIN_ROWS features runs in float32 even with
+    ``bf16`` (equal to the byte to the float32 step); a larger one runs its products in
+    bfloat16 (another result, with about the same loss)."""
+    from lilmaps_cli.mapping.adaptive import BF16_MIN_ROWS
+
+    _, emb = matterport_clip
+    rng = np.random.default_rng(3)
+    feats = (emb[rng.integers(0, len(emb), BF16_MIN_ROWS + 10)]
+             + rng.normal(scale=0.05, size=(BF16_MIN_ROWS + 10, emb.shape[1]))
+             ).astype(np.float32)
+    for rows, equal in ((BF16_MIN_ROWS - 10, True), (BF16_MIN_ROWS + 10, False)):
+        out, loss = {}, {}
+        for bf16 in (False, True):
+            dec, mem, gen = _setup("full", emb.shape[1], seed=4)
+            res = optimize(dec, mem, feats[:rows], tau=TAU, iters=5, lr=1e-3, generator=gen,
+                           bf16=bf16)
+            assert res.new_features == rows
+            out[bf16] = torch.cat([p.detach().reshape(-1) for p in dec.parameters()])
+            loss[bf16] = res.loss
+        assert torch.equal(out[False], out[True]) == equal
+        assert abs(loss[True] - loss[False]) < 0.01
+
+
 def _full_decoder_and_rows(seed: int, rows: int = 700, m: int = 16, dim: int = 24,
                            dtype: torch.dtype = torch.float64):
     from lilmaps_cli.mapping.decoders.full import FullDecoder

@@ -60,8 +60,11 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray, str
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     x = (cols + 0.5 - cx) / fx * z
     y = (rows + 0.5 - cy) / fy * z
-    cam = np.stack([x, y, z], axis=1)
-    world = cam @ pose[:3, :3].T + pose[:3, 3]
+    # R @ cam + t written out: a BLAS product here would wake numpy's BLAS threads, whose
+    # spinning after the call takes the cores from the mapper's torch threads
+    rot = pose[:3, :3]
+    world = x[:, None] * rot[:, 0] + y[:, None] * rot[:, 1] + z[:, None] * rot[:, 2]
+    world += pose[:3, 3]
     return world.astype(np.float32), rows, cols
 
 

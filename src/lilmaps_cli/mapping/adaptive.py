@@ -25,6 +25,13 @@ from .adam import Stepper, make_adam
 # Initial scale of the random encodings of new features (Algorithm 1 line "Random(n, m)").
 ENCODING_INIT_STD = 1.0
 
+#: fewest replayed features (known + new) for which ``bf16`` runs Algorithm 1's products in
+#: bfloat16. Below it the step stays in float32: a few dozen rows make products too small to
+#: gain from bfloat16, and casting the decoder's weights every iteration costs more than they
+#: save (measured with 2 threads on an AVX512-BF16 CPU, ms per iteration of the full decoder,
+#: D = 512: 32 rows 1.40 fp32 / 1.61 bf16, 64 rows 1.91 / 1.84, 256 rows 5.4 / 2.5).
+BF16_MIN_ROWS = 64
+
 
 def _unit_rows(x: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Rows scaled to unit length (:func:`~lilmaps_cli.vectors.normalize_rows`) as a float32
@@ -280,7 +287,8 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     (no gradient computed for them) and the F rows gathered block by block from the table
     of F vectors; elsewhere the old and the new features go through the decoder as two
     batches and :class:`_CosineSum` sums the cosines. With ``bf16`` the decoder's products
-    run in bfloat16 (weights, Adam and the loss stay float32).
+    run in bfloat16 (weights, Adam and the loss stay float32) once the step replays at least
+    :data:`BF16_MIN_ROWS` features; a smaller step runs in float32, where it is faster.
 
     Random numbers (new encodings, first F, the shuffles) come from ``generator`` (CPU), so
     the step is reproducible and resumable.
@@ -319,6 +327,7 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     # constant during the step: unit targets, the old features' F rows
     unit = all_features / torch.linalg.vector_norm(all_features, dim=1,
                                                    keepdim=True).clamp_min(1e-12)
+    bf16 = bf16 and k_all >= BF16_MIN_ROWS
     dtype = torch.bfloat16 if bf16 else torch.float32
     # a decoder may compute the cosines itself, forward and backward written out: then the
     # old and the new features go through it as ONE batch (the old rows constants)
