@@ -93,6 +93,19 @@ def machine_speed(repeats: int = 15) -> dict[str, float]:
         torch.set_num_threads(threads)
 
 
+def speed_probe(repeats: int = 5) -> float:
+    """ms of a 512 x 512 x 512 bfloat16 product on the threads torch has now (median of
+    ``repeats``): a probe of the machine's speed short enough (about 2 ms) to take after
+    every frame of a run, so that per-frame times can be read against the machine's state
+    at that moment (:mod:`bench_mapping`'s late / early ratio)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(512, 512, generator=gen).to(torch.bfloat16)
+    b = torch.randn(512, 512, generator=gen).to(torch.bfloat16)
+    return 1e3 * _median_seconds(lambda: a @ b, repeats, warmup=1)
+
+
 def _speed_line(before: dict[str, float] | None, after: dict[str, float]) -> str:
     def fmt(d: dict[str, float]) -> str:
         return (f"512^3 product {d['matmul_512_fp32_ms']:.2f} ms fp32, "
