@@ -466,6 +466,8 @@ def test_f_regulariser_is_cosine_loss_with_its_gradient(perm):
     value, grad = f_regulariser(unit, fvec.detach()[0], p)
     torch.testing.assert_close(value, ref.detach())
     torch.testing.assert_close(grad, g_ref[0])
+    no_value, same_grad = f_regulariser(unit, fvec.detach()[0], p, value=False)
+    assert no_value is None and torch.equal(same_grad, grad)
     if perm[-1] == 3:  # paired with itself: cos 1, no gradient
         assert grad.abs().max() < 1e-12
 

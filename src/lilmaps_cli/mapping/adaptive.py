@@ -197,8 +197,8 @@ def cosine_sum(pred: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
     return _CosineSum.apply(pred, unit)
 
 
-def f_regulariser(old_unit: torch.Tensor, fvec: torch.Tensor, perm: torch.Tensor
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def f_regulariser(old_unit: torch.Tensor, fvec: torch.Tensor, perm: torch.Tensor,
+                  value: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
     """Algorithm 1's ``loss_F`` and its gradient for the step's new F vector, written out:
     ``cosine_loss(all_f, all_f[perm])`` over ``all_f`` = the stored F vectors (their unit
     rows ``old_unit``, (J, L), constants) and ``fvec`` (L,) as the last row, i.e.
@@ -206,19 +206,23 @@ def f_regulariser(old_unit: torch.Tensor, fvec: torch.Tensor, perm: torch.Tensor
     own (paired with ``all_f[perm[J]]``) and the row ``j*`` with ``perm[j*] = J``; with
     ``d cos(x, y) / dx = (y / |y| - cos(x, y) x / |x|) / |x|`` the gradient is
     ``-(d_J + d_j*) / (J + 1)``. The same function autograd differentiates through
-    :func:`cosine_loss` (to rounding), in a dozen small operations instead of a graph."""
+    :func:`cosine_loss` (to rounding). ``perm`` is a CPU tensor (Algorithm 1 draws it
+    there), so the two rows are picked without a pass over the others; the loss itself,
+    a pass over every row, only with ``value`` (else None: Algorithm 1 reports the last
+    iteration's)."""
     n = old_unit.shape[0] + 1
+    order = perm.tolist()
+    j_star, partner = order.index(n - 1), order[n - 1]  # perm[j*] = J; perm[J]
     norm = torch.linalg.vector_norm(fvec).clamp_min(1e-8)
     u_new = fvec / norm
-    u = torch.cat([old_unit, u_new[None]])
-    cos = torch.linalg.vecdot(u.index_select(0, perm), u)  # cos_j = cos(all[perm[j]], all[j])
-    last = torch.full((1,), n - 1, dtype=perm.dtype, device=perm.device)
-    j_star = torch.argmax((perm == last).to(torch.int8)).reshape(1)  # perm[j*] = J
-    partner = perm[-1:]  # perm[J]
-    pair = torch.cat([j_star, partner])
-    grad = ((u.index_select(0, pair) - cos.index_select(0, torch.cat([j_star, last]))[:, None]
-             * u_new).sum(0)) * (-1.0 / n) / norm
-    return -cos.mean(), grad
+    pair = torch.stack([u_new if j == n - 1 else old_unit[j] for j in (j_star, partner)])
+    cos_pair = torch.linalg.vecdot(pair, u_new.expand_as(pair))  # cos_j*, cos_J
+    grad = ((pair - cos_pair[:, None] * u_new).sum(0)) * (-1.0 / n) / norm
+    loss = None
+    if value:
+        u = torch.cat([old_unit, u_new[None]])
+        loss = -torch.linalg.vecdot(u.index_select(0, perm.to(u.device)), u).mean()
+    return loss, grad
 
 
 def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tensor | None,
@@ -256,7 +260,7 @@ def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
     old_unit = old_f / torch.linalg.vector_norm(old_f, dim=1, keepdim=True).clamp_min(1e-8)
     loss_v = loss_f_v = torch.zeros(())
     with torch.no_grad():
-        for _ in range(iters):
+        for it in range(iters):
             e_all = torch.cat([enc_old, encodings.to(dtype)])
             f_all = torch.cat([f_table, fvec.to(dtype)])
             total, w_grads, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
@@ -264,8 +268,11 @@ def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
             for p, g in zip(dec_params, w_grads, strict=True):
                 p.grad = g
             encodings.grad.copy_(de[k_old:].to(dtype))
-            perm = torch.randperm(j_old + 1, generator=generator).to(unit.device)
-            loss_f_v, g_f = f_regulariser(old_unit, fvec[0], perm)
+            perm = torch.randperm(j_old + 1, generator=generator)
+            last = it == iters - 1
+            value, g_f = f_regulariser(old_unit, fvec[0], perm, value=last)
+            if value is not None:
+                loss_f_v = value
             fvec.grad.copy_(df[j_old:].to(dtype)).add_(g_f)
             loss_v = -total / k_all
             optimizer.step()
