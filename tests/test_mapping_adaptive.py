@@ -472,6 +472,38 @@ def test_f_regulariser_is_cosine_loss_with_its_gradient(perm):
         assert grad.abs().max() < 1e-12
 
 
+@pytest.mark.parametrize("rows, dtype", [(300, torch.float32), (700, torch.float32),
+                                         (700, torch.bfloat16)])
+def test_replay_grads_into_buffers_are_the_returned_grads(rows, dtype):
+    """Algorithm 1 has the replay compute the weights' gradients into its flat gradient
+    buffer: the same values as the returned tensors, bit for bit (one block and several;
+    float32 products, written with ``out=``, and bfloat16 ones, copied), in the buffers
+    given, whatever they held before."""
+    dec, e, table, f_index, unit = _full_decoder_and_rows(6, rows=rows, dtype=torch.float32)
+    scale = torch.tensor(-1.0 / rows)
+    ec, tc = e.to(dtype), table.to(dtype)
+    plain = dec.replay_cosine_grads(ec, tc, unit, dtype, f_index, rows // 2, scale)
+    into = [torch.full_like(p, float("nan")) for p in dec.parameters()]
+    got = dec.replay_cosine_grads(ec, tc, unit, dtype, f_index, rows // 2, scale, into)
+    assert all(g is b for g, b in zip(got[1], into, strict=True))
+    assert torch.equal(got[0], plain[0])
+    for a, b in zip([*got[1], got[2], got[3]], [*plain[1], plain[2], plain[3]], strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_step_leaves_the_decoder_owning_its_weights(matterport_clip):
+    """Algorithm 1 steps the weights as views of one flat buffer; after the step each
+    weight holds its own storage again (a copy or a save of the decoder holds no other
+    weight's values), without a gradient."""
+    _, emb = matterport_clip
+    dec, mem, gen = _setup("full", emb.shape[1], seed=7)
+    optimize(dec, mem, emb[:6], tau=TAU, iters=3, lr=1e-3, generator=gen)
+    for p in dec.parameters():
+        assert p.untyped_storage().nbytes() == p.numel() * p.element_size()
+        assert p.grad is None
+    assert mem.encodings.untyped_storage().nbytes() == mem.encodings.numel() * 4
+
+
 def test_replay_grads_with_a_scale_are_the_scaled_loss_gradients():
     """Algorithm 1 passes the loss's -1/K into the replay: every gradient is that of the
     scaled sum (to rounding), the returned value the plain sum."""

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from ..vectors import normalize_rows
-from .adam import Stepper, make_adam
+from .adam import make_adam
 
 # Initial scale of the random encodings of new features (Algorithm 1 line "Random(n, m)").
 ENCODING_INIT_STD = 1.0
@@ -236,7 +236,7 @@ def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tens
     return out.float()
 
 
-def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
+def _fused_iterations(decoder: Any, lr: float, encodings: torch.Tensor,
                       fvec: torch.Tensor, enc_old: torch.Tensor, f_table: torch.Tensor,
                       old_f: torch.Tensor, unit: torch.Tensor, f_index: torch.Tensor,
                       dtype: torch.dtype, iters: int, generator: torch.Generator
@@ -251,11 +251,22 @@ def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
     replay instead of the weights' gradients after it, and the encodings' and F's
     gradients are rounded to ``dtype`` as autograd's were (it carried them back through
     the cast of the inputs). The same random draws: one permutation of the F vectors per
-    iteration. Returns the last iteration's ``(loss, loss_F)``."""
+    iteration. Returns the last iteration's ``(loss, loss_F)``.
+
+    During the iterations the parameters (the encodings, F and the decoder's weights) are
+    views of one flat buffer and their gradients views of another, which the replay
+    computes into: Adam (rate ``lr``) steps them in one kernel call, not one per tensor
+    (Adam is elementwise: the same values; a third of its time at the step's sizes)."""
     k_old, j_old, k_all = enc_old.shape[0], f_table.shape[0], unit.shape[0]
-    dec_params = list(decoder.parameters())
-    for p in (encodings, fvec):
-        p.grad = torch.zeros_like(p)
+    params = [encodings, fvec, *decoder.parameters()]
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    flat.grad = torch.zeros_like(flat)
+    offsets = np.cumsum([0, *(p.numel() for p in params)]).tolist()
+    for p, lo, hi in zip(params, offsets[:-1], offsets[1:], strict=True):
+        p.data = flat[lo:hi].view_as(p)
+        p.grad = flat.grad[lo:hi].view_as(p)
+    optimizer = make_adam([flat], lr)
+    w_grads = [p.grad for p in params[2:]]
     scale = -(torch.ones((), device=unit.device) / k_all)  # d loss / d cosine sum
     old_unit = old_f / torch.linalg.vector_norm(old_f, dim=1, keepdim=True).clamp_min(1e-8)
     loss_v = loss_f_v = torch.zeros(())
@@ -263,10 +274,8 @@ def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
         for it in range(iters):
             e_all = torch.cat([enc_old, encodings.to(dtype)])
             f_all = torch.cat([f_table, fvec.to(dtype)])
-            total, w_grads, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
-                                                                 f_index, k_old, scale)
-            for p, g in zip(dec_params, w_grads, strict=True):
-                p.grad = g
+            total, _, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
+                                                           f_index, k_old, scale, w_grads)
             encodings.grad.copy_(de[k_old:].to(dtype))
             perm = torch.randperm(j_old + 1, generator=generator)
             last = it == iters - 1
@@ -276,6 +285,9 @@ def _fused_iterations(decoder: Any, optimizer: Stepper, encodings: torch.Tensor,
             fvec.grad.copy_(df[j_old:].to(dtype)).add_(g_f)
             loss_v = -total / k_all
             optimizer.step()
+    for p in params:  # each its own storage again
+        p.data = p.data.clone()
+        p.grad = None
     return loss_v, loss_f_v
 
 
@@ -323,7 +335,6 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     trainable = [p.requires_grad for p in dec_params]
     for p in dec_params:
         p.requires_grad_(True)
-    optimizer = make_adam(params + dec_params, lr)
 
     all_features = torch.cat([memory.features, torch.from_numpy(new).to(device)])
     old_enc = memory.encodings.detach()
@@ -348,10 +359,12 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
         f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
     loss_v = loss_f_v = torch.zeros(())
     if fused is not None:  # the full decoder (uses_f): gradients computed, not recorded
-        loss_v, loss_f_v = _fused_iterations(decoder, optimizer, encodings, fvec, enc_old_c,
+        loss_v, loss_f_v = _fused_iterations(decoder, lr, encodings, fvec, enc_old_c,
                                              f_table, memory.fvectors.detach(), unit, f_index,
                                              dtype, iters, generator)
+    optimizer = make_adam(params + dec_params, lr) if fused is None else None
     for _ in range(0 if fused is not None else iters):
+        assert optimizer is not None
         f_new = fvec.expand(n_new, -1) if uses_f else None
         cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
         if k_old:

@@ -7,6 +7,8 @@ maps ``s * F`` to the language feature (D)::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import nn
 
@@ -49,15 +51,17 @@ class FullDecoder(nn.Module):
 
     def replay_cosine_grads(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor,
                             dtype: torch.dtype, f_index: torch.Tensor | None, grad_from: int,
-                            grad_scale: torch.Tensor | None = None
+                            grad_scale: torch.Tensor | None = None,
+                            grads_into: Sequence[torch.Tensor] | None = None
                             ) -> tuple[torch.Tensor, list[torch.Tensor],
                                        torch.Tensor | None, torch.Tensor | None]:
         """What :meth:`cosine_sum` computes, without autograd: ``(value, the weights'
         gradients in parameter order, d/de, d/df)``, those of ``grad_scale * value``
-        when given (:func:`replay_cosines_and_grads`), for a caller that carries the
-        gradients on itself (Algorithm 1's loop)."""
+        when given, the weights' gradients written into ``grads_into`` when given
+        (:func:`replay_cosines_and_grads`), for a caller that carries the gradients on
+        itself (Algorithm 1's loop)."""
         return replay_cosines_and_grads(self, e, f, unit, dtype, f_index, grad_from,
-                                        grad_scale)
+                                        grad_scale, grads_into)
 
     def frozen_cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
                           ) -> torch.Tensor:
@@ -101,7 +105,8 @@ def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[
 def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
                              unit: torch.Tensor, dtype: torch.dtype,
                              f_index: torch.Tensor | None, grad_from: int,
-                             grad_scale: torch.Tensor | None = None
+                             grad_scale: torch.Tensor | None = None,
+                             grads_into: Sequence[torch.Tensor] | None = None
                              ) -> tuple[torch.Tensor, list[torch.Tensor],
                                         torch.Tensor | None, torch.Tensor | None]:
     """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, written out:
@@ -115,7 +120,10 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
     stay in cache and are updated in place), the gradients accumulate in float32 (or
     ``unit``'s wider dtype) over the blocks, the products run in ``dtype``, the cosines
     and their first gradient in float32. Algorithm 1's loss over every known and new
-    feature in one pass (:meth:`FullDecoder.cosine_sum`)."""
+    feature in one pass (:meth:`FullDecoder.cosine_sum`). ``grads_into`` (six tensors
+    shaped like the weights, in the sums' dtype; overwritten): the weights' gradients are
+    computed into them (the first block's products with ``out=``, the same values) and
+    they are the returned list."""
     f32 = torch.promote_types(unit.dtype, torch.float32)  # the sums' dtype
     weights = (decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
                decoder.fc3.weight, decoder.fc3.bias)
@@ -123,12 +131,25 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
     # the weights' gradients: the first block's products, then the later blocks' added
     grads: list[torch.Tensor | None] = [None] * 6
 
-    def acc(i: int, value: torch.Tensor) -> None:
+    def acc_mm(i: int, a: torch.Tensor, b: torch.Tensor) -> None:  # grads[i] (+)= a @ b
         g = grads[i]
-        if g is None:
-            grads[i] = value.to(f32)
+        if g is not None:
+            g += a @ b
+        elif grads_into is None:
+            grads[i] = (a @ b).to(f32)
+        elif a.dtype == f32:
+            grads[i] = torch.mm(a, b, out=grads_into[i])
         else:
-            g += value
+            grads[i] = grads_into[i].copy_(a @ b)
+
+    def acc_sum(i: int, x: torch.Tensor) -> None:  # grads[i] (+)= x.sum(0)
+        g = grads[i]
+        if g is not None:
+            g += x.sum(0, dtype=f32)
+        elif grads_into is None:
+            grads[i] = x.sum(0, dtype=f32)
+        else:
+            grads[i] = torch.sum(x, 0, dtype=f32, out=grads_into[i])
     rows = e.shape[0]
     de = torch.zeros(e.shape, dtype=f32, device=e.device) if grad_from < rows else None
     df = torch.zeros(f.shape, dtype=f32, device=e.device) if grad_from < rows else None
@@ -145,8 +166,8 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
         if grad_scale is not None:
             gp.mul_(grad_scale)
         gpc = gp.to(dtype)
-        acc(4, gpc.t() @ z)
-        acc(5, gp.sum(0))
+        acc_mm(4, gpc.t(), z)
+        acc_sum(5, gp)
         gzs = gpc @ w3c  # d/d(s * F)
         if learns:  # d/dF of the learning rows, summed into their F's row
             gf = (gzs[g0:] * sv[g0:]).to(f32)
@@ -155,15 +176,18 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
             else:
                 df.index_add_(0, f_index[s + g0:s + len(eb)], gf)
         gz = gzs.mul_(fb)  # d/ds
-        acc(2, gz.t() @ h)
-        acc(3, gz.sum(0, dtype=f32))
+        acc_mm(2, gz.t(), h)
+        acc_sum(3, gz)
         gh = torch.ops.aten.threshold_backward(gz @ w2c, h, 0)  # d/d(FC1 output)
-        acc(0, gh.t() @ eb)
-        acc(1, gh.sum(0, dtype=f32))
+        acc_mm(0, gh.t(), eb)
+        acc_sum(1, gh)
         if learns:
             de[s + g0:s + len(eb)] = gh[g0:] @ w1c
-    out = [torch.zeros_like(t, dtype=f32) if g is None else g
-           for t, g in zip(weights, grads, strict=True)]
+    if grads_into is not None:
+        out = [gi.zero_() if g is None else g for gi, g in zip(grads_into, grads, strict=True)]
+    else:
+        out = [torch.zeros_like(t, dtype=f32) if g is None else g
+               for t, g in zip(weights, grads, strict=True)]
     return total, out, de, df
 
 
