@@ -20,7 +20,8 @@ CLIP's), because the decoder's last layer (512 x D) dominates the cost and the p
 CLIP; ``--dim 0`` keeps the dataset's own (minilm, D = 384).
 
 Usage: ``python benchmarks/bench_mapping.py [--frames 150] [--batch-size N] [--dim 512]
-[--threads N] [--precision auto|fp32|bf16]``. The 2 vCPUs of the reference machine are shared
+[--threads N] [--precision auto|fp32|bf16] [--device cpu|cuda|auto]``; on a GPU the
+frames/s target is 30 (issue 11, one H100). The 2 vCPUs of the reference machine are shared
 with other jobs at times: with 2 torch threads a busy neighbour slows the many small parallel
 regions of the loop by 2-10x, so the JSON records the 1-minute load average of the run.
 Writes ``benchmarks/out/mapping.{json,md}``; the prepared apartment is cached in
@@ -84,11 +85,11 @@ def with_clip_embeddings(src: Path, dst: Path, seed: int = 0) -> list[str]:
     return real
 
 
-def decoder_steps_per_s(dim_emb: np.ndarray, bf16: bool, repeats: int = 3
-                        ) -> dict[str, float]:
+def decoder_steps_per_s(dim_emb: np.ndarray, bf16: bool, repeats: int = 3,
+                        device: str = "cpu") -> dict[str, float]:
     """Algorithm 1 alone: N_opt = 100 steps adding features to a memory of the scene's
     labels (the realistic size: every label known), in bfloat16 products with ``bf16``
-    (what the mapper runs under its resolved ``--precision``)."""
+    (what the mapper runs under its resolved ``--precision``), on ``device``."""
     import torch
 
     from lilmaps_cli.config import DecoderConfig
@@ -96,8 +97,8 @@ def decoder_steps_per_s(dim_emb: np.ndarray, bf16: bool, repeats: int = 3
     from lilmaps_cli.mapping.decoders.common import make_decoder
 
     gen = torch.Generator().manual_seed(0)
-    dec = make_decoder(DecoderConfig(), 16, dim_emb.shape[1], gen)
-    mem = AdaptiveMemory.empty(dim_emb.shape[1], 16, 512)
+    dec = make_decoder(DecoderConfig(), 16, dim_emb.shape[1], gen).to(device)
+    mem = AdaptiveMemory.empty(dim_emb.shape[1], 16, 512, device=device)
     k = len(dim_emb)
     optimize(dec, mem, dim_emb[: k // 2], tau=0.02, iters=100, lr=1e-3, generator=gen,
              bf16=bf16)
@@ -108,9 +109,18 @@ def decoder_steps_per_s(dim_emb: np.ndarray, bf16: bool, repeats: int = 3
         feats = rest[i * chunk: (i + 1) * chunk] if i < repeats - 1 else rest[i * chunk:]
         t = time.perf_counter()
         optimize(dec, mem, feats, tau=0.02, iters=100, lr=1e-3, generator=gen, bf16=bf16)
+        _synchronize(device)
         times.append(time.perf_counter() - t)
     return {"decoder_step_s": float(np.median(times)),
             "decoder_steps_per_s": float(1.0 / np.median(times)), "memory_features": len(mem)}
+
+
+def _synchronize(device: str) -> None:
+    """Wait for the device's queued work (a GPU's kernels run asynchronously)."""
+    import torch
+
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
 
 
 def main() -> None:
@@ -120,6 +130,9 @@ def main() -> None:
     ap.add_argument("--map-iters", type=int, default=100)
     ap.add_argument("--dim", type=int, default=512, choices=(0, 512))
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    ap.add_argument("--device", default="cpu",
+                    help="cpu, cuda or auto (the mapper's --device); the 2 frames/s and 10 "
+                         "steps/s targets are the 2-core CPU's, 30 frames/s a GPU's")
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
                     help="auto: bf16 where the CPU has AMX/AVX512-BF16 (MappingConfig's default)")
     ap.add_argument("--name", default="mapping")
@@ -130,7 +143,7 @@ def main() -> None:
 
     from lilmaps_cli.config import MappingConfig
     from lilmaps_cli.datasets.store import Dataset
-    from lilmaps_cli.device import resolve_precision
+    from lilmaps_cli.device import resolve_device, resolve_precision
     from lilmaps_cli.mapping.mapfile import load_lilmaps_map
     from lilmaps_cli.mapping.mapper import run_mapping
 
@@ -144,7 +157,9 @@ def main() -> None:
     if args.dim == 512:
         data = work / "apartment_clip512.h5"
         real_clip = with_clip_embeddings(src, data)
-    cfg = MappingConfig(device="cpu", map_iters=args.map_iters, threads=args.threads,
+    device = resolve_device(args.device)
+    on_gpu = device.type == "cuda"
+    cfg = MappingConfig(device=str(device), map_iters=args.map_iters, threads=args.threads,
                         precision=args.precision)
     if args.batch_size:
         cfg.batch_size = args.batch_size
@@ -192,9 +207,11 @@ def main() -> None:
     mapped_m2 = float(inside.sum() / density)
     if args.threads:
         torch.set_num_threads(args.threads)
-    precision = resolve_precision(cfg.precision, torch.device("cpu"))
-    dec = decoder_steps_per_s(emb, bf16=precision == "bf16")  # what the mapper ran
-    dec_fp32 = dec if precision == "fp32" else decoder_steps_per_s(emb, bf16=False)
+    precision = resolve_precision(cfg.precision, device)
+    dec = decoder_steps_per_s(emb, bf16=precision == "bf16",  # what the mapper ran
+                              device=str(device))
+    dec_fp32 = dec if precision == "fp32" else decoder_steps_per_s(emb, bf16=False,
+                                                                   device=str(device))
 
     iters = max(summary.map_iterations, 1)
     results = {
@@ -233,19 +250,29 @@ def main() -> None:
         "prepare_or_cache_s": prep_s, "torch_threads": torch.get_num_threads(),
         "threads_option": args.threads,
         "load_average_1min": os.getloadavg()[0],
+        "device": str(device),
+        "gpu": torch.cuda.get_device_name(device) if on_gpu else None,
     }
+    # the issue's targets: the 2-core CPU's, and a GPU's frames/s (one H100)
+    fps_target = 30.0 if on_gpu else 2.0
+    # on a GPU the CPU probe says little of the frame's speed: the ratio in seconds
+    if on_gpu:
+        cost_ratio, cost_unit = ratio, "in seconds"
+    else:
+        cost_ratio = ratio_machine
+        cost_unit = "in units of the machine probe taken after each frame"
     targets = [
         ("decoder optimisation (Algorithm 1, N_opt 100) >= 10 steps/s",
          f"{dec['decoder_steps_per_s']:.1f} steps/s in {precision} "
          f"(fp32: {dec_fp32['decoder_steps_per_s']:.1f})", dec["decoder_steps_per_s"] >= 10.0),
-        ("mapping >= 2 frames/s at paper settings (100 iterations/frame, 640x480, stride 2)",
-         f"{summary.fps:.2f} frames/s", summary.fps >= 2.0),
-        ("per-frame time late (map >= 10x) / early <= 1.3, in units of the machine "
-         "probe taken after each frame",
-         f"{ratio_machine:.2f} (in seconds {ratio:.2f}, per point {ratio_pp:.2f}; probe "
+        (f"mapping >= {fps_target:g} frames/s at paper settings (100 iterations/frame, "
+         f"640x480, stride 2) on {results['device']}",
+         f"{summary.fps:.2f} frames/s", summary.fps >= fps_target),
+        (f"per-frame time late (map >= 10x) / early <= 1.3, {cost_unit}",
+         f"{cost_ratio:.2f} (in seconds {ratio:.2f}, per point {ratio_pp:.2f}; probe "
          f"{results['probe_ms_early']:.2f} -> {results['probe_ms_late'] or float('nan'):.2f} "
          f"ms; map {early_vox:.0f} -> {voxels[-1]:.0f} fine voxels)",
-         bool(ratio_machine <= 1.3)),
+         bool(cost_ratio <= 1.3)),
         ("ms per mapping iteration, reported",
          f"{results['ms_per_map_iteration']:.2f} ms (batch {cfg.batch_size})", True),
         ("map bytes per mapped m^2, reported", f"{results['map_bytes_per_m2'] / 1e3:.1f} kB/m^2",
