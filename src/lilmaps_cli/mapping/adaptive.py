@@ -256,8 +256,8 @@ def _fused_iterations(decoder: Any, lr: float, encodings: torch.Tensor,
     During the iterations the parameters (the encodings, F and the decoder's weights) are
     views of one flat buffer and their gradients views of another, which the replay
     computes into: Adam (rate ``lr``) steps them in one kernel call, not one per tensor
-    (Adam is elementwise: the same values; a third of its time at the step's sizes)."""
-    k_old, j_old, k_all = enc_old.shape[0], f_table.shape[0], unit.shape[0]
+    (Adam is elementwise: the same values; a quarter of its time at the step's sizes)."""
+    k_all = unit.shape[0]
     params = [encodings, fvec, *decoder.parameters()]
     flat = torch.cat([p.detach().reshape(-1) for p in params])
     flat.grad = torch.zeros_like(flat)
@@ -269,25 +269,27 @@ def _fused_iterations(decoder: Any, lr: float, encodings: torch.Tensor,
     w_grads = [p.grad for p in params[2:]]
     scale = -(torch.ones((), device=unit.device) / k_all)  # d loss / d cosine sum
     old_unit = old_f / torch.linalg.vector_norm(old_f, dim=1, keepdim=True).clamp_min(1e-8)
+    k_old, j_old = enc_old.shape[0], f_table.shape[0]
     loss_v = loss_f_v = torch.zeros(())
-    with torch.no_grad():
-        for it in range(iters):
-            e_all = torch.cat([enc_old, encodings.to(dtype)])
-            f_all = torch.cat([f_table, fvec.to(dtype)])
-            total, _, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
-                                                           f_index, k_old, scale, w_grads)
-            encodings.grad.copy_(de[k_old:].to(dtype))
-            perm = torch.randperm(j_old + 1, generator=generator)
-            last = it == iters - 1
-            value, g_f = f_regulariser(old_unit, fvec[0], perm, value=last)
-            if value is not None:
-                loss_f_v = value
-            fvec.grad.copy_(df[j_old:].to(dtype)).add_(g_f)
-            loss_v = -total / k_all
-            optimizer.step()
-    for p in params:  # each its own storage again
-        p.data = p.data.clone()
-        p.grad = None
+    try:
+        with torch.no_grad():
+            for it in range(iters):
+                e_all = torch.cat([enc_old, encodings.to(dtype)])
+                f_all = torch.cat([f_table, fvec.to(dtype)])
+                total, _, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
+                                                               f_index, k_old, scale, w_grads)
+                encodings.grad.copy_(de[k_old:].to(dtype))
+                perm = torch.randperm(j_old + 1, generator=generator)
+                value, g_f = f_regulariser(old_unit, fvec[0], perm, value=it == iters - 1)
+                if value is not None:
+                    loss_f_v = value
+                fvec.grad.copy_(df[j_old:].to(dtype)).add_(g_f)
+                loss_v = -total / k_all
+                optimizer.step()
+    finally:
+        for p in params:  # each its own storage again
+            p.data = p.data.clone()
+            p.grad = None
     return loss_v, loss_f_v
 
 
