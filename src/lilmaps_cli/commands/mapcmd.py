@@ -165,7 +165,8 @@ def map_command(
     precision: str | None = typer.Option(None, help="auto | fp32 | bf16: the decoder's "
                                          "arithmetic while mapping (default auto: bf16 on "
                                          "CPUs with AMX/AVX512-BF16 and bf16 GPUs, else "
-                                         "fp32)."),
+                                         "fp32; an Algorithm 1 step of fewer than 64 "
+                                         "features stays fp32)."),
     corner_init: str | None = typer.Option(None, help="replay | zero: new corners start at the "
                                            "replay encoding of the nearest known feature, "
                                            "or at 0 (default replay)."),
