@@ -174,6 +174,23 @@ def test_gt_mapping_reaches_95_percent_accuracy(scene, reference):
     assert m.nbytes() == summary.map_bytes > 0
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("precision", ["fp32", "auto"])
+def test_gt_mapping_on_cuda_reaches_the_cpu_accuracy(scene, reference, tmp_path, precision):
+    """The whole mapper with ``--device cuda`` (the frame tables, Algorithm 1's flat
+    buffers and every product on the GPU; allocation on the host): the same voxels as on
+    the CPU and the same accuracy within a point (float reductions differ between the
+    devices, so the maps are not equal bit for bit)."""
+    out = tmp_path / "cuda.h5"
+    summary = run_mapping(scene["path"], out, _cfg(device="cuda", precision=precision,
+                                                   threads=0))
+    assert summary.frames == N_FRAMES and summary.known_features == len(LABELS) - 1
+    acc_gpu, cov_gpu = _accuracy(load_map(out), scene)
+    acc_cpu, cov_cpu = _accuracy(load_map(reference[0]), scene)
+    assert cov_gpu == cov_cpu
+    assert acc_gpu >= 0.95 and abs(acc_gpu - acc_cpu) < 0.01, (acc_gpu, acc_cpu)
+
+
 def test_resume_after_max_frames_matches_uninterrupted(scene, reference, tmp_path):
     out = tmp_path / "map.h5"
     first = run_mapping(scene["path"], out, _cfg(max_frames=3))
