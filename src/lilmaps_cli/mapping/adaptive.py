@@ -364,24 +364,25 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
         loss_v, loss_f_v = _fused_iterations(decoder, lr, encodings, fvec, enc_old_c,
                                              f_table, memory.fvectors.detach(), unit, f_index,
                                              dtype, iters, generator)
-    optimizer = make_adam(params + dec_params, lr) if fused is None else None
-    for _ in range(0 if fused is not None else iters):
-        assert optimizer is not None
-        f_new = fvec.expand(n_new, -1) if uses_f else None
-        cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16), unit_new)
-        if k_old:
-            cos_sum = cos_sum + _CosineSum.apply(
-                _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
-        loss_v = -cos_sum / k_all
-        if uses_f:
-            all_f = torch.cat([memory.fvectors.detach(), fvec])
-            perm = torch.randperm(all_f.shape[0], generator=generator).to(device)
-            loss_f_v = cosine_loss(all_f, all_f.index_select(0, perm))
-        else:
-            loss_f_v = torch.zeros((), device=device)
-        optimizer.zero_grad(set_to_none=True)
-        (loss_v + loss_f_v).backward()
-        optimizer.step()
+    else:
+        optimizer = make_adam(params + dec_params, lr)
+        for _ in range(iters):
+            f_new = fvec.expand(n_new, -1) if uses_f else None
+            cos_sum = _CosineSum.apply(_replay_rows(decoder, encodings, f_new, bf16),
+                                       unit_new)
+            if k_old:
+                cos_sum = cos_sum + _CosineSum.apply(
+                    _replay_rows(decoder, old_enc, f_old_rows, bf16), unit_old)
+            loss_v = -cos_sum / k_all
+            if uses_f:
+                all_f = torch.cat([memory.fvectors.detach(), fvec])
+                perm = torch.randperm(all_f.shape[0], generator=generator).to(device)
+                loss_f_v = cosine_loss(all_f, all_f.index_select(0, perm))
+            else:
+                loss_f_v = torch.zeros((), device=device)
+            optimizer.zero_grad(set_to_none=True)
+            (loss_v + loss_f_v).backward()
+            optimizer.step()
     for p, t in zip(dec_params, trainable, strict=True):
         p.requires_grad_(t)
         p.grad = None

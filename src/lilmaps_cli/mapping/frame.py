@@ -154,9 +154,9 @@ def scatter_sample_grads(tables: FrameTables, sl: slice | torch.Tensor, ge: torc
     frame-local parameters they were gathered from, into ``corners_grad`` and ``f_grad``
     (overwritten, in place: the same buffers every iteration). The same operations, in the
     same order, as autograd's backward of the interpolation (:mod:`.interp`)."""
-    scatter_weighted(ge, tables.local[sl], tables.weights[sl], corners_grad)
+    scatter_weighted(ge, _rows(tables.local, sl), _rows(tables.weights, sl), corners_grad)
     if f_grad is not None and gf is not None and tables.f_local is not None:
-        f_grad.zero_().index_add_(0, tables.f_local[sl], gf)
+        f_grad.zero_().index_add_(0, _rows(tables.f_local, sl), gf)
 
 
 def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
@@ -332,14 +332,14 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
         if fused is not None:
             with torch.no_grad():
                 e, f_b = sample_inputs(tables, corners, fv, sl)
-                cos_sum, ge, gf = fused(e, f_b, unit[sl])
+                cos_sum, ge, gf = fused(e, f_b, _rows(unit, sl))
                 scatter_sample_grads(tables, sl, ge.mul_(scale),
                                      None if gf is None else gf.mul_(scale), corners.grad,
                                      None if fv is None else fv.grad)
                 loss = -cos_sum / bs
         else:
             loss = -adaptive.cosine_sum(
-                decode_rows(frame_decoder, tables, corners, fv, sl, bf16), unit[sl]) / bs
+                decode_rows(frame_decoder, tables, corners, fv, sl, bf16), _rows(unit, sl)) / bs
             opt.zero_grad(set_to_none=True)
             loss.backward()
         opt.step()
