@@ -81,9 +81,7 @@ def machine_speed(repeats: int = 15) -> dict[str, float]:
         out: dict[str, float] = {}
         for dt, key in ((torch.float32, "matmul_512_fp32_ms"),
                         (torch.bfloat16, "matmul_512_bf16_ms")):
-            a = torch.randn(512, 512, generator=gen).to(dt)
-            b = torch.randn(512, 512, generator=gen).to(dt)
-            out[key] = 1e3 * _median_seconds(lambda a=a, b=b: a @ b, repeats, warmup=2)
+            out[key] = _product_ms(dt, repeats, 2, gen)
         src = torch.ones(16 * 1024 * 1024)  # 64 MiB of float32
         dst = torch.empty_like(src)
         copy_s = _median_seconds(lambda: dst.copy_(src), 5, warmup=1)
@@ -100,10 +98,17 @@ def speed_probe(repeats: int = 5) -> float:
     at that moment (:mod:`bench_mapping`'s late / early ratio)."""
     import torch
 
-    gen = torch.Generator().manual_seed(0)
-    a = torch.randn(512, 512, generator=gen).to(torch.bfloat16)
-    b = torch.randn(512, 512, generator=gen).to(torch.bfloat16)
-    return 1e3 * _median_seconds(lambda: a @ b, repeats, warmup=1)
+    return _product_ms(torch.bfloat16, repeats, 1, torch.Generator().manual_seed(0))
+
+
+def _product_ms(dtype: Any, repeats: int, warmup: int, gen: Any) -> float:
+    """Median ms of a 512 x 512 x 512 product in ``dtype`` on the threads torch has now, of
+    matrices drawn from ``gen``."""
+    import torch
+
+    a = torch.randn(512, 512, generator=gen).to(dtype)
+    b = torch.randn(512, 512, generator=gen).to(dtype)
+    return 1e3 * _median_seconds(lambda: a @ b, repeats, warmup)
 
 
 def _speed_line(before: dict[str, float] | None, after: dict[str, float]) -> str:
