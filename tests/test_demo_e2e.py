@@ -123,7 +123,7 @@ def test_measurement_update_gains_4_points_on_sem(demo: dict[str, Any]) -> None:
 
 @pytest.mark.parametrize("inp", ["GT", "SEM", pytest.param("ENC", marks=pytest.mark.xfail(
     strict=True, reason=QUICK_DISAGREES + ": at 12 views LiLMaps_ENC trails VLMaps2D_ENC in "
-    "mR (31.7 vs 34.7) and mIoU (27.6 vs 27.8)"))])
+    "mR (56.6 vs 60.1) and mIoU (45.8 vs 47.5)"))])
 def test_lilmaps_beats_vlmaps2d_on_every_metric(demo: dict[str, Any], inp: str) -> None:
     ours, vl = demo["rows"][f"LiLMaps_{inp}"], demo["rows"][f"VLMaps2D_{inp}"]
     worse = {k: (metric(ours, k), metric(vl, k)) for k in METRICS
@@ -132,7 +132,7 @@ def test_lilmaps_beats_vlmaps2d_on_every_metric(demo: dict[str, Any], inp: str) 
 
 
 def test_lilmaps_enc_beats_vlmaps2d_in_accuracy_and_precision(demo: dict[str, Any]) -> None:
-    # what the quick size reaches on ENC: 68.9 A / 54.9 mP against VLMaps2D's 62.5 / 47.4
+    # what the quick size reaches on ENC: 73.4 A / 71.6 mP against VLMaps2D's 68.2 / 63.8
     ours, vl = demo["rows"]["LiLMaps_ENC"], demo["rows"]["VLMaps2D_ENC"]
     for k in ("accuracy", "mean_precision"):
         assert metric(ours, k) > metric(vl, k) + 0.03, (k, metric(ours, k), metric(vl, k))

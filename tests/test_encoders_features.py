@@ -360,7 +360,7 @@ def test_encode_command(tmp_path: Path) -> None:
     r = runner.invoke(app, ["encode", str(scene), "-o", str(out), "--encoder",
                             "simulated:noise=0.05", "--seed", "4"])
     assert r.exit_code == 0, r.output
-    assert "6 x 8 x 16 float16" in r.output
+    assert "48 x 64 x 16 float16" in r.output  # 64 px wide: 1 px per cell
     with FeaturesFile(out, frames=2, dim=16) as ff:
         assert ff.info.encoder.startswith("simulated:noise=0.05")
     r = runner.invoke(app, ["map", str(scene), "-o", str(tmp_path / "m.h5"), "--input",

@@ -19,6 +19,7 @@ from lilmaps_cli.encoders.simulated import (
     dominant_neighbour,
     hashed_uniform,
     label_segments,
+    resolved_downscale,
 )
 from lilmaps_cli.errors import DependencyError, InputFormatError, LilmapsError
 from lilmaps_cli.geometry import intrinsics_from_hfov
@@ -115,11 +116,11 @@ def test_output_shape_normalisation_and_zero_cells(ds, clip_labels) -> None:
     enc = make_pixel_encoder("simulated", ds, seed=3)
     assert enc.name == "simulated" and enc.dim == 512
     f = enc.encode(room(names))
-    assert f.shape == (30, 40, 512) and f.dtype == np.float32
+    assert f.shape == (60, 80, 512) and f.dtype == np.float32  # 80 cells across
     norms = np.linalg.norm(f, axis=-1)
     assert np.all((np.abs(norms - 1) < 1e-4) | (norms == 0))
-    assert np.all(norms[0] == 0)  # rows 0..7 have no depth: the first cell row is empty
-    assert np.all(norms[1:] > 0.99)
+    assert np.all(norms[:2] == 0)  # rows 0..7 have no depth: two cell rows of 4 px, empty
+    assert np.all(norms[2:] > 0.99)
 
 
 def test_deterministic_per_seed_and_frame(ds, clip_labels) -> None:
@@ -200,7 +201,9 @@ def test_small_objects_are_missed_more_than_large_ones(ds, clip_labels) -> None:
     names, _ = clip_labels
     enc = SimulatedEncoder(ds, SimulatedConfig(confusion=0.0, coherence=0.0), seed=0)
     wall, pic = names.index("wall"), names.index("picture")
-    small = [wall_with_picture(names, 3.0, size=(0.2, 0.2), index=i) for i in range(60)]
+    # 0.1 m at 3 m: about 30 of the 320x240 image's pixels, an eighth of the 256-pixel
+    # threshold (16 cells of 4x4 pixels: 80 cells across)
+    small = [wall_with_picture(names, 3.0, size=(0.1, 0.1), index=i) for i in range(60)]
     large = [wall_with_picture(names, 3.0, size=(1.5, 1.0), index=i) for i in range(60)]
     assert _rate(enc, small, pic, wall) > 0.6  # missed: reads as the wall it hangs on
     assert _rate(enc, large, pic, wall) == 0.0
@@ -520,3 +523,37 @@ def test_maskclip_spec_plumbing_with_a_stub_open_clip(ds, monkeypatch) -> None:
         make_pixel_encoder("maskclip:ViT-Q-1:random", ds, seed=0)
     with pytest.raises(LilmapsError, match="unknown option"):
         make_pixel_encoder("maskclip:ViT-T-8:random,size=3", ds, seed=0)
+
+
+def test_cells_span_the_same_view_at_every_resolution(tmp_path, clip_labels) -> None:
+    """The default cell follows the image width (80 cells across): one wall with a 0.3 m
+    picture at 3 m, rendered at 160x120 and at 640x480, gives the same grid and the same
+    miss probability for the picture (``small=32``: 0.67 % of the image), where a fixed
+    8-pixel cell makes the low resolution a coarser encoder that misses it far more often;
+    an explicit downscale keeps its pixels per cell."""
+    names, emb = clip_labels
+    assert resolved_downscale(0, 640) == 8 and resolved_downscale(0, 160) == 2
+    assert resolved_downscale(0, 64) == 1 and resolved_downscale(5, 160) == 5
+    p_miss, p_fixed, grids = [], [], []
+    for w, h in ((160, 120), (640, 480)):
+        kmat = intrinsics_from_hfov(w, h, 90.0)
+        hdr = DatasetHeader(source="test", label_names=list(names), label_embeddings=emb,
+                            gt_points=np.zeros((1, 3), np.float32),
+                            gt_labels=np.zeros(1, np.int32), intrinsics=kmat, width=w,
+                            height=h)
+        depth = np.full((h, w), 3.0, np.float32)
+        sem = np.full((h, w), names.index("wall"), np.int32)
+        half = round(kmat[0, 0] * 0.15 / 3.0)  # half the picture's side in pixels
+        sem[h // 2 - half:h // 2 + half, w // 2 - half:w // 2 + half] = names.index("picture")
+        fr = Frame(0, np.eye(4), depth, sem)
+        write_dataset(tmp_path / f"d{w}.h5", hdr, [fr])
+        with open_dataset(tmp_path / f"d{w}.h5") as ds_w:
+            for cfg, out in ((SimulatedConfig(small=32), p_miss),
+                             (SimulatedConfig(small=32, downscale=8), p_fixed)):
+                enc = SimulatedEncoder(ds_w, cfg, seed=0)
+                r = enc.read(fr)
+                out.append(float(r.p_miss[r.seg_label == names.index("picture")][0]))
+                grids.append(enc.grid)
+    assert grids == [(60, 80), (15, 20), (60, 80), (60, 80)]
+    assert p_miss[0] == pytest.approx(0.45) and p_miss[1] == pytest.approx(0.45)
+    assert p_fixed[1] == p_miss[1] and p_fixed[0] > 0.85  # 8-px cells at 160x120

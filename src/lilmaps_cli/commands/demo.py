@@ -38,7 +38,13 @@ class DemoSize:
     map_iters: int | None  # None: the paper's defaults (MappingConfig)
     decoder_iters: int | None
     pixel_stride: int | None  # None: MappingConfig's default (2)
-    taus: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1)
+    # the tau sweep starts at 0.01: tau = 0.005 lies below the simulated encoder's own
+    # cell-to-cell distance (noise^2 = 0.01), where nearly every cell of every frame is a
+    # new feature (80 cells across at any resolution: about 2800 a frame at 640x480, over
+    # 100000 after 37 frames; 142000 over the reduced demo's 48 frames, 235 s of counting),
+    # and its ENC count alone takes longer than the rest of the run (README, "demo
+    # --full"); ``eval --ablation --taus 0.005,...`` runs it
+    taus: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1)
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")
     sweep_counts_only: bool = True
     # the measurement updates mapped: the paper's Table 1 rows (none: LiLMaps*, ema:
@@ -55,14 +61,10 @@ QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
                  other_vocabularies=("nuscenes16",))
 #: the paper's settings (300 frames of 640x480, 100 iterations): about an hour on a 2-core
 #: CPU. The tau sweep's off-default cells only count features, which gives exactly the
-#: counts of full iterations (see GridOptions.sweep_counts_only). Its taus start at 0.01:
-#: tau = 0.005 lies below the simulated encoder's own cell-to-cell distance (noise^2 =
-#: 0.01), where nearly every cell of every frame is a new feature (about 2800 a frame, over
-#: 100000 after 37 frames), and its ENC count alone takes longer than the rest of the run
-#: (README, "demo --full"); ``eval --ablation --taus 0.005,...`` runs it
+#: counts of full iterations (see GridOptions.sweep_counts_only)
 FULL = DemoSize(name="full", frames=None, width=640, height=480, density=2500.0,
                 map_iters=None, decoder_iters=None, pixel_stride=None,
-                taus=(0.01, 0.02, 0.05, 0.1), updates=("none", "ema", "mean"))
+                updates=("none", "ema", "mean"))
 
 QUERY_TEXT = "a sofa"
 

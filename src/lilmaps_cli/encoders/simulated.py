@@ -36,7 +36,9 @@ Per frame (deterministic for a seed and frame index):
    - small objects are missed: a segment of ``a`` pixels is missed with probability
      ``miss * max(0, 1 - a / (small * downscale^2))`` (``small`` in output cells) and then
      reads as the segment it shares the longest border with (its background).
-4. **Features** at ``1/downscale`` of the image size: per output cell the histogram of read
+4. **Features** at ``1/downscale`` of the image size (by default ``downscale`` follows the
+   image width so that a frame has :data:`CELLS_ACROSS` = 80 cells across whatever its
+   resolution, see below): per output cell the histogram of read
    labels, blurred over neighbouring cells (a Gaussian of ``blur`` cells, normalised
    convolution), mixed as the weighted sum of the label embeddings (so cells on object
    edges mix the object with what is behind it), plus an isotropic Gaussian vector of RMS
@@ -63,10 +65,20 @@ Per frame (deterministic for a seed and frame index):
    uniform, so the probabilities above are exact, and ``coherence=0`` makes frames
    independent.
 
-Defaults: ``downscale=8`` (80x60 cells for 640x480), ``noise=0.1``, ``confusion=0.3``,
-``miss=0.9``, ``small=16`` (cells, i.e. 1024 pixels at downscale 8), ``blur=0.7`` (cells),
-``coherence=0.7``, ``far=5`` (m), ``cutoff=0.1`` (m), ``neighbours=2``, ``drift=0.2``,
-``drift_frames=30``.
+Defaults: ``downscale=0``, i.e. the image width / 80 rounded (8 for 640x480: 80x60 cells;
+2 for 160x120, 4 for 320x240), ``noise=0.1``, ``confusion=0.3``, ``miss=0.9``, ``small=16``
+(cells, i.e. 1024 pixels at downscale 8, 0.33 % of the image at any resolution),
+``blur=0.7`` (cells), ``coherence=0.7``, ``far=5`` (m), ``cutoff=0.1`` (m),
+``neighbours=2``, ``drift=0.2``, ``drift_frames=30``.
+
+**Resolution.** The encoder is the same network whatever size the frames are rendered at:
+its cells span the same angle of the view, so the same objects are small (``small``),
+blurred (``blur``) and mixed on edges. A fixed pixel ``downscale`` would instead make a
+lower resolution a coarser encoder: with 8-pixel cells a 160x120 frame (the reduced demo)
+had 20x15 cells, every segment under 1024 pixels (5 % of that image) was missed with
+probability up to 0.9, and most of the apartment's small classes were lost before
+mapping began (the demo's ENC rows then scored about 32 mR for every method, against
+65-80 at 640x480). An explicit ``downscale=N`` keeps N pixels per cell.
 """
 
 from __future__ import annotations
@@ -93,6 +105,7 @@ CHOICE_TEMPERATURE = 0.03
 OBJECT_GRID_M = 1.0
 DEPTH_JUMP = 0.15  # relative depth change between neighbours that breaks a surface
 WORK_STRIDE = 2
+CELLS_ACROSS = 80  # feature cells across the image width with the default downscale
 
 # (names that are misread, names they are read as, what drives the error)
 BUILTIN_PAIRS: tuple[tuple[tuple[str, ...], tuple[str, ...], str], ...] = (
@@ -106,7 +119,7 @@ _DRIVERS = {"distance": 1, "angle": 2}
 class SimulatedConfig:
     """Keys of ``simulated:key=value,...`` (see the module doc)."""
 
-    downscale: int = 8
+    downscale: int = 0  # pixels per cell; 0: the image width / CELLS_ACROSS (8 at 640)
     noise: float = 0.1
     confusion: float = 0.3
     miss: float = 0.9
@@ -120,7 +133,7 @@ class SimulatedConfig:
     drift_frames: int = 30
 
     def __post_init__(self) -> None:
-        checks = [("downscale", self.downscale >= 1), ("noise", self.noise >= 0),
+        checks = [("downscale", self.downscale >= 0), ("noise", self.noise >= 0),
                   ("confusion", self.confusion >= 0), ("miss", 0 <= self.miss <= 1),
                   ("small", self.small >= 0), ("blur", self.blur >= 0),
                   ("coherence", 0 <= self.coherence <= 1), ("far", self.far > 0),
@@ -258,6 +271,15 @@ def segment_geometry(segment: np.ndarray, n: int, cam: np.ndarray, valid: np.nda
     return seg_range, seg_angle, count, border, centroid @ pose[:3, :3].T + pose[:3, 3]
 
 
+def resolved_downscale(downscale: int, width: int) -> int:
+    """Pixels per feature cell: ``downscale`` itself, or for 0 the image ``width`` /
+    :data:`CELLS_ACROSS` rounded (at least 1), so a frame has 80 cells across at any
+    resolution."""
+    if downscale:
+        return int(downscale)
+    return max(1, int(round(width / CELLS_ACROSS)))
+
+
 class SimulatedEncoder:
     """The simulated LSeg-like encoder of the module doc."""
 
@@ -272,7 +294,7 @@ class SimulatedEncoder:
         self.n_labels, self.dim = int(emb.shape[0]), int(emb.shape[1])
         self.intrinsics = np.asarray(dataset.intrinsics, dtype=np.float64)
         self.width, self.height = int(dataset.width), int(dataset.height)
-        ds = self.cfg.downscale
+        ds = self.downscale = resolved_downscale(self.cfg.downscale, self.width)
         self.grid = (max(1, round(self.height / ds)), max(1, round(self.width / ds)))
         self.stride = min(WORK_STRIDE, ds)
         self.cand, self.cum = confusable_labels(self.embeddings, self.cfg.neighbours)
@@ -377,7 +399,7 @@ class SimulatedEncoder:
             pick = np.minimum((v[:, None] > self.cum[lab]).sum(axis=1), self.cand.shape[1] - 1)
             seg_read[gen_hit] = self.cand[lab, pick]
         # small objects missed: read as the background they sit on
-        small_px = cfg.small * cfg.downscale**2
+        small_px = cfg.small * self.downscale**2
         p_miss = cfg.miss * (np.clip(1.0 - seg_area / small_px, 0.0, 1.0) if small_px > 0
                              else np.zeros(n))
         missed = self._uniforms(frame.index, 2, obj) < p_miss
