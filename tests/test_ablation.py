@@ -464,8 +464,12 @@ def test_report_files(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
     names = sorted(p.name for p in report.files.values())
     assert names == ["cost.csv", "decoders.csv", "f1_per_class.png", "manifest.json",
                      "map_quality.csv", "report.md", "results.csv", "tables.tex",
-                     "tau_sweep.csv", "tau_sweep.png"]
+                     "tau_sweep.csv", "tau_sweep.png", "views.json"]
     md = (out / "report.md").read_text()
+    # the tiny scene's two frames see a plane its GT points (a cube's volume) rarely touch
+    assert "## SEM input: views per voxel" in md and "median 2 (mean 2.0, 2 frames)" in md
+    assert "SEM views per" in md  # in the update's expected-result line too
+    assert set(report.views) == {"tiny"} and "nan" not in md
     for title in ("### Map quality", "### Decoders", "### Stored features", "### Cost"):
         assert title in md
     m = json.loads((out / "manifest.json").read_text())

@@ -107,7 +107,7 @@ def test_lilmaps_gt_accuracy_at_least_95(demo: dict[str, Any]) -> None:
 def test_measurement_update_close_to_none_on_sem(demo: dict[str, Any]) -> None:
     # At this size the update costs SEM 1.1 A and 2.3 mIoU (68.4 / 43.8 against LiLMaps*'s
     # 69.5 / 46.1): 12 views give it few re-observations to average, and a misread first
-    # view resists the later right ones. The reduced demo (48 views) gains +2.0 A.
+    # view resists the later right ones. The reduced demo (48 views) gains +1.8 A.
     ema, none = demo["rows"]["LiLMaps_SEM"], demo["rows"]["LiLMaps*_SEM"]
     assert metric(ema, "miou") >= metric(none, "miou") - 0.03, (
         f"mIoU LiLMaps_SEM {metric(ema, 'miou'):.4f} vs LiLMaps*_SEM {metric(none, 'miou'):.4f}")

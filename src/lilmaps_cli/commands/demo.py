@@ -163,7 +163,7 @@ def demo_command(
     grid, outcome, report = run_ablation_cli([scene], results_dir,
                                              demo_grid_options(size, device=device, seed=seed),
                                              jobs=jobs)
-    checks = expected_checks(grid, report.results)
+    checks = expected_checks(grid, report.results, report.views)
     from rich.table import Table
 
     table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import LilmapsError
 from ..fileio import write_text_atomic
 from .common_support import with_common_support
 from .grid import Grid, GridOptions
@@ -39,6 +40,7 @@ from .tables import (
     to_latex,
     to_markdown,
 )
+from .views import ViewStats, describe, sem_view_stats_of_grid
 
 PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "pandas", "matplotlib", "ray")
 
@@ -49,6 +51,7 @@ class AblationReport:
     files: dict[str, Path] = field(default_factory=dict)  # what -> path
     notes: list[str] = field(default_factory=list)
     results: Mapping[str, CellResult] = field(default_factory=dict)  # with common support
+    views: dict[str, ViewStats] = field(default_factory=dict)  # per scene, of its SEM input
 
 
 @dataclass
@@ -70,7 +73,8 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
-def expected_checks(grid: Grid, results: Mapping[str, CellResult]) -> list[Check]:
+def expected_checks(grid: Grid, results: Mapping[str, CellResult],
+                    views: Mapping[str, ViewStats] | None = None) -> list[Check]:
     """The paper's claims on a scene, each with its numbers (issue 11, §4):
 
     - LiLMaps_GT accuracy >= 95 %;
@@ -82,7 +86,9 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult]) -> list[Check
     - the LiLMaps map needs >= 10x fewer bytes than Fusion3D's at comparable accuracy (at
       most 5 points lower; on the common support where it was computed, else plain A).
 
-    Checks whose cells are missing are left out; a check that misses is reported."""
+    Checks whose cells are missing are left out; a check that misses is reported. With
+    ``views`` (per scene, :mod:`.views`) the update's check also says how many views a
+    voxel has and what fusing them can gain."""
     checks: list[Check] = []
     for scene in grid.scenes:
         cell: dict[str, CellResult] = {}
@@ -105,7 +111,8 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult]) -> list[Check
                 f"{pre}measurement update >= +{100 * UPDATE_GAIN:.0f} A on SEM "
                 "(LiLMaps_SEM vs LiLMaps*_SEM)", da >= UPDATE_GAIN,
                 f"A {_pct(m('LiLMaps_SEM', 'accuracy'))} vs {_pct(m('LiLMaps*_SEM', 'accuracy'))}"
-                f" ({100 * da:+.1f})"))
+                f" ({100 * da:+.1f})"
+                + (f"; SEM {describe(views[scene])}" if views and scene in views else "")))
             a, b = m("LiLMaps_SEM", "miou"), m("LiLMaps*_SEM", "miou")
             checks.append(Check(f"{pre}LiLMaps_SEM beats LiLMaps*_SEM in mIoU", a > b,
                                 f"mIoU {_pct(a)} vs {_pct(b)}"))
@@ -218,6 +225,12 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
     results = with_common_support(grid, results, out, region=region)
     tables = build_tables(grid, results)
     report = AblationReport(tables=tables, notes=list(grid.notes), results=results)
+    try:
+        report.views = sem_view_stats_of_grid(grid, out / "views.json")
+        if report.views:
+            report.files["views.json"] = out / "views.json"
+    except (LilmapsError, OSError, ValueError) as exc:  # a moved scene: the rest still
+        report.notes.append(f"SEM views per voxel not measured: {exc}")
     for t in tables:
         report.files[f"{t.name}.csv"] = out / f"{t.name}.csv"
         write_text_atomic(out / f"{t.name}.csv", to_csv(t))
@@ -253,13 +266,19 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
     for t in tables:
         md += [to_markdown(t), ""]
     md += [f + "\n" for f in figures]
-    checks = expected_checks(grid, results)
+    if report.views:
+        md += ["## SEM input: views per voxel", "",
+               "What fusing a voxel's views can gain (`evaluation/views.py`): with few "
+               "views a disagreement has no majority, whatever the update rule.", ""]
+        md += [f"- {scene}: {describe(v)}; {100 * v.covered:.1f} % of the GT points lie in "
+               "a viewed voxel" for scene, v in report.views.items()] + [""]
+    checks = expected_checks(grid, results, report.views)
     if checks:
         md += ["## Expected results", ""] + [
             f"- {'pass' if c.passed else '**FAIL**'}: {c.name} ({c.detail})" for c in checks
         ] + [""]
-    if grid.notes:
-        md += ["## Notes", ""] + [f"- {n}" for n in grid.notes] + [""]
+    if report.notes:
+        md += ["## Notes", ""] + [f"- {n}" for n in report.notes] + [""]
     if failed:
         md += ["## Failed cells", ""] + [f"- `{k}`: {v}" for k, v in failed.items()] + [""]
     write_text_atomic(out / "report.md", "\n".join(md))

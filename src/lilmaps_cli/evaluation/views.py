@@ -1,0 +1,206 @@
+"""How many views a map's input gives each voxel, and what fusing them can gain.
+
+A measurement update (paper Sec. 3.3) can only correct a voxel's wrong observations with
+right ones from other views, so what it may gain on an input is bounded by how often each
+surface is seen. :func:`semantic_view_stats` measures that on a dataset's semantic images
+(the SEM input), frames and pixels as a map reads them:
+
+- each frame's valid pixels (``pixel_stride``, depth within ``max_depth``) are back-projected
+  and binned into voxels of ``voxel_size`` (the map's finest level, world-aligned); a
+  voxel's *view* in a frame is the label most of that frame's pixels in it carry (ties to
+  the smaller label id);
+- per voxel, over the frames: the number of views; its *majority* label (the label most of
+  its views give, a tie going to the one seen last), its *first* and its *last* view;
+- per GT point, the voxel it lies in: ``majority`` / ``first`` / ``last`` are the accuracy of
+  those labels on the GT points whose voxel has at least one view (``covered`` of them).
+
+``last`` is what a map that keeps each voxel's latest measurement reads (a strong fit
+without the update, LiLMaps*), ``majority`` what an equal vote of every view reads; their
+difference is the headroom of fusing the views. With two views a voxel, a disagreement has
+no majority, so the headroom is small whatever the update rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..geometry import backproject
+
+
+@dataclass(frozen=True)
+class ViewStats:
+    """Views per voxel of a dataset's semantic images and the accuracy of fusing them."""
+
+    frames: int
+    voxel_size: float
+    voxels: int  # voxels with at least one view
+    views_median: float
+    views_mean: float
+    covered: float  # fraction of the GT points whose voxel has a view
+    # accuracy of the voxel's majority / first / last label on the covered GT points (None:
+    # no GT point lies in a viewed voxel)
+    majority: float | None
+    first: float | None
+    last: float | None
+
+    @property
+    def headroom(self) -> float | None:
+        """What an equal vote of every view gains over keeping the last one."""
+        if self.majority is None or self.last is None:
+            return None
+        return self.majority - self.last
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One int64 per point naming its world-aligned voxel of edge ``voxel_size``."""
+    q = np.floor(np.asarray(points, np.float64) / voxel_size).astype(np.int64)
+    span = np.int64(1 << 20)  # +-2^19 voxels a side (26 km at 5 cm)
+    q += span // 2
+    return (q[:, 0] * span + q[:, 1]) * span + q[:, 2]
+
+
+def frame_views(keys: np.ndarray, labels: np.ndarray, n_labels: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's view of each voxel it sees: ``(voxel keys (V,), label (V,))``, the label
+    most of the voxel's pixels carry (ties to the smaller label id)."""
+    uniq, inv = np.unique(keys, return_inverse=True)  # compact ids: no overflow below
+    pair, count = np.unique(inv * np.int64(n_labels) + labels, return_counts=True)
+    vox, lab = pair // n_labels, pair % n_labels
+    # per voxel the row of its largest count (first of the equal ones: the smallest label)
+    order = np.lexsort((lab, -count, vox))
+    first = np.ones(len(order), bool)
+    first[1:] = vox[order][1:] != vox[order][:-1]
+    pick = order[first]
+    return uniq[vox[pick]], lab[pick]
+
+
+def fuse_views(views: list[tuple[np.ndarray, np.ndarray]], n_labels: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``views``: per frame (in order) the voxel keys and labels of :func:`frame_views`.
+    Returns ``(voxel keys (V,) sorted, view counts, majority, first, last labels)``; the
+    majority's tie goes to the label among the tied ones seen last."""
+    if not views:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty, empty, empty
+    vox = np.concatenate([v for v, _ in views])
+    lab = np.concatenate([lb for _, lb in views])
+    when = np.concatenate([np.full(len(v), i, np.int64) for i, (v, _) in enumerate(views)])
+    keys, inv = np.unique(vox, return_inverse=True)
+    n = len(keys)
+    counts = np.bincount(inv, minlength=n)
+    order = np.lexsort((when, inv))  # by voxel, then time
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    first = lab[order][starts]
+    last = lab[order][starts + counts - 1]
+    # majority: per (voxel, label) the number of views and the latest one
+    vl, vl_inv = np.unique(inv * np.int64(n_labels) + lab, return_inverse=True)
+    votes = np.bincount(vl_inv)
+    latest = np.full(len(vl), -1, np.int64)
+    np.maximum.at(latest, vl_inv, when)
+    v_of, l_of = vl // n_labels, vl % n_labels
+    best = np.lexsort((-latest, -votes, v_of))
+    head = np.ones(len(best), bool)
+    head[1:] = v_of[best][1:] != v_of[best][:-1]
+    majority = np.empty(n, np.int64)
+    majority[v_of[best][head]] = l_of[best][head]
+    return keys, counts, majority, first, last
+
+
+def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
+                        pixel_stride: int = 1, max_depth: float = 10.0,
+                        max_frames: int | None = None, frame_step: int = 1) -> ViewStats:
+    """:class:`ViewStats` of the dataset's semantic images (module doc); the frames are
+    those a map with ``max_frames`` / ``frame_step`` reads."""
+    from ..datasets.store import open_dataset
+
+    with open_dataset(dataset_path) as ds:
+        if not ds.has_semantic:
+            raise ValueError(f"{dataset_path}: the dataset has no semantic images")
+        gt_labels = np.asarray(ds.gt_labels, np.int64)
+        n_labels = max(len(ds.label_names), int(gt_labels.max(initial=-1)) + 1)
+        intr = np.asarray(ds.intrinsics, np.float64)
+        indices = list(range(0, ds.n_frames, max(1, int(frame_step))))
+        if max_frames is not None:
+            indices = indices[:max_frames]
+        views = []
+        for i in indices:
+            fr = ds.frame(i)
+            depth = np.where(fr.depth <= max_depth, fr.depth, 0.0).astype(np.float32)
+            pts, rows, cols = backproject(depth, intr, fr.pose, pixel_stride)
+            sem = np.asarray(fr.semantic)[rows, cols].astype(np.int64)
+            ok = sem >= 0
+            views.append(frame_views(voxel_keys(pts[ok], voxel_size), sem[ok], n_labels))
+        gt_keys = voxel_keys(np.asarray(ds.gt_points), voxel_size)
+    keys, counts, majority, first, last = fuse_views(views, n_labels)
+    pos = np.clip(np.searchsorted(keys, gt_keys), 0, max(len(keys) - 1, 0))
+    covered = (gt_labels >= 0) & (keys[pos] == gt_keys) if len(keys) else gt_labels < -1
+    truth, at = gt_labels[covered], pos[covered]
+
+    def accuracy(labels: np.ndarray) -> float | None:
+        return float(np.mean(labels[at] == truth)) if len(truth) else None
+
+    return ViewStats(frames=len(indices), voxel_size=float(voxel_size), voxels=len(keys),
+                     views_median=float(np.median(counts)) if len(keys) else 0.0,
+                     views_mean=float(np.mean(counts)) if len(keys) else 0.0,
+                     covered=float(np.mean(covered[gt_labels >= 0])) if len(gt_labels) else 0.0,
+                     majority=accuracy(majority), first=accuracy(first), last=accuracy(last))
+
+
+def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None) -> dict[str, ViewStats]:
+    """:class:`ViewStats` of each scene of an ablation grid whose quality table has a
+    LiLMaps SEM row, with that row's frames, pixel stride, depth limit and finest voxel
+    (its cell's config). Kept in ``cache_path`` (JSON, keyed by the scene file's size and
+    modification time and those settings), so a report made again does not read the
+    frames again."""
+    import json
+
+    from ..fileio import write_text_atomic
+    from .runs import scene_fingerprint
+
+    cache: dict[str, Any] = {}
+    if cache_path is not None and cache_path.exists():
+        try:
+            cache = json.loads(cache_path.read_text())
+        except (OSError, ValueError):
+            cache = {}
+    out: dict[str, ViewStats] = {}
+    for r in grid.rows:
+        if r.table != "quality" or r.input != "SEM" or r.method != "LiLMaps" or r.scene in out:
+            continue
+        cfg = grid.cells[r.cell_id].config
+        inputs, octree = cfg.get("inputs", {}), cfg.get("octree", {})
+        settings = {"voxel_size": float(octree.get("leaf_size", 0.05)),
+                    "pixel_stride": int(inputs.get("pixel_stride", 1)),
+                    "max_depth": float(inputs.get("max_depth", 10.0)),
+                    "max_frames": cfg.get("max_frames"),
+                    "frame_step": int(cfg.get("frame_step", 1))}
+        path = grid.scenes[r.scene]
+        key = json.dumps({"scene": list(scene_fingerprint(path)), **settings}, sort_keys=True)
+        if key in cache:
+            out[r.scene] = ViewStats(**cache[key])
+            continue
+        stats = semantic_view_stats(path, **settings)
+        out[r.scene] = stats
+        cache[key] = stats.to_dict()
+    if cache_path is not None and out:
+        write_text_atomic(cache_path, json.dumps(cache, indent=1, sort_keys=True))
+    return out
+
+
+def describe(stats: ViewStats) -> str:
+    """One line for a report: the views and the headroom of fusing them."""
+    views = (f"views per {100 * stats.voxel_size:g} cm voxel: median {stats.views_median:g} "
+             f"(mean {stats.views_mean:.1f}, {stats.frames} frames)")
+    if stats.majority is None or stats.last is None:
+        return f"{views}; no GT point lies in a viewed voxel"
+    return (f"{views}; on the GT points of viewed voxels the majority of a voxel's views is "
+            f"right for {100 * stats.majority:.1f} %, its last view for "
+            f"{100 * stats.last:.1f} % (a vote over the views gains "
+            f"{100 * (stats.majority - stats.last):+.1f})")
