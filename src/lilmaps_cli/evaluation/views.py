@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..geometry import backproject
+from ..keys import pack_keys
 
 
 @dataclass(frozen=True)
@@ -59,11 +60,9 @@ class ViewStats:
 
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 per point naming its world-aligned voxel of edge ``voxel_size``."""
-    q = np.floor(np.asarray(points, np.float64) / voxel_size).astype(np.int64)
-    span = np.int64(1 << 20)  # +-2^19 voxels a side (26 km at 5 cm)
-    q += span // 2
-    return (q[:, 0] * span + q[:, 1]) * span + q[:, 2]
+    """One int64 per point naming its world-aligned voxel of edge ``voxel_size`` (the
+    octree's exact keys, :func:`..keys.pack_keys`)."""
+    return pack_keys(np.floor(np.asarray(points, np.float64) / voxel_size).astype(np.int64))
 
 
 def frame_views(keys: np.ndarray, labels: np.ndarray, n_labels: int
