@@ -30,11 +30,11 @@ def test_fuse_views_counts_majority_first_and_last() -> None:
     # wins; voxel 3: one view 0
     views = [(np.array([1, 2]), np.array([1, 2])), (np.array([1, 3]), np.array([2, 0])),
              (np.array([1, 2]), np.array([1, 1]))]
-    keys, counts, majority, first, last = fuse_views(views, n_labels=3)
+    keys, counts, majority, first, last = fuse_views(views)
     assert keys.tolist() == [1, 2, 3] and counts.tolist() == [3, 2, 1]
     assert majority.tolist() == [1, 1, 0]
     assert first.tolist() == [1, 2, 0] and last.tolist() == [1, 1, 0]
-    assert all(len(a) == 0 for a in fuse_views([], 3))
+    assert all(len(a) == 0 for a in fuse_views([]))
 
 
 def test_voxel_keys_are_world_aligned() -> None:
@@ -86,3 +86,25 @@ def test_describe_names_the_views_and_the_headroom() -> None:
     blind = ViewStats(frames=2, voxel_size=0.05, voxels=3, views_median=1.0, views_mean=1.0,
                       covered=0.0, majority=None, first=None, last=None)
     assert blind.headroom is None and describe(blind).endswith("no GT point lies in a viewed voxel")
+
+
+def test_fusing_in_chunks_equals_fusing_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The views are reduced to tallies every few frames: the same result as one pass."""
+    import lilmaps_cli.evaluation.views as views_mod
+
+    rng = np.random.default_rng(3)
+    frames = []
+    for _ in range(40):
+        vox = np.unique(rng.integers(0, 50, 30))
+        frames.append((vox, rng.integers(0, 4, len(vox))))
+    at_once = fuse_views(frames)
+    monkeypatch.setattr(views_mod, "_REDUCE_EVERY", 3)
+    for a, b in zip(at_once, fuse_views(iter(frames)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # the majority by hand for one voxel: most votes, the tie to the later
+    keys, _, majority, _, last = at_once
+    k = int(keys[0])
+    seen = [(t, int(lab[vox == k][0])) for t, (vox, lab) in enumerate(frames) if k in vox]
+    tally = {lab: (sum(1 for _, x in seen if x == lab), max(t for t, x in seen if x == lab))
+             for _, lab in seen}
+    assert majority[0] == max(tally, key=lambda lab: tally[lab]) and last[0] == seen[-1][1]

@@ -22,6 +22,7 @@ no majority, so the headroom is small whatever the update rule.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -80,35 +81,55 @@ def frame_views(keys: np.ndarray, labels: np.ndarray, n_labels: int
     return uniq[vox[pick]], lab[pick]
 
 
-def fuse_views(views: list[tuple[np.ndarray, np.ndarray]], n_labels: int
+#: frames whose views are gathered before they are reduced to per (voxel, label) tallies
+_REDUCE_EVERY = 32
+
+
+def _reduce(vox: np.ndarray, lab: np.ndarray, votes: np.ndarray, earliest: np.ndarray,
+            latest: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Tallies with one row per (voxel, label): votes summed, earliest and latest frame."""
+    order = np.lexsort((lab, vox))
+    vox, lab = vox[order], lab[order]
+    start = np.ones(len(order), bool)
+    start[1:] = (vox[1:] != vox[:-1]) | (lab[1:] != lab[:-1])
+    at = np.flatnonzero(start)
+    return (vox[at], lab[at], np.add.reduceat(votes[order], at),
+            np.minimum.reduceat(earliest[order], at), np.maximum.reduceat(latest[order], at))
+
+
+def _per_voxel_pick(vox: np.ndarray, *keys: np.ndarray) -> np.ndarray:
+    """Per voxel of ``vox`` (sorted), the row that sorts first by ``keys`` (most
+    significant first, ascending)."""
+    order = np.lexsort((*reversed(keys), vox))
+    head = np.ones(len(order), bool)
+    head[1:] = vox[order][1:] != vox[order][:-1]
+    return order[head]
+
+
+def fuse_views(views: Iterable[tuple[np.ndarray, np.ndarray]]
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``views``: per frame (in order) the voxel keys and labels of :func:`frame_views`.
     Returns ``(voxel keys (V,) sorted, view counts, majority, first, last labels)``; the
-    majority's tie goes to the label among the tied ones seen last."""
-    if not views:
-        empty = np.zeros(0, np.int64)
-        return empty, empty, empty, empty, empty
-    vox = np.concatenate([v for v, _ in views])
-    lab = np.concatenate([lb for _, lb in views])
-    when = np.concatenate([np.full(len(v), i, np.int64) for i, (v, _) in enumerate(views)])
+    majority's tie goes to the label among the tied ones seen last. The views are reduced
+    to per (voxel, label) tallies every few frames, so memory follows the map, not the
+    number of frames."""
+    tally: tuple[np.ndarray, ...] = tuple(np.zeros(0, np.int64) for _ in range(5))
+    pending: list[tuple[np.ndarray, ...]] = []
+    for t, (v, lab) in enumerate(views):
+        when = np.full(len(v), t, np.int64)
+        pending.append((np.asarray(v, np.int64), np.asarray(lab, np.int64),
+                        np.ones(len(v), np.int64), when, when))
+        if len(pending) >= _REDUCE_EVERY:
+            tally = _reduce(*(np.concatenate(c) for c in zip(tally, *pending, strict=True)))
+            pending = []
+    if pending:
+        tally = _reduce(*(np.concatenate(c) for c in zip(tally, *pending, strict=True)))
+    vox, lab, votes, earliest, latest = tally
     keys, inv = np.unique(vox, return_inverse=True)
-    n = len(keys)
-    counts = np.bincount(inv, minlength=n)
-    order = np.lexsort((when, inv))  # by voxel, then time
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    first = lab[order][starts]
-    last = lab[order][starts + counts - 1]
-    # majority: per (voxel, label) the number of views and the latest one
-    vl, vl_inv = np.unique(inv * np.int64(n_labels) + lab, return_inverse=True)
-    votes = np.bincount(vl_inv)
-    latest = np.full(len(vl), -1, np.int64)
-    np.maximum.at(latest, vl_inv, when)
-    v_of, l_of = vl // n_labels, vl % n_labels
-    best = np.lexsort((-latest, -votes, v_of))
-    head = np.ones(len(best), bool)
-    head[1:] = v_of[best][1:] != v_of[best][:-1]
-    majority = np.empty(n, np.int64)
-    majority[v_of[best][head]] = l_of[best][head]
+    counts = np.bincount(inv, weights=votes, minlength=len(keys)).astype(np.int64)
+    majority = lab[_per_voxel_pick(vox, -votes, -latest)]
+    first = lab[_per_voxel_pick(vox, earliest)]
+    last = lab[_per_voxel_pick(vox, -latest)]
     return keys, counts, majority, first, last
 
 
@@ -128,16 +149,18 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
         indices = list(range(0, ds.n_frames, max(1, int(frame_step))))
         if max_frames is not None:
             indices = indices[:max_frames]
-        views = []
-        for i in indices:
-            fr = ds.frame(i)
-            depth = np.where(fr.depth <= max_depth, fr.depth, 0.0).astype(np.float32)
-            pts, rows, cols = backproject(depth, intr, fr.pose, pixel_stride)
-            sem = np.asarray(fr.semantic)[rows, cols].astype(np.int64)
-            ok = sem >= 0
-            views.append(frame_views(voxel_keys(pts[ok], voxel_size), sem[ok], n_labels))
+
+        def views() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            for i in indices:
+                fr = ds.frame(i)
+                depth = np.where(fr.depth <= max_depth, fr.depth, 0.0).astype(np.float32)
+                pts, rows, cols = backproject(depth, intr, fr.pose, pixel_stride)
+                sem = np.asarray(fr.semantic)[rows, cols].astype(np.int64)
+                ok = sem >= 0
+                yield frame_views(voxel_keys(pts[ok], voxel_size), sem[ok], n_labels)
+
+        keys, counts, majority, first, last = fuse_views(views())
         gt_keys = voxel_keys(np.asarray(ds.gt_points), voxel_size)
-    keys, counts, majority, first, last = fuse_views(views, n_labels)
     pos = np.clip(np.searchsorted(keys, gt_keys), 0, max(len(keys) - 1, 0))
     covered = (gt_labels >= 0) & (keys[pos] == gt_keys) if len(keys) else gt_labels < -1
     truth, at = gt_labels[covered], pos[covered]
