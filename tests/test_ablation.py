@@ -90,9 +90,11 @@ def test_grid_rows_and_cells(scene: Path) -> None:
     (enc_row,) = grid.rows_of("encoder")
     assert enc_row.label == "encoder features [simulated]"
     encode = grid.cells[enc_row.cell_id]
+    # encoder_revision: the simulated encoder's cells follow the image size since revision
+    # 2, so an encode cell of an earlier folder (and the ENC cells on it) is not reused
     assert encode.method == "encode" and encode.config == {
         "encoder": "simulated", "frame_step": 1, "max_frames": None, "dtype": "float32",
-        "device": "auto"}
+        "device": "auto", "encoder_revision": 2}
     enc_cells = {r.cell_id for r in grid.rows if r.input == "ENC"}
     assert len(enc_cells) == 5 + 5 - 1
     assert {cid for cid, c in grid.cells.items() if "features" in c.requires} == enc_cells

@@ -300,6 +300,28 @@ def test_encode_resumes_after_an_interruption(tmp_path: Path) -> None:
     assert (s.resumed, s.encoded) == (0, 5)
 
 
+def test_a_partial_file_of_other_encoder_cells_is_started_afresh(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same spec with another cell grid (the simulated encoder's default cell before it
+    followed the image size): the partial file is not continued, so no frame mixes grids."""
+    import lilmaps_cli.encoders.simulated as sim
+
+    scene = _scene(tmp_path, frames=4)
+
+    def stop_after_two(done, total, stats):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(sim, "CELLS_ACROSS", 8)  # 8 px cells on the 64 px wide frames
+    with pytest.raises(KeyboardInterrupt):
+        encode_dataset(scene, "simulated", tmp_path / "f.h5", seed=1, on_progress=stop_after_two)
+    monkeypatch.undo()
+    s = encode_dataset(scene, "simulated", tmp_path / "f.h5", seed=1)
+    assert (s.resumed, s.encoded) == (0, 4)
+    with h5py.File(tmp_path / "f.h5") as f:
+        assert f["features"].shape[1:3] == (48, 64)
+
+
 def test_encode_some_frames_leaves_the_others_empty(tmp_path: Path) -> None:
     scene = _scene(tmp_path, frames=4)
     out = tmp_path / "f.h5"

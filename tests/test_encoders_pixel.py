@@ -557,3 +557,11 @@ def test_cells_span_the_same_view_at_every_resolution(tmp_path, clip_labels) -> 
     assert grids == [(60, 80), (15, 20), (60, 80), (60, 80)]
     assert p_miss[0] == pytest.approx(0.45) and p_miss[1] == pytest.approx(0.45)
     assert p_fixed[1] == p_miss[1] and p_fixed[0] > 0.85  # 8-px cells at 160x120
+
+
+def test_encoder_revisions_name_changes_of_the_features() -> None:
+    from lilmaps_cli.encoders.per_pixel import encoder_revision
+
+    assert encoder_revision("simulated") == encoder_revision(" simulated:noise=0 ") == 2
+    assert encoder_revision("maskclip:ViT-B-16:openai") == 1
+    assert encoder_revision("features:f.h5") == 1 and encoder_revision("nope:x") == 1

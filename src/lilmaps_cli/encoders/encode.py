@@ -69,11 +69,17 @@ def describe(spec: str, seed: int, source: str) -> str:
     return f"{spec}: {what}; seed {seed}; dataset {source}; lilmaps {__version__}"
 
 
-def _key(dataset_path: Path, spec: str, seed: int, frames: Sequence[int], dtype: str) -> str:
+def _key(dataset_path: Path, spec: str, seed: int, frames: Sequence[int], dtype: str,
+         grid: Sequence[int] | None = None) -> str:
+    """What a partial features file is a partial result of. ``grid``: the encoder's cell
+    grid where it has a fixed one (the simulated encoder's default cell follows the image
+    size since a later version: a partial file of the earlier cells is not continued)."""
     st = dataset_path.stat()
     payload = {"dataset": str(dataset_path.resolve()), "size": st.st_size,
                "mtime_ns": st.st_mtime_ns, "spec": spec, "seed": int(seed), "dtype": dtype,
                "frames": hashlib.sha256(np.asarray(frames, np.int64).tobytes()).hexdigest()}
+    if grid is not None:
+        payload["grid"] = [int(g) for g in grid]
     return json.dumps(payload, sort_keys=True)
 
 
@@ -113,7 +119,8 @@ def encode_dataset(dataset_path: str | Path, spec: str, out_path: str | Path, *,
             raise LilmapsError("no frames to encode", path=dataset_path)
         encoder = make_pixel_encoder(spec, ds, seed=seed)
         writer = FeaturesWriter(out_path, frames=ds.n_frames,
-                                key=_key(dataset_path, spec, seed, todo_frames, dtype),
+                                key=_key(dataset_path, spec, seed, todo_frames, dtype,
+                                         getattr(encoder, "grid", None)),
                                 encoder=describe(spec, seed, ds.source), dtype=dtype,
                                 attrs={"spec": spec, "seed": int(seed),
                                        "dataset_source": ds.source})

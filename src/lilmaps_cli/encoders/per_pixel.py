@@ -52,13 +52,18 @@ class PixelEncoderSpec:
     #: the spec after ``"NAME:"`` is a file of features computed elsewhere: ``lilmaps map``
     #: checks it as an input, the ablation computes no features for this encoder
     reads_file: bool = False
+    #: raised whenever the encoder's features for the same spec change, so the ablation's
+    #: encode cell of an earlier revision (and the ENC cells on it) is computed again, not
+    #: reused from an earlier run's folder
+    revision: int = 1
 
 
 PIXEL_ENCODERS: Registry[PixelEncoderSpec] = Registry("per-pixel encoder")
 PIXEL_ENCODERS.register(PixelEncoderSpec(
     "simulated", "simulated[:key=value,...]",
     "an LSeg-like encoder simulated from the scene's ground truth",
-    build="lilmaps_cli.encoders.simulated:from_spec"))
+    build="lilmaps_cli.encoders.simulated:from_spec",
+    revision=2))  # 2: the default cell follows the image size (80 cells across)
 PIXEL_ENCODERS.register(PixelEncoderSpec(
     "maskclip", "maskclip:ARCH:WEIGHTS[,key=value,...]",
     "dense CLIP features of the RGB image (open_clip ViT)",
@@ -96,6 +101,12 @@ def features_file(spec: str) -> str | None:
     if scheme not in PIXEL_ENCODERS or not PIXEL_ENCODERS.get(scheme).reads_file:
         return None
     return rest.strip()
+
+
+def encoder_revision(spec: str) -> int:
+    """The registered encoder's :attr:`PixelEncoderSpec.revision` (1 for an unknown one)."""
+    scheme = spec.strip().partition(":")[0]
+    return PIXEL_ENCODERS.get(scheme).revision if scheme in PIXEL_ENCODERS else 1
 
 
 def check_pixel_encoder(spec: str, dataset: Dataset) -> None:

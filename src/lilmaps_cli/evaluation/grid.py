@@ -39,7 +39,7 @@ from typing import Any
 
 from ..baselines import BASELINES
 from ..config import BaselineConfig, MappingConfig, to_dict
-from ..encoders.per_pixel import features_file
+from ..encoders.per_pixel import encoder_revision, features_file
 from ..encoders.text import is_table_spec
 from ..errors import InputFormatError, LilmapsError
 from .method_labels import (
@@ -327,6 +327,9 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                             "max_frames": opts.max_frames if opts.max_frames is not None
                             else opts.base.max_frames, "dtype": "float32",
                             "device": opts.device}
+                    revision = encoder_revision(enc)
+                    if revision > 1:  # revision 1 leaves the ids of earlier runs as they were
+                        ecfg["encoder_revision"] = revision
                     eid = add(spec("encode", ecfg, evaluate=False))
                     enc_requires = {"features": eid}
                     label = f"encoder features [{enc.strip().partition(':')[0]}]"
