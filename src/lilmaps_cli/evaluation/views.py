@@ -138,6 +138,7 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
                         max_frames: int | None = None, frame_step: int = 1) -> ViewStats:
     """:class:`ViewStats` of the dataset's semantic images (module doc); the frames are
     those a map with ``max_frames`` / ``frame_step`` reads."""
+    from ..datasets.schedule import frame_schedule
     from ..datasets.store import open_dataset
 
     with open_dataset(dataset_path) as ds:
@@ -146,9 +147,8 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
         gt_labels = np.asarray(ds.gt_labels, np.int64)
         n_labels = max(len(ds.label_names), int(gt_labels.max(initial=-1)) + 1)
         intr = np.asarray(ds.intrinsics, np.float64)
-        indices = list(range(0, ds.n_frames, max(1, int(frame_step))))
-        if max_frames is not None:
-            indices = indices[:max_frames]
+        indices = [int(i) for i in frame_schedule(ds.n_frames, frame_step=frame_step,
+                                                  max_frames=max_frames)]
 
         def views() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for i in indices:
@@ -161,8 +161,12 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
 
         keys, counts, majority, first, last = fuse_views(views())
         gt_keys = voxel_keys(np.asarray(ds.gt_points), voxel_size)
-    pos = np.clip(np.searchsorted(keys, gt_keys), 0, max(len(keys) - 1, 0))
-    covered = (gt_labels >= 0) & (keys[pos] == gt_keys) if len(keys) else gt_labels < -1
+    labelled = gt_labels >= 0
+    covered = np.zeros(len(gt_labels), bool)
+    pos = np.zeros(len(gt_labels), np.int64)
+    if len(keys):
+        pos = np.minimum(np.searchsorted(keys, gt_keys), len(keys) - 1)
+        covered = labelled & (keys[pos] == gt_keys)
     truth, at = gt_labels[covered], pos[covered]
 
     def accuracy(labels: np.ndarray) -> float | None:
@@ -171,7 +175,7 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
     return ViewStats(frames=len(indices), voxel_size=float(voxel_size), voxels=len(keys),
                      views_median=float(np.median(counts)) if len(keys) else 0.0,
                      views_mean=float(np.mean(counts)) if len(keys) else 0.0,
-                     covered=float(np.mean(covered[gt_labels >= 0])) if len(gt_labels) else 0.0,
+                     covered=float(np.mean(covered[labelled])) if labelled.any() else 0.0,
                      majority=accuracy(majority), first=accuracy(first), last=accuracy(last))
 
 
