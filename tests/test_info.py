@@ -66,6 +66,21 @@ def test_info_dataset(scene):
     assert d["has_semantic"] and not d["has_rgb"]
 
 
+def test_info_dataset_views(scene):
+    """--views: the SEM images' views per voxel; one frame gives one view a voxel, so its
+    majority, first and last views agree (no headroom)."""
+    ds, mp = scene
+    r = CliRunner().invoke(_app(), ["info", str(ds), "--views", "--pixel-stride", "1"])
+    assert r.exit_code == 0, r.output
+    assert "SEM views" in r.output and "median 1 (mean 1.0, 1 frame)" in r.output
+    d = json.loads(CliRunner().invoke(_app(), ["info", str(ds), "--views", "--json"]).stdout)
+    v = d["sem_views"]
+    assert v["frames"] == 1 and v["views_median"] == 1 and v["voxel_size"] == 0.05
+    assert v["majority"] == v["first"] == v["last"]
+    r = CliRunner().invoke(_app(), ["info", str(mp), "--views"])  # a map: no frames
+    assert r.exit_code == 3 and "--views needs a dataset with semantic images" in r.output
+
+
 def test_info_map(scene):
     _, mp = scene
     r = CliRunner().invoke(_app(), ["info", str(mp)])

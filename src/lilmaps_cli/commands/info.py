@@ -128,6 +128,12 @@ def _print_dataset(d: dict[str, Any]) -> None:
               + (" + rgb" if d["has_rgb"] else ""))
     if d["extra"]:
         _row(t, "extra", json.dumps(d["extra"], sort_keys=True))
+    if "sem_views" in d:
+        from ..evaluation.views import ViewStats, describe
+
+        v = ViewStats(**d["sem_views"])
+        _row(t, "SEM views", f"{describe(v)}; {100 * v.covered:.1f} % of the GT points lie "
+                            "in a viewed voxel")
     _row(t, "file size", _mb(d["file_bytes"]))
     out.print(t)
     lt = Table(title="labels", title_justify="left")
@@ -200,6 +206,12 @@ def info_command(
     path: Path | None = typer.Argument(None, help="A prepared dataset or a map file (.h5); "
                                        "without it, the built-in CLIP tables and label sets."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    views: bool = typer.Option(
+        False, "--views", help="A dataset with semantic images: also measure its views per "
+        "5 cm voxel and what a vote over them gains over the last view (the headroom of a "
+        "measurement update; reads every frame)."),
+    pixel_stride: int = typer.Option(2, "--pixel-stride", min=1,
+                                     help="[--views] Every n-th pixel, as `map` reads them."),
 ) -> None:
     """Summarise a prepared dataset (source, frames, resolution, labels with GT point
     counts, label set, text encoder) or a map (kind, config, stats, labels, size); without
@@ -213,6 +225,12 @@ def info_command(
         return
     fmt = file_format(path)
     d = describe_dataset(path) if fmt == "lilmaps-dataset" else describe_map(path)
+    if views:
+        if fmt != "lilmaps-dataset" or not d["has_semantic"]:
+            raise InputFormatError("--views needs a dataset with semantic images", path=path)
+        from ..evaluation.views import semantic_view_stats
+
+        d["sem_views"] = semantic_view_stats(path, pixel_stride=pixel_stride).to_dict()
     if as_json:
         typer.echo(json.dumps(d, indent=2, default=str))
     elif fmt == "lilmaps-dataset":

@@ -223,7 +223,8 @@ def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None) -> dict[st
 def describe(stats: ViewStats) -> str:
     """One line for a report: the views and the headroom of fusing them."""
     views = (f"views per {100 * stats.voxel_size:g} cm voxel: median {stats.views_median:g} "
-             f"(mean {stats.views_mean:.1f}, {stats.frames} frames)")
+             f"(mean {stats.views_mean:.1f}, {stats.frames} frame"
+             f"{'' if stats.frames == 1 else 's'})")
     if stats.majority is None or stats.last is None:
         return f"{views}; no GT point lies in a viewed voxel"
     return (f"{views}; on the GT points of viewed voxels the majority of a voxel's views is "
