@@ -68,6 +68,11 @@ def test_semantic_view_stats_on_a_wall_seen_three_times(tmp_path: Path) -> None:
     assert stats.frames == 3 and stats.views_median == 3 and stats.views_mean == 3
     assert stats.majority == 1.0 and stats.first == 1.0 and stats.last == 0.0
     assert stats.headroom == 1.0 and 0.5 < stats.covered <= 1.0
+    # progress: one report per frame read, the last at the total
+    seen: list[tuple[int, int]] = []
+    semantic_view_stats(tmp_path / "w.h5", voxel_size=0.1,
+                        on_progress=lambda done, total, stats: seen.append((done, total)))
+    assert seen == [(1, 3), (2, 3), (3, 3)]
     # the frames a map reads: max_frames 2 leaves the wrong view out
     two = semantic_view_stats(tmp_path / "w.h5", voxel_size=0.1, max_frames=2)
     assert two.frames == 2 and two.last == 1.0 and two.headroom == 0.0

@@ -324,7 +324,7 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
     from ..evaluation.report import make_manifest, write_report
     from ..evaluation.result_store import ResultStore
     from ..evaluation.tables import to_rich
-    from .common import debug_enabled
+    from .common import debug_enabled, progress_task
 
     grid = build_grid([str(p) for p in scenes], opts)
     for note in grid.notes:
@@ -340,8 +340,10 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
         outcome = run_grid(grid, outdir, ex, events=events)
     manifest = make_manifest(grid, opts, executor=ex.name, argv=sys.argv,
                              failed=outcome.failed)
-    report = write_report(outdir, grid, outcome.results, manifest=manifest,
-                          failed=outcome.failed, region=getattr(opts, "region", "support"))
+    with progress_task("SEM views per voxel", unit="frames") as on_views:
+        report = write_report(outdir, grid, outcome.results, manifest=manifest,
+                              failed=outcome.failed, region=getattr(opts, "region", "support"),
+                              on_progress=on_views)
     if print_tables:
         for t in report.tables:
             out.print(to_rich(t))

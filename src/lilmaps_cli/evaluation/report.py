@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import LilmapsError
 from ..fileio import write_text_atomic
+from ..progress import ProgressCallback
 from .common_support import with_common_support
 from .grid import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
@@ -216,17 +217,20 @@ def build_tables(grid: Grid, results: Mapping[str, CellResult]) -> list[Table]:
 
 def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResult], *,
                  manifest: Mapping[str, Any], failed: Mapping[str, str] | None = None,
-                 region: str = "support") -> AblationReport:
+                 region: str = "support", on_progress: ProgressCallback | None = None
+                 ) -> AblationReport:
     """Render every table and figure from the results at hand (missing cells show as
     ``-``) and write them to ``outdir``. The quality cells get their common-support
     metrics (:mod:`.common_support`, LiLMaps inside at ``region``) from the per-point
-    results in ``outdir/cells``; ``AblationReport.results`` holds them."""
+    results in ``outdir/cells``; ``AblationReport.results`` holds them. ``on_progress``
+    follows the frames read for the SEM views per voxel (:mod:`.views`; none when they
+    are in ``outdir/views.json`` already)."""
     out = Path(outdir)
     results = with_common_support(grid, results, out, region=region)
     tables = build_tables(grid, results)
     report = AblationReport(tables=tables, notes=list(grid.notes), results=results)
     try:
-        report.views = sem_view_stats_of_grid(grid, out / "views.json")
+        report.views = sem_view_stats_of_grid(grid, out / "views.json", on_progress)
         if report.views:
             report.files["views.json"] = out / "views.json"
     except (LilmapsError, OSError, ValueError) as exc:  # a moved scene: the rest still

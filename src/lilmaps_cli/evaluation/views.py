@@ -31,6 +31,7 @@ import numpy as np
 
 from ..geometry import backproject
 from ..keys import pack_keys
+from ..progress import ProgressCallback, report
 
 
 @dataclass(frozen=True)
@@ -135,9 +136,10 @@ def fuse_views(views: Iterable[tuple[np.ndarray, np.ndarray]]
 
 def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
                         pixel_stride: int = 1, max_depth: float = 10.0,
-                        max_frames: int | None = None, frame_step: int = 1) -> ViewStats:
+                        max_frames: int | None = None, frame_step: int = 1,
+                        on_progress: ProgressCallback | None = None) -> ViewStats:
     """:class:`ViewStats` of the dataset's semantic images (module doc); the frames are
-    those a map with ``max_frames`` / ``frame_step`` reads."""
+    those a map with ``max_frames`` / ``frame_step`` reads (``on_progress`` after each)."""
     from ..datasets.schedule import frame_schedule
     from ..datasets.store import open_dataset
 
@@ -151,7 +153,9 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
                                                   max_frames=max_frames)]
 
         def views() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-            for i in indices:
+            for n, i in enumerate(indices):
+                if n:
+                    report(on_progress, n, len(indices))
                 fr = ds.frame(i)
                 depth = np.where(fr.depth <= max_depth, fr.depth, 0.0).astype(np.float32)
                 pts, rows, cols = backproject(depth, intr, fr.pose, pixel_stride)
@@ -160,6 +164,7 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
                 yield frame_views(voxel_keys(pts[ok], voxel_size), sem[ok], n_labels)
 
         keys, counts, majority, first, last = fuse_views(views())
+        report(on_progress, len(indices), len(indices))
         gt_keys = voxel_keys(np.asarray(ds.gt_points), voxel_size)
     labelled = gt_labels >= 0
     covered = np.zeros(len(gt_labels), bool)
@@ -179,7 +184,9 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
                      majority=accuracy(majority), first=accuracy(first), last=accuracy(last))
 
 
-def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None) -> dict[str, ViewStats]:
+def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None,
+                           on_progress: ProgressCallback | None = None
+                           ) -> dict[str, ViewStats]:
     """:class:`ViewStats` of each scene of an ablation grid whose quality table has a
     LiLMaps SEM row, with that row's frames, pixel stride, depth limit and finest voxel
     (its cell's config). Kept in ``cache_path`` (JSON, keyed by the scene file's size and
@@ -212,7 +219,7 @@ def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None) -> dict[st
         if key in cache:
             out[r.scene] = ViewStats(**cache[key])
             continue
-        stats = semantic_view_stats(path, **settings)
+        stats = semantic_view_stats(path, **settings, on_progress=on_progress)
         out[r.scene] = stats
         cache[key] = stats.to_dict()
     if cache_path is not None and out:
