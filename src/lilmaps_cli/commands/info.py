@@ -229,8 +229,12 @@ def info_command(
         if fmt != "lilmaps-dataset" or not d["has_semantic"]:
             raise InputFormatError("--views needs a dataset with semantic images", path=path)
         from ..evaluation.views import semantic_view_stats
+        from .common import progress_task
 
-        d["sem_views"] = semantic_view_stats(path, pixel_stride=pixel_stride).to_dict()
+        with progress_task("SEM views per voxel", unit="frames") as on_progress:
+            stats = semantic_view_stats(path, pixel_stride=pixel_stride,
+                                        on_progress=on_progress)
+        d["sem_views"] = stats.to_dict()
     if as_json:
         typer.echo(json.dumps(d, indent=2, default=str))
     elif fmt == "lilmaps-dataset":
