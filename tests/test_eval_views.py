@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lilmaps_cli.baselines.common import point_keys
 from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
 from lilmaps_cli.evaluation.views import (
     ViewStats,
@@ -14,7 +15,6 @@ from lilmaps_cli.evaluation.views import (
     frame_views,
     fuse_views,
     semantic_view_stats,
-    voxel_keys,
 )
 
 
@@ -38,11 +38,12 @@ def test_fuse_views_counts_majority_first_and_last() -> None:
 
 
 def test_voxel_keys_are_world_aligned() -> None:
+    """The views bin points with the baselines' exact cell keys (``point_keys``)."""
     pts = np.array([[0.01, 0.01, 0.01], [0.04, 0.02, 0.049], [0.06, 0.0, 0.0],
                     [-0.01, 0.0, 0.0]])
-    k = voxel_keys(pts, 0.05)
+    k = point_keys(pts, 0.05, 3)
     assert k[0] == k[1] and len(set(k.tolist())) == 3
-    assert voxel_keys(pts[2:], 0.05).tolist() == k[2:].tolist()  # not relative to the set
+    assert point_keys(pts[2:], 0.05, 3).tolist() == k[2:].tolist()  # not relative to the set
 
 
 def _wall_scene(path: Path, frame_labels: list[int]) -> Path:

@@ -131,9 +131,7 @@ def _print_dataset(d: dict[str, Any]) -> None:
     if "sem_views" in d:
         from ..evaluation.views import ViewStats, describe
 
-        v = ViewStats(**d["sem_views"])
-        _row(t, "SEM views", f"{describe(v)}; {100 * v.covered:.1f} % of the GT points lie "
-                            "in a viewed voxel")
+        _row(t, "SEM views", describe(ViewStats(**d["sem_views"]), coverage=True))
     _row(t, "file size", _mb(d["file_bytes"]))
     out.print(t)
     lt = Table(title="labels", title_justify="left")

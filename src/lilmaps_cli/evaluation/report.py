@@ -274,8 +274,8 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
         md += ["## SEM input: views per voxel", "",
                "What fusing a voxel's views can gain (`evaluation/views.py`): with few "
                "views a disagreement has no majority, whatever the update rule.", ""]
-        md += [f"- {scene}: {describe(v)}; {100 * v.covered:.1f} % of the GT points lie in "
-               "a viewed voxel" for scene, v in report.views.items()] + [""]
+        md += [f"- {scene}: {describe(v, coverage=True)}"
+               for scene, v in report.views.items()] + [""]
     checks = expected_checks(grid, results, report.views)
     if checks:
         md += ["## Expected results", ""] + [

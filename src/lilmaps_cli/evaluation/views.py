@@ -5,8 +5,9 @@ right ones from other views, so what it may gain on an input is bounded by how o
 surface is seen. :func:`semantic_view_stats` measures that on a dataset's semantic images
 (the SEM input), frames and pixels as a map reads them:
 
-- each frame's valid pixels (``pixel_stride``, depth within ``max_depth``) are back-projected
-  and binned into voxels of ``voxel_size`` (the map's finest level, world-aligned); a
+- each frame's SEM point cloud, as ``lilmaps map --input sem`` reads it (the same reader:
+  ``pixel_stride``, depth within ``max_depth``, labelled pixels), is binned into voxels of
+  ``voxel_size`` (the map's finest level, world-aligned); a
   voxel's *view* in a frame is the label most of that frame's pixels in it carry (ties to
   the smaller label id);
 - per voxel, over the frames: the number of views; its *majority* label (the label most of
@@ -29,8 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry import backproject
-from ..keys import pack_keys
 from ..progress import ProgressCallback, report
 
 
@@ -61,12 +60,6 @@ class ViewStats:
         return asdict(self)
 
 
-def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 per point naming its world-aligned voxel of edge ``voxel_size`` (the
-    octree's exact keys, :func:`..keys.pack_keys`)."""
-    return pack_keys(np.floor(np.asarray(points, np.float64) / voxel_size).astype(np.int64))
-
-
 def frame_views(keys: np.ndarray, labels: np.ndarray, n_labels: int
                 ) -> tuple[np.ndarray, np.ndarray]:
     """A frame's view of each voxel it sees: ``(voxel keys (V,), label (V,))``, the label
@@ -74,11 +67,7 @@ def frame_views(keys: np.ndarray, labels: np.ndarray, n_labels: int
     uniq, inv = np.unique(keys, return_inverse=True)  # compact ids: no overflow below
     pair, count = np.unique(inv * np.int64(n_labels) + labels, return_counts=True)
     vox, lab = pair // n_labels, pair % n_labels
-    # per voxel the row of its largest count (first of the equal ones: the smallest label)
-    order = np.lexsort((lab, -count, vox))
-    first = np.ones(len(order), bool)
-    first[1:] = vox[order][1:] != vox[order][:-1]
-    pick = order[first]
+    pick = _per_voxel_pick(vox, -count, lab)  # the largest count, then the smallest label
     return uniq[vox[pick]], lab[pick]
 
 
@@ -140,32 +129,32 @@ def semantic_view_stats(dataset_path: str | Path, *, voxel_size: float = 0.05,
                         on_progress: ProgressCallback | None = None) -> ViewStats:
     """:class:`ViewStats` of the dataset's semantic images (module doc); the frames are
     those a map with ``max_frames`` / ``frame_step`` reads (``on_progress`` after each)."""
+    from ..baselines.common import point_keys
+    from ..config import InputConfig
     from ..datasets.schedule import frame_schedule
     from ..datasets.store import open_dataset
+    from ..encoders.input_variants import SemanticInput
 
     with open_dataset(dataset_path) as ds:
         if not ds.has_semantic:
             raise ValueError(f"{dataset_path}: the dataset has no semantic images")
+        sem_input = SemanticInput(ds, InputConfig(variant="sem", pixel_stride=pixel_stride,
+                                                  max_depth=max_depth))
         gt_labels = np.asarray(ds.gt_labels, np.int64)
         n_labels = max(len(ds.label_names), int(gt_labels.max(initial=-1)) + 1)
-        intr = np.asarray(ds.intrinsics, np.float64)
-        indices = [int(i) for i in frame_schedule(ds.n_frames, frame_step=frame_step,
-                                                  max_frames=max_frames)]
+        indices = frame_schedule(ds.n_frames, frame_step=frame_step, max_frames=max_frames)
 
         def views() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for n, i in enumerate(indices):
                 if n:
                     report(on_progress, n, len(indices))
-                fr = ds.frame(i)
-                depth = np.where(fr.depth <= max_depth, fr.depth, 0.0).astype(np.float32)
-                pts, rows, cols = backproject(depth, intr, fr.pose, pixel_stride)
-                sem = np.asarray(fr.semantic)[rows, cols].astype(np.int64)
-                ok = sem >= 0
-                yield frame_views(voxel_keys(pts[ok], voxel_size), sem[ok], n_labels)
+                cloud = sem_input(ds.frame(i))
+                yield frame_views(point_keys(cloud.points, voxel_size, 3), cloud.index,
+                                  n_labels)
 
         keys, counts, majority, first, last = fuse_views(views())
         report(on_progress, len(indices), len(indices))
-        gt_keys = voxel_keys(np.asarray(ds.gt_points), voxel_size)
+        gt_keys = point_keys(np.asarray(ds.gt_points), voxel_size, 3)
     labelled = gt_labels >= 0
     covered = np.zeros(len(gt_labels), bool)
     pos = np.zeros(len(gt_labels), np.int64)
@@ -194,6 +183,7 @@ def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None,
     frames again."""
     import json
 
+    from ..config import MappingConfig, from_dict
     from ..fileio import write_text_atomic
     from .runs import scene_fingerprint
 
@@ -207,13 +197,11 @@ def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None,
     for r in grid.rows:
         if r.table != "quality" or r.input != "SEM" or r.method != "LiLMaps" or r.scene in out:
             continue
-        cfg = grid.cells[r.cell_id].config
-        inputs, octree = cfg.get("inputs", {}), cfg.get("octree", {})
-        settings = {"voxel_size": float(octree.get("leaf_size", 0.05)),
-                    "pixel_stride": int(inputs.get("pixel_stride", 1)),
-                    "max_depth": float(inputs.get("max_depth", 10.0)),
-                    "max_frames": cfg.get("max_frames"),
-                    "frame_step": int(cfg.get("frame_step", 1))}
+        cfg = from_dict(MappingConfig, grid.cells[r.cell_id].config)
+        settings = {"voxel_size": cfg.octree.leaf_size,
+                    "pixel_stride": cfg.inputs.pixel_stride,
+                    "max_depth": cfg.inputs.max_depth, "max_frames": cfg.max_frames,
+                    "frame_step": cfg.frame_step}
         path = grid.scenes[r.scene]
         key = json.dumps({"scene": list(scene_fingerprint(path)), **settings}, sort_keys=True)
         if key in cache:
@@ -227,14 +215,18 @@ def sem_view_stats_of_grid(grid: Any, cache_path: Path | None = None,
     return out
 
 
-def describe(stats: ViewStats) -> str:
-    """One line for a report: the views and the headroom of fusing them."""
+def describe(stats: ViewStats, *, coverage: bool = False) -> str:
+    """One line for a report: the views and the headroom of fusing them (with
+    ``coverage``, also the share of the GT points in viewed voxels)."""
     views = (f"views per {100 * stats.voxel_size:g} cm voxel: median {stats.views_median:g} "
              f"(mean {stats.views_mean:.1f}, {stats.frames} frame"
              f"{'' if stats.frames == 1 else 's'})")
     if stats.majority is None or stats.last is None:
         return f"{views}; no GT point lies in a viewed voxel"
-    return (f"{views}; on the GT points of viewed voxels the majority of a voxel's views is "
+    text = (f"{views}; on the GT points of viewed voxels the majority of a voxel's views is "
             f"right for {100 * stats.majority:.1f} %, its last view for "
             f"{100 * stats.last:.1f} % (a vote over the views gains "
             f"{100 * (stats.majority - stats.last):+.1f})")
+    if coverage:
+        text += f"; {100 * stats.covered:.1f} % of the GT points lie in a viewed voxel"
+    return text
