@@ -51,3 +51,28 @@ def test_the_rate_counts_the_work_of_this_run_only(monkeypatch):
     lines = _lines(buf)
     assert lines[0].startswith("mapping: 150/300 frames (50%)") and "frames/s" not in lines[0]
     assert lines[1].startswith("mapping: 180/300 frames (60%)  3.00 frames/s"), lines[1]
+
+
+class _RecordingProgress(PlainProgress):
+    entered = 0
+
+    def __enter__(self) -> PlainProgress:
+        type(self).entered += 1
+        return super().__enter__()
+
+
+def test_a_lazy_task_shows_no_bar_until_it_has_work(monkeypatch):
+    """The ablation's SEM views per voxel: with ``views.json`` at hand the step reads no
+    frame, and a terminal must not show an empty bar for it."""
+    monkeypatch.setattr(common, "make_progress", lambda unit="frames": _RecordingProgress(unit))
+    _RecordingProgress.entered = 0
+    with common.progress_task("views", lazy=True):
+        pass
+    assert _RecordingProgress.entered == 0
+    with common.progress_task("views", lazy=True) as on_progress:
+        on_progress(1, 4, {})
+        on_progress(2, 4, {})
+    assert _RecordingProgress.entered == 1
+    with common.progress_task("mapping"):  # the default: the bar from the start
+        pass
+    assert _RecordingProgress.entered == 2

@@ -236,13 +236,24 @@ def make_progress(unit: str = "frames") -> Progress | PlainProgress:
 
 
 @contextlib.contextmanager
-def progress_task(description: str, unit: str = "frames"
+def progress_task(description: str, unit: str = "frames", *, lazy: bool = False
                   ) -> Iterator[Callable[[int, int, Mapping[str, float]], None]]:
-    """A rich progress bar and the ``on_progress`` callback that drives it."""
-    with make_progress(unit) as progress:
-        task = progress.add_task(description, total=None, stats={})
+    """A rich progress bar and the ``on_progress`` callback that drives it. ``lazy``: the
+    bar appears at the first call only, so a step that may have nothing to do (its result
+    cached) shows no empty bar."""
+    with contextlib.ExitStack() as stack:
+        bar: list[Any] = []  # (progress, task) once started
+
+        def start() -> None:
+            progress = stack.enter_context(make_progress(unit))
+            bar.extend((progress, progress.add_task(description, total=None, stats={})))
 
         def on_progress(done: int, total: int, stats: Mapping[str, float]) -> None:
+            if not bar:
+                start()
+            progress, task = bar
             progress.update(task, completed=done, total=total, stats=dict(stats))
 
+        if not lazy:
+            start()
         yield on_progress

@@ -340,7 +340,7 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
         outcome = run_grid(grid, outdir, ex, events=events)
     manifest = make_manifest(grid, opts, executor=ex.name, argv=sys.argv,
                              failed=outcome.failed)
-    with progress_task("SEM views per voxel", unit="frames") as on_views:
+    with progress_task("SEM views per voxel", unit="frames", lazy=True) as on_views:
         report = write_report(outdir, grid, outcome.results, manifest=manifest,
                               failed=outcome.failed, region=getattr(opts, "region", "support"),
                               on_progress=on_views)
