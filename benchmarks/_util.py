@@ -91,14 +91,17 @@ def machine_speed(repeats: int = 15) -> dict[str, float]:
         torch.set_num_threads(threads)
 
 
-def speed_probe(repeats: int = 5) -> float:
-    """ms of a 512 x 512 x 512 bfloat16 product on the threads torch has now (median of
-    ``repeats``): a probe of the machine's speed short enough (about 2 ms) to take after
-    every frame of a run, so that per-frame times can be read against the machine's state
-    at that moment (:mod:`bench_mapping`'s late / early ratio)."""
+def speed_probe(precision: str = "bf16", repeats: int = 5) -> float:
+    """ms of a 512 x 512 x 512 product on the threads torch has now (median of ``repeats``),
+    in ``precision`` (``bf16`` or ``fp32``: the mapper's resolved one, so that the probe
+    runs the arithmetic the frames run; a CPU without bf16 instructions emulates bf16 at
+    about 200 ms a product): a probe of the machine's speed short enough (1-3 ms) to take
+    after every frame of a run, so that per-frame times can be read against the machine's
+    state at that moment (:mod:`bench_mapping`'s late / early ratio)."""
     import torch
 
-    return _product_ms(torch.bfloat16, repeats, 1, torch.Generator().manual_seed(0))
+    dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}[precision]
+    return _product_ms(dtype, repeats, 1, torch.Generator().manual_seed(0))
 
 
 def _product_ms(dtype: Any, repeats: int, warmup: int, gen: Any) -> float:

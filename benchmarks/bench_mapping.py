@@ -9,9 +9,9 @@ per-frame time once the map has grown 10x (the cost must follow the frame, not t
 peak RSS, map bytes per mapped m^2 and, as a sanity check, the point accuracy of the map.
 
 Targets on the 2-core reference CPU (issue 11): decoder optimisation >= 10 steps/s; mapping
->= 2 frames/s; late/early per-frame time <= 1.3, each frame's time read in units of a 2 ms
-machine probe (a bfloat16 product) taken after it, since the machine's speed drifts within
-a run (the raw ratio is reported beside it).
+>= 2 frames/s; late/early per-frame time <= 1.3, each frame's time read in units of a
+1-3 ms machine probe (a product in the mapper's precision) taken after it, since the
+machine's speed drifts within a run (the raw ratio is reported beside it).
 
 Label embeddings: ``--dim 512`` (default) replaces the prepared dataset's text embeddings by
 CLIP ViT-B/32 ones (the built-in table ``clip:matterport21-vitb32`` where a label is in it, else a
@@ -170,10 +170,13 @@ def main() -> None:
 
     progress: list[dict[str, float]] = []
     map_path = work / "map.h5"
-    # after every frame (outside its timed span) a 2 ms probe of the machine's speed
+    precision = resolve_precision(cfg.precision, device)
+    # after every frame (outside its timed span) a short probe of the CPU's speed, a
+    # product in the precision the frames run (fp32 beside a GPU)
+    probe_precision = precision if device.type == "cpu" else "fp32"
     summary = run_mapping(data, map_path, cfg,
                           on_progress=lambda d, n, s: progress.append(
-                              {**s, "probe_ms": speed_probe()}))
+                              {**s, "probe_ms": speed_probe(probe_precision)}))
     fs = np.asarray(summary.frame_seconds)
     voxels = np.asarray([p["voxels"] for p in progress], float)
     points = np.asarray(summary.frame_points, float)
@@ -207,7 +210,6 @@ def main() -> None:
     mapped_m2 = float(inside.sum() / density)
     if args.threads:
         torch.set_num_threads(args.threads)
-    precision = resolve_precision(cfg.precision, device)
     dec = decoder_steps_per_s(emb, bf16=precision == "bf16",  # what the mapper ran
                               device=str(device))
     dec_fp32 = dec if precision == "fp32" else decoder_steps_per_s(emb, bf16=False,
