@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
+from lilmaps_cli.datasets.store import Dataset, DatasetHeader, Frame, write_dataset
 from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.evaluation import runs
 from lilmaps_cli.evaluation.ablation import run_grid
@@ -475,11 +475,48 @@ def test_report_files(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
     for title in ("### Map quality", "### Decoders", "### Stored features", "### Cost"):
         assert title in md
     m = json.loads((out / "manifest.json").read_text())
-    assert set(m["versions"]) >= {"python", "torch", "numpy", "lilmaps-cli"}
+    assert set(m["versions"]) >= {"python", "torch", "numpy", "lilmaps-cli", "embreex"}
+    assert m["host"]["cpu"]["precision_auto"] in ("bf16", "fp32")
+    with Dataset(scene) as ds:
+        contents = {"frames": ds.n_frames, "width": ds.width, "height": ds.height,
+                    "gt_points": len(ds.gt_labels), "digest": ds.content_digest()}
+    assert m["scene_contents"] == {"tiny": contents}
     assert m["seed"] == 0 and m["command"] == ["lilmaps", "eval"]
     assert set(m["cells"]) == set(grid.cells)
     assert len((out / "results.csv").read_text().splitlines()) == 1 + len(grid.cells)
     assert not list(out.glob(".*.tmp"))
+
+
+def test_a_scene_digest_names_its_contents_not_its_file(tmp_path: Path) -> None:
+    """The same scene written twice (another path, another time) has one digest; a GT
+    point moved by one float32 step, a pose or a label name changed, gives another."""
+    from dataclasses import replace
+
+    a, b = tiny_scene(tmp_path / "a.h5"), tiny_scene(tmp_path / "b.h5")
+    with Dataset(a) as da, Dataset(b) as db:
+        assert da.content_digest() == db.content_digest()
+        header = da.header()
+        frames = list(da.frames())
+    digests = set()
+    for change in ("gt", "pose", "name"):
+        h = replace(header)
+        fr = list(frames)
+        if change == "gt":
+            h.gt_points = header.gt_points.copy()
+            h.gt_points[7, 1] = np.nextafter(h.gt_points[7, 1], np.float32(2))
+        elif change == "pose":
+            pose = frames[1].pose.copy()
+            pose[0, 3] += 1e-3
+            fr[1] = Frame(index=1, pose=pose, depth=frames[1].depth,
+                          semantic=frames[1].semantic)
+        else:
+            h.label_names = ["wall", "floor", "couch"]
+        path = tmp_path / f"{change}.h5"
+        write_dataset(path, h, fr)
+        with Dataset(path) as dc:
+            digests.add(dc.content_digest())
+    with Dataset(a) as da:
+        assert len(digests) == 3 and da.content_digest() not in digests
 
 
 def test_load_results_from_csv_and_from_cells(scene: Path, tmp_path: Path,

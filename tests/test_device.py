@@ -40,3 +40,20 @@ def test_auto_precision_follows_the_cpu(monkeypatch, fast, want):
 def test_unknown_precision_is_a_usage_error():
     with pytest.raises(LilmapsError, match="precision must be one of auto, fp32, bf16"):
         device.resolve_precision("fp16", torch.device("cpu"))
+
+
+def test_the_cpu_description_names_model_family_and_simd(tmp_path):
+    """The manifest's ``host.cpu``: a VM that calls both a Zen 3 and a Zen 5 "AMD EPYC"
+    is told apart by family / model, and the flags say what ``auto`` runs."""
+    path = tmp_path / "cpuinfo"
+    path.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\n"
+                    "model\t\t: 1\nmodel name\t: AMD EPYC\n"
+                    "flags\t\t: fpu sse2 fma avx2 sha_ni\n")
+    assert device.cpu_description(path) == {"model": "AMD EPYC", "family_model": "25/1",
+                                             "simd": ["avx2", "fma"],
+                                             "precision_auto": "fp32"}
+    path.write_text("cpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
+                    "flags\t\t: avx2 fma avx512f avx512_bf16\n")
+    d = device.cpu_description(path)
+    assert d["family_model"] == "26/2" and d["precision_auto"] == "bf16"
+    assert d["simd"] == ["avx2", "fma", "avx512f", "avx512_bf16"]

@@ -34,16 +34,43 @@ PRECISIONS = ("auto", "fp32", "bf16")
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
-def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
-    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty where it is not readable)."""
+#: /proc/cpuinfo flags that decide how fast and in what precision the products run (a
+#: manifest names them: results of bf16 and fp32 runs differ in the last digits)
+SIMD_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def _cpuinfo_value(key: str, cpuinfo: str | Path) -> str | None:
+    """The value of the first ``key`` line of ``cpuinfo`` (None where absent or unreadable)."""
     try:
         text = Path(cpuinfo).read_text(encoding="utf-8", errors="replace")
     except OSError:
-        return set()
+        return None
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return set(line.partition(":")[2].split())
-    return set()
+        name, sep, value = line.partition(":")
+        if sep and name.strip() == key:
+            return value.strip()
+    return None
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty where it is not readable)."""
+    return set((_cpuinfo_value("flags", cpuinfo) or "").split())
+
+
+def cpu_description(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, object]:
+    """What a run's numbers depend on in the CPU: its model name (``platform.processor()``
+    where ``/proc/cpuinfo`` has none) and family / model numbers (a virtual machine may
+    name only the vendor's line: "AMD EPYC" is Zen 3 at 25/1, Zen 5 at 26/...), which of
+    :data:`SIMD_FLAGS` it has, and the precision ``--precision auto`` resolves to on it."""
+    import platform
+
+    flags = cpu_flags(cpuinfo)
+    fast_bf16 = bool(flags & set(BF16_CPU_FLAGS)) if flags else cpu_has_fast_bf16()
+    family, model = (_cpuinfo_value(k, cpuinfo) for k in ("cpu family", "model"))
+    return {"model": _cpuinfo_value("model name", cpuinfo) or platform.processor(),
+            "family_model": f"{family}/{model}" if family and model else "",
+            "simd": [f for f in SIMD_FLAGS if f in flags],
+            "precision_auto": "bf16" if fast_bf16 else "fp32"}
 
 
 @cache

@@ -234,6 +234,23 @@ class Dataset:
             height=self.height, text_encoder=self.text_encoder, prompt=self.prompt,
             extra=dict(self.extra), label_set=self.label_set)
 
+    def content_digest(self) -> str:
+        """A short SHA-256 of what every evaluation of this dataset rests on: the label
+        names and embeddings, the camera, the poses and the GT points and labels (not the
+        frames' images, which would mean decompressing all of them). Two files with the
+        same digest hold the same scene to the bit, wherever they were prepared (a
+        manifest records it: a scene rendered on another machine can differ in a point)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        h.update("\n".join(self.label_names).encode())
+        h.update(np.asarray([self.width, self.height], np.int64).tobytes())
+        for a in (self.label_embeddings, self.intrinsics, self.poses, self.gt_points,
+                  self.gt_labels):
+            h.update(str(a.shape).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:16]
+
     # -- frames -----------------------------------------------------------------------
     def frame(self, index: int) -> Frame:
         """Frame ``index``, its depth (finite, >= 0) and semantic labels (in range) checked

@@ -5,7 +5,9 @@
     map_quality.csv, decoders.csv, tau_sweep.csv, cost.csv   one per table
     tables.tex       every table as a LaTeX booktabs table
     tau_sweep.png    the feature-count figure; f1_per_class.png the decoders' F1 per class
-    manifest.json    versions, options, cell specs and ids, seeds, command line, host
+    manifest.json    versions, options, cell specs and ids, seeds, command line, host (its
+                     CPU: model, SIMD flags, what `--precision auto` runs), each scene's
+                     frames, GT points and content digest
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from ..device import cpu_description
 from ..errors import LilmapsError
 from ..fileio import write_text_atomic
 from ..progress import ProgressCallback
@@ -43,7 +46,8 @@ from .tables import (
 )
 from .views import ViewStats, describe, sem_view_stats_of_grid
 
-PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "pandas", "matplotlib", "ray")
+PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "pandas", "matplotlib", "ray",
+            "trimesh", "embreex")
 
 
 @dataclass
@@ -189,6 +193,20 @@ def versions() -> dict[str, str]:
     return out
 
 
+def scene_contents(path: str | Path) -> dict[str, Any]:
+    """What a manifest says of a scene file beside its path: frames, image size, GT points
+    and :meth:`Dataset.content_digest` (so that two reports can tell whether they
+    evaluated the same scene); ``{"error": ...}`` where the file cannot be read."""
+    from ..datasets.store import Dataset
+
+    try:
+        with Dataset(path) as ds:
+            return {"frames": ds.n_frames, "width": ds.width, "height": ds.height,
+                    "gt_points": int(len(ds.gt_labels)), "digest": ds.content_digest()}
+    except (LilmapsError, OSError) as exc:
+        return {"error": str(exc)}
+
+
 def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequence[str],
                   failed: Mapping[str, str] | None = None) -> dict[str, Any]:
     return {
@@ -196,11 +214,13 @@ def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequenc
         "command": list(argv),
         "versions": versions(),
         "host": {"name": platform.node(), "platform": platform.platform(),
-                 "machine": platform.machine(), "cpus": os.cpu_count()},
+                 "machine": platform.machine(), "cpus": os.cpu_count(),
+                 "cpu": cpu_description()},
         "executor": executor,
         "seed": opts.seed,
         "options": opts.to_dict(),
         "scenes": grid.scenes,
+        "scene_contents": {name: scene_contents(path) for name, path in grid.scenes.items()},
         "cells": {cid: spec.to_dict() for cid, spec in grid.cells.items()},
         "rows": [{"table": r.table, "scene": r.scene, "label": r.label, "cell_id": r.cell_id}
                  for r in grid.rows],
