@@ -267,3 +267,39 @@ def test_gt_region_observed_keeps_exactly_the_points_some_frame_sees(tmp_path, h
         prep.prepare_dataset("synthetic:studio", tmp_path / "x.h5",
                              replace(TINY, gt_region="some"))
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_no_large_plane_of_a_prepared_scene_lies_on_a_voxel_face(tmp_path, hash_encoder):
+    """The design frame puts the floor at z = 0 and the ceiling at 2.6 m, multiples of the
+    5 cm voxel: there the back-projected points fell on either side of a voxel face by the
+    last bit of the depth's rounding, and which cells a map observed (so its coverage)
+    depended on the machine. In the dataset's frame (``WORLD_OFFSET``) a nudge of the
+    depth points by 0.3 micrometres leaves every observed cell of every level as it is."""
+    from lilmaps_cli.baselines.common import point_keys
+    from lilmaps_cli.datasets.synthetic import WORLD_OFFSET
+    from lilmaps_cli.geometry import backproject
+    from lilmaps_cli.scenes.trajectory import floor_height
+
+    out = tmp_path / "studio.h5"
+    prep.prepare_dataset("synthetic:studio", out, replace(TINY, frames=3, density=400.0))
+    design = build_apartment("studio").mesh
+    with open_dataset(out) as ds:
+        assert ds.extra["world_offset"] == pytest.approx(list(WORLD_OFFSET))
+        gt = ds.gt_points.astype(np.float64)
+        floor = floor_height(design) + WORLD_OFFSET[2]
+        assert gt[:, 2].min() == pytest.approx(floor, abs=1e-6)  # the floor, moved
+        pts = np.concatenate([backproject(f.depth, ds.intrinsics, f.pose, 1)[0]
+                              for f in ds.frames()])
+    for cell in (0.05, 0.1, 0.2):
+        # points on a voxel face only by chance (uniform: 0.02 % within 5 micrometres of
+        # one on an axis; in the design frame 39 % on z)
+        off_face = np.abs(gt / cell - np.round(gt / cell)) * cell
+        assert ((off_face < 5e-6).mean(axis=0) < 1e-3).all(), cell
+        gt_keys = point_keys(gt, cell, 3)
+        covered = np.isin(gt_keys, point_keys(pts, cell, 3)).mean()
+        for axis in range(3):
+            for nudge in (3e-7, -3e-7):
+                moved = pts.copy()
+                moved[:, axis] += np.float32(nudge)
+                cov = np.isin(gt_keys, point_keys(moved, cell, 3)).mean()
+                assert abs(cov - covered) < 2e-3, (cell, axis, nudge, cov, covered)

@@ -12,11 +12,23 @@ simulator's edge errors (:mod:`lilmaps_cli.scenes.semnoise`, ``--sem-noise``, de
 while depth, RGB and the ground-truth points are exact. Labels are the mpcat40 classes that
 occur, in mpcat40 order, named in natural text (``"tv monitor"``); the raw mpcat40 names and
 indices go into the dataset's ``extra``.
+
+The dataset's world frame is the scene's design frame moved by :data:`WORLD_OFFSET`. The
+design puts large planes on round coordinates: the floor at z = 0 and the ceiling at
+2.6 m hold 36 % of the apartment's GT points, and table and bed tops lie at 0.55, 0.75,
+0.9 m. On a multiple of the 5 cm voxel, a plane's back-projected points fall on either side
+of a voxel face by the last bit of the depth's rounding, which the ray caster's SIMD path
+decides: a map's coverage of those GT points then moves by up to 12 points when the depth
+moves by 0.3 micrometres, and two machines' tables differ. Moved by 12.3 mm on each axis,
+every plane on a 5 mm grid lies at least 2.3 mm from a voxel face of every level (5, 10,
+20 cm), far beyond rounding. The tour and the GT are computed in the design frame and moved
+with it, so it is the same tour.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
 
@@ -30,6 +42,8 @@ from .source_options import SyntheticOptions
 from .store import Frame
 
 DEFAULT_FRAMES = 300
+#: metres: the dataset's world frame = the scene's design frame + this (module docstring)
+WORLD_OFFSET = np.array([0.0123, 0.0123, 0.0123])
 
 
 def check_options(opts: PrepareOptions) -> None:
@@ -72,7 +86,12 @@ def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource
                                 waypoints=np.array([r.viewpoint for r in scene.rooms]),
                                 start=scene.start)
     points, labels = sample_surface_points(scene.mesh, opts.density, opts.seed)
-    mesh, width, hgt, with_rgb = scene.mesh, opts.width, opts.height, opts.with_rgb
+    # off the voxel grid (module docstring): the mesh, the tour and the GT moved alike
+    mesh = replace(scene.mesh, vertices=scene.mesh.vertices + WORLD_OFFSET)
+    poses = np.array(poses, np.float64)
+    poses[:, :3, 3] += WORLD_OFFSET
+    points = (points.astype(np.float64) + WORLD_OFFSET).astype(points.dtype)
+    width, hgt, with_rgb = opts.width, opts.height, opts.with_rgb
     noise, seed = float(opts.sem_noise), int(opts.seed)
     segment_noise = float(opts.sem_segment_noise)
 
@@ -97,8 +116,10 @@ def load_synthetic_source(name: str | None, opts: PrepareOptions) -> SceneSource
         "sem_segment_noise": segment_noise,
         "density": float(opts.density),
         "camera_height": height,
-        "rooms": [{"name": r.name, "kind": r.kind, "lo": r.lo.round(3).tolist(),
-                   "hi": r.hi.round(3).tolist()} for r in scene.rooms],
+        "world_offset": WORLD_OFFSET.tolist(),
+        "rooms": [{"name": r.name, "kind": r.kind,
+                   "lo": (r.lo + WORLD_OFFSET[:2]).round(4).tolist(),
+                   "hi": (r.hi + WORLD_OFFSET[:2]).round(4).tolist()} for r in scene.rooms],
         "mesh_faces": mesh.n_faces,
     }
     return SceneSource(
