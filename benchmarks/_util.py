@@ -20,11 +20,19 @@ OUT_DIR = Path(__file__).resolve().parent / "out"
 
 
 def prepared_apartment(frames: int, seed: int = 0) -> Path:
-    """The built-in apartment at 640x480 (no RGB), prepared once into ``out/cache/``."""
+    """The built-in apartment at 640x480 (no RGB), prepared once into ``out/cache/`` (again
+    when the cached file is of an earlier scene: its world frame not today's)."""
     from lilmaps_cli.config import PrepareOptions
     from lilmaps_cli.datasets.prepare import prepare_dataset
+    from lilmaps_cli.datasets.store import Dataset
+    from lilmaps_cli.datasets.synthetic import WORLD_OFFSET
 
     path = OUT_DIR / "cache" / f"apartment_{frames}f_640x480_s{seed}.h5"
+    if path.exists():
+        with Dataset(path) as ds:
+            current = ds.extra.get("world_offset") == WORLD_OFFSET.tolist()
+        if not current:
+            path.unlink()
     if not path.exists():
         opts = PrepareOptions(frames=frames, width=640, height=480, seed=seed, with_rgb=False)
         prepare_dataset("synthetic:apartment", path, opts)
@@ -40,10 +48,13 @@ def machine() -> dict[str, Any]:
     import numpy
     import torch
 
+    from lilmaps_cli.device import cpu_description
+
     return {
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_description(),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),

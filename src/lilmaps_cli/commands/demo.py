@@ -94,11 +94,12 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
     opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width, height=size.height,
                           density=size.density, gt_region="observed")
     if path.exists():
-        if _current_visibility_test(path, opts.gt_tol):
+        if _current_scene(path, opts.gt_tol):
             console.print(escape(f"scene: reusing {path}"), highlight=False)
             return path
-        console.print(escape(f"scene: {path} restricts its GT by an earlier visibility test; "
-                             "preparing it again"), highlight=False)
+        console.print(escape(f"scene: {path} was prepared by an earlier version (its GT "
+                             "visibility test or its place on the voxel grid); preparing it "
+                             "again"), highlight=False)
     with progress_task("preparing the apartment", unit="frames") as on_progress:
         summary = prepare_dataset("synthetic:apartment", path, opts, on_progress=on_progress)
     console.print(f"scene: {summary.frames} frames {summary.width}x{summary.height}, "
@@ -108,15 +109,19 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
     return path
 
 
-def _current_visibility_test(path: Path, tol: float) -> bool:
-    """The prepared scene at ``path`` restricted its GT by today's visibility rule at
-    ``tol`` (its ``extra["gt_observed"]``)."""
+def _current_scene(path: Path, tol: float) -> bool:
+    """The prepared scene at ``path`` is today's: its GT restricted by today's visibility
+    rule at ``tol`` (its ``extra["gt_observed"]``) and its world frame off the voxel grid
+    (``extra["world_offset"]``, :data:`..datasets.synthetic.WORLD_OFFSET`)."""
     from ..datasets.observed import OBSERVED_TEST
     from ..datasets.store import Dataset
+    from ..datasets.synthetic import WORLD_OFFSET
 
     with Dataset(path) as ds:
         rec = ds.extra.get("gt_observed") or {}
-    return rec.get("test") == OBSERVED_TEST and rec.get("tol") == tol
+        offset = ds.extra.get("world_offset")
+    return (rec.get("test") == OBSERVED_TEST and rec.get("tol") == tol
+            and offset == WORLD_OFFSET.tolist())
 
 
 def _query_map(grid: Any, results: dict[str, Any]) -> tuple[str, Path] | None:
