@@ -17,6 +17,7 @@ from lilmaps_cli.datasets import prepare as prep
 from lilmaps_cli.datasets.source_options import VlmapsOptions
 from lilmaps_cli.datasets.sources import parse_source_spec
 from lilmaps_cli.datasets.store import open_dataset
+from lilmaps_cli.datasets.synthetic import WORLD_OFFSET
 from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.geometry import is_rigid
 from lilmaps_cli.labels import natural_name
@@ -84,7 +85,8 @@ def test_prepare_studio_end_to_end(tmp_path, hash_encoder):
         assert ds.gt_labels.min() >= 0 and ds.gt_labels.max() < len(ds.label_names)
         assert ds.has_rgb and ds.has_semantic
         for fr in ds.frames():
-            assert is_rigid(fr.pose) and fr.pose[2, 3] == pytest.approx(1.5)
+            # 1.5 m above the floor, which the world frame puts at WORLD_OFFSET's z
+            assert is_rigid(fr.pose) and fr.pose[2, 3] == pytest.approx(1.5 + WORLD_OFFSET[2])
             assert fr.depth.shape == (36, 48) and (fr.depth > 0).mean() > 0.99
             assert fr.semantic.min() >= -1 and fr.semantic.max() < len(ds.label_names)
             assert fr.rgb.shape == (36, 48, 3) and fr.rgb.max() > 0
@@ -276,7 +278,6 @@ def test_no_large_plane_of_a_prepared_scene_lies_on_a_voxel_face(tmp_path, hash_
     depended on the machine. In the dataset's frame (``WORLD_OFFSET``) a nudge of the
     depth points by 0.3 micrometres leaves every observed cell of every level as it is."""
     from lilmaps_cli.baselines.common import point_keys
-    from lilmaps_cli.datasets.synthetic import WORLD_OFFSET
     from lilmaps_cli.geometry import backproject
     from lilmaps_cli.scenes.trajectory import floor_height
 
