@@ -59,11 +59,16 @@ def test_info_dataset(scene):
     rows = {line.split("│")[2].strip(): line.split("│")[3].strip()
             for line in r.output.splitlines() if line.count("│") == 5}
     assert rows == {"floor": "3", "table": "1", "lamp": "0"}
+    flat = " ".join(r.output.replace("│", " ").split())
+    assert ("x 100.0 %, y 100.0 %, z 40.0 % of the GT points lie on 5 cm voxel faces: a "
+            "map's coverage there follows rounding") in flat
     r = CliRunner().invoke(_app(), ["info", str(ds), "--json"])
     d = json.loads(r.stdout)
     assert d["type"] == "dataset" and d["labels"] == {"floor": 3, "table": 1, "lamp": 0}
     assert d["frames"] == 1 and d["width"] == 8 and d["hfov_deg"] == pytest.approx(90.0)
     assert d["has_semantic"] and not d["has_rgb"]
+    # the fixture's GT points lie on whole metres in x, at y = 0 and two of five at z = 0
+    assert d["gt_on_voxel_faces"] == pytest.approx([1.0, 1.0, 0.4])
 
 
 def test_info_dataset_views(scene):

@@ -278,7 +278,7 @@ def test_no_large_plane_of_a_prepared_scene_lies_on_a_voxel_face(tmp_path, hash_
     depended on the machine. In the dataset's frame (``WORLD_OFFSET``) a nudge of the
     depth points by 0.3 micrometres leaves every observed cell of every level as it is."""
     from lilmaps_cli.baselines.common import point_keys
-    from lilmaps_cli.geometry import backproject
+    from lilmaps_cli.geometry import backproject, share_on_voxel_faces
     from lilmaps_cli.scenes.trajectory import floor_height
 
     out = tmp_path / "studio.h5"
@@ -294,8 +294,7 @@ def test_no_large_plane_of_a_prepared_scene_lies_on_a_voxel_face(tmp_path, hash_
     for cell in (0.05, 0.1, 0.2):
         # points on a voxel face only by chance (uniform: 0.02 % within 5 micrometres of
         # one on an axis; in the design frame 39 % on z)
-        off_face = np.abs(gt / cell - np.round(gt / cell)) * cell
-        assert ((off_face < 5e-6).mean(axis=0) < 1e-3).all(), cell
+        assert max(share_on_voxel_faces(gt, cell)) < 1e-3, cell
         gt_keys = point_keys(gt, cell, 3)
         covered = np.isin(gt_keys, point_keys(pts, cell, 3)).mean()
         for axis in range(3):
@@ -304,3 +303,19 @@ def test_no_large_plane_of_a_prepared_scene_lies_on_a_voxel_face(tmp_path, hash_
                 moved[:, axis] += np.float32(nudge)
                 cov = np.isin(gt_keys, point_keys(moved, cell, 3)).mean()
                 assert abs(cov - covered) < 2e-3, (cell, axis, nudge, cov, covered)
+
+
+def test_share_on_voxel_faces_counts_planes_on_the_grid_not_chance():
+    from lilmaps_cli.geometry import share_on_voxel_faces
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 5, (100_000, 3))
+    pts[:30_000, 2] = 0.0  # a floor at z = 0
+    pts[30_000:40_000, 2] = np.float32(2.6)  # a ceiling: 51.999996 cells in float32
+    pts[40_000:50_000, 0] = 1.0 + 4e-6  # a wall within the tolerance of x = 1
+    share = share_on_voxel_faces(pts, 0.05)
+    assert share[2] == pytest.approx(0.4, abs=1e-3)
+    assert share[0] == pytest.approx(0.1, abs=1e-3)  # the wall; chance adds ~2e-4
+    assert share[1] < 1e-3  # only chance: 2 x 5e-6 / 0.05
+    assert share_on_voxel_faces(pts + 0.0123, 0.05)[2] < 1e-3  # moved off the grid
+    assert share_on_voxel_faces(np.zeros((0, 3)), 0.05) == [0.0, 0.0, 0.0]

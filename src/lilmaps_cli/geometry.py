@@ -102,3 +102,22 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -
     pose = np.eye(4)
     pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
     return pose
+
+
+#: metres: a point this close to a voxel face sits on it as far as rounding goes
+ON_FACE_TOL = 5e-6
+
+
+def share_on_voxel_faces(points: np.ndarray, cell: float, tol: float = ON_FACE_TOL
+                         ) -> list[float]:
+    """Per axis, the share of ``points`` within ``tol`` of a face of the ``cell`` grid
+    (every level of the octree shares the finest level's faces). Points sampled on a
+    surface at a random offset give about ``2 tol / cell`` (0.02 % at 5 cm); a plane on a
+    face, a floor at z = 0 say, gives its share of the points. There the back-projected
+    depth falls on either side of the face by its rounding, so which voxels a map observes,
+    and its coverage, follow the last bits of the arithmetic, machine by machine."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if not len(p):
+        return [0.0, 0.0, 0.0]
+    off = np.abs(p / cell - np.round(p / cell)) * cell
+    return [float(v) for v in (off < tol).mean(axis=0)]
