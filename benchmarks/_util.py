@@ -25,12 +25,12 @@ def prepared_apartment(frames: int, seed: int = 0) -> Path:
     from lilmaps_cli.config import PrepareOptions
     from lilmaps_cli.datasets.prepare import prepare_dataset
     from lilmaps_cli.datasets.store import Dataset
-    from lilmaps_cli.datasets.synthetic import WORLD_OFFSET
+    from lilmaps_cli.datasets.synthetic import in_current_world_frame
 
     path = OUT_DIR / "cache" / f"apartment_{frames}f_640x480_s{seed}.h5"
     if path.exists():
         with Dataset(path) as ds:
-            current = ds.extra.get("world_offset") == WORLD_OFFSET.tolist()
+            current = in_current_world_frame(ds.extra)
         if not current:
             path.unlink()
     if not path.exists():

@@ -183,9 +183,9 @@ def main() -> None:
     probe = np.asarray([p["probe_ms"] for p in progress], float)
 
     # per-frame cost early vs. once the map is 10x bigger (frames 0-1 are warm-up); a tour
-    # whose map stops short of 10x (9.99x with the scene off the voxel grid, whose floor is
-    # one layer of voxels) is read at its last five frames, the largest map it reaches,
-    # and the growth is reported with the ratio
+    # whose map stops short of 10x (just under it with the scene off the voxel grid, whose
+    # floor is one layer of voxels) is read at its last five frames, the largest map it
+    # reaches, and the growth is reported with the ratio
     early = slice(2, 7)
     early_vox = voxels[early.start: early.stop].mean()
     late_idx = np.flatnonzero(voxels >= 10 * early_vox)

@@ -39,22 +39,23 @@ BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 SIMD_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16")
 
 
-def _cpuinfo_value(key: str, cpuinfo: str | Path) -> str | None:
-    """The value of the first ``key`` line of ``cpuinfo`` (None where absent or unreadable)."""
+def _cpuinfo_fields(cpuinfo: str | Path) -> dict[str, str]:
+    """The first processor's ``key: value`` lines of ``cpuinfo`` (empty where unreadable)."""
     try:
         text = Path(cpuinfo).read_text(encoding="utf-8", errors="replace")
     except OSError:
-        return None
+        return {}
+    fields: dict[str, str] = {}
     for line in text.splitlines():
         name, sep, value = line.partition(":")
-        if sep and name.strip() == key:
-            return value.strip()
-    return None
+        if sep:
+            fields.setdefault(name.strip(), value.strip())
+    return fields
 
 
 def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
     """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty where it is not readable)."""
-    return set((_cpuinfo_value("flags", cpuinfo) or "").split())
+    return set(_cpuinfo_fields(cpuinfo).get("flags", "").split())
 
 
 def cpu_description(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, object]:
@@ -64,10 +65,11 @@ def cpu_description(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, object]:
     :data:`SIMD_FLAGS` it has, and the precision ``--precision auto`` resolves to on it."""
     import platform
 
-    flags = cpu_flags(cpuinfo)
+    fields = _cpuinfo_fields(cpuinfo)
+    flags = set(fields.get("flags", "").split())
     fast_bf16 = bool(flags & set(BF16_CPU_FLAGS)) if flags else cpu_has_fast_bf16()
-    family, model = (_cpuinfo_value(k, cpuinfo) for k in ("cpu family", "model"))
-    return {"model": _cpuinfo_value("model name", cpuinfo) or platform.processor(),
+    family, model = fields.get("cpu family"), fields.get("model")
+    return {"model": fields.get("model name") or platform.processor(),
             "family_model": f"{family}/{model}" if family and model else "",
             "simd": [f for f in SIMD_FLAGS if f in flags],
             "precision_auto": "bf16" if fast_bf16 else "fp32"}

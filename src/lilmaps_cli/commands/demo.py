@@ -112,16 +112,15 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
 def _current_scene(path: Path, tol: float) -> bool:
     """The prepared scene at ``path`` is today's: its GT restricted by today's visibility
     rule at ``tol`` (its ``extra["gt_observed"]``) and its world frame off the voxel grid
-    (``extra["world_offset"]``, :data:`..datasets.synthetic.WORLD_OFFSET`)."""
+    (:func:`..datasets.synthetic.in_current_world_frame`)."""
     from ..datasets.observed import OBSERVED_TEST
     from ..datasets.store import Dataset
-    from ..datasets.synthetic import WORLD_OFFSET
+    from ..datasets.synthetic import in_current_world_frame
 
     with Dataset(path) as ds:
         rec = ds.extra.get("gt_observed") or {}
-        offset = ds.extra.get("world_offset")
-    return (rec.get("test") == OBSERVED_TEST and rec.get("tol") == tol
-            and offset == WORLD_OFFSET.tolist())
+        current_frame = in_current_world_frame(ds.extra)
+    return rec.get("test") == OBSERVED_TEST and rec.get("tol") == tol and current_frame
 
 
 def _query_map(grid: Any, results: dict[str, Any]) -> tuple[str, Path] | None:

@@ -19,7 +19,7 @@ design puts large planes on round coordinates: the floor at z = 0 and the ceilin
 0.9 m. On a multiple of the 5 cm voxel, a plane's back-projected points fall on either side
 of a voxel face by the last bit of the depth's rounding, which the ray caster's SIMD path
 decides: a map's coverage of those GT points then moves by up to 12 points when the depth
-moves by 0.3 micrometres, and two machines' tables differ. Moved by 12.3 mm on each axis,
+moves by 0.3 micrometres, and two machines' tables can differ. Moved by 12.3 mm on each axis,
 every plane on a 5 mm grid lies at least 2.3 mm from a voxel face of every level (5, 10,
 20 cm), far beyond rounding. The tour and the GT are computed in the design frame and moved
 with it, so it is the same tour.
@@ -27,8 +27,9 @@ with it, so it is the same tour.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +45,12 @@ from .store import Frame
 DEFAULT_FRAMES = 300
 #: metres: the dataset's world frame = the scene's design frame + this (module docstring)
 WORLD_OFFSET = np.array([0.0123, 0.0123, 0.0123])
+
+
+def in_current_world_frame(extra: Mapping[str, Any]) -> bool:
+    """A prepared synthetic dataset (its ``extra``) lies in today's world frame, off the
+    voxel grid: one prepared before :data:`WORLD_OFFSET` is to be prepared again."""
+    return extra.get("world_offset") == WORLD_OFFSET.tolist()
 
 
 def check_options(opts: PrepareOptions) -> None:
