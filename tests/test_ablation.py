@@ -35,12 +35,16 @@ from lilmaps_cli.evaluation.tables import (
 )
 
 
-def tiny_scene(path: Path, *, semantic: bool = True, text_encoder: str = "minilm") -> Path:
+def tiny_scene(path: Path, *, semantic: bool = True, text_encoder: str = "minilm",
+               floor_at_zero: bool = False) -> Path:
     rng = np.random.default_rng(0)
     emb = rng.normal(size=(3, 8)).astype(np.float32)
+    gt = rng.uniform(0, 1, (30, 3)).astype(np.float32)
+    if floor_at_zero:
+        gt[:10, 2] = 0.0  # a third of the GT on the z = 0 plane, a voxel face
     header = DatasetHeader(
         source="test:tiny", label_names=["wall", "floor", "sofa"], label_embeddings=emb,
-        gt_points=rng.uniform(0, 1, (30, 3)).astype(np.float32),
+        gt_points=gt,
         gt_labels=np.array([0, 1, 2, -1, 1] * 6, np.int32),
         intrinsics=np.array([[4.0, 0, 4], [0, 4, 3], [0, 0, 1]]), width=8, height=6,
         text_encoder=text_encoder)
@@ -222,6 +226,14 @@ def test_quick_options_shrink_the_run(scene: Path) -> None:
                                                         (0, 0, False)]
     by_label = {r.label: r.cell_id for r in grid.rows}
     assert by_label["tau=0.02_GT"] == by_label["LiLMaps_GT"]
+
+
+def test_grid_notes_a_scene_whose_gt_lies_on_voxel_faces(tmp_path: Path) -> None:
+    on_grid = tiny_scene(tmp_path / "cad.h5", floor_at_zero=True)
+    grid = build_grid([on_grid], GridOptions())
+    assert len(grid.notes) == 1
+    assert grid.notes[0].startswith(f"{on_grid}: z 33.3 % of the GT points lie on 5 cm voxel")
+    assert "--world-offset" in grid.notes[0]
 
 
 def test_grid_notes_for_missing_inputs(tmp_path: Path, clip_dir: Path) -> None:

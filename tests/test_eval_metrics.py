@@ -126,13 +126,13 @@ def _embeddings(d: int = 8) -> np.ndarray:
     return e
 
 
-def _write(path: Path) -> None:
+def _write(path: Path, shift: float = 0.0) -> None:
     # 8 labelled points: x < 0 floor, 0 <= x < 1 wall, x >= 1 chair; one unlabelled;
-    # z > 5 lies outside the fake map
+    # z > 5 lies outside the fake map; ``shift``: metres added to every coordinate
     pts = np.array([[-1, 0, 0], [-2, 0, 0], [-3, 0, 9],   # floor (one outside)
                     [0.5, 0, 0], [0.6, 0, 0],              # wall
                     [1.5, 0, 0], [1.6, 0, 0], [1.7, 0, 9],  # chair (one outside)
-                    [0.0, 0, 0]], np.float32)
+                    [0.0, 0, 0]], np.float32) + np.float32(shift)
     labels = np.array([0, 0, 0, 1, 1, 2, 2, 2, -1], np.int32)
     header = DatasetHeader(source="test:metrics", label_names=NAMES,
                            label_embeddings=_embeddings(), gt_points=pts, gt_labels=labels,
@@ -195,6 +195,19 @@ def test_evaluate_map_by_hand(tmp_path):
     assert d["dataset_source"] == "test:metrics" and d["map_bytes"] == 123
     for key in ("mean_recall_all", "mean_precision_all", "miou_all"):
         assert 0.0 <= d[key] <= 1.0
+
+
+def test_evaluate_map_cautions_when_gt_lies_on_voxel_faces(tmp_path):
+    """The fixture's GT lies on whole metres (every point on a 5 cm voxel face): the result
+    carries the dataset caution, the same metrics, and off the grid no caution at all."""
+    on_grid, off_grid = tmp_path / "on.h5", tmp_path / "off.h5"
+    _write(on_grid)
+    _write(off_grid, shift=0.0123)
+    on, off = evaluate_map(FakeMap(), on_grid), evaluate_map(FakeMap(), off_grid)
+    assert len(on.cautions) == 1 and on.cautions[0].startswith(f"{on_grid}: x 100.0 %")
+    assert on.to_dict()["cautions"] == on.cautions
+    assert off.cautions == [] and "cautions" not in off.to_dict()
+    np.testing.assert_array_equal(on.confusion, off.confusion)
 
 
 def test_evaluate_map_label_subset(tmp_path):

@@ -60,8 +60,12 @@ def test_info_dataset(scene):
             for line in r.output.splitlines() if line.count("│") == 5}
     assert rows == {"floor": "3", "table": "1", "lamp": "0"}
     flat = " ".join(r.output.replace("│", " ").split())
-    assert ("x 100.0 %, y 100.0 %, z 40.0 % of the GT points lie on 5 cm voxel faces: a "
-            "map's coverage there follows rounding") in flat
+    assert "GT on voxel faces x 100.0 %, y 100.0 %, z 40.0 %" in flat
+    assert "caution:" in flat  # then the file's path, which rich may fold
+    assert (": x 100.0 %, y 100.0 %, z 40.0 % of the GT points lie on 5 cm "
+            "voxel faces (a plane on the grid), so a map's coverage there follows the "
+            "depth's rounding; prepare the scene again with --world-offset "
+            "0.0123,0.0123,0.0123") in flat
     r = CliRunner().invoke(_app(), ["info", str(ds), "--json"])
     d = json.loads(r.stdout)
     assert d["type"] == "dataset" and d["labels"] == {"floor": 3, "table": 1, "lamp": 0}
@@ -69,6 +73,7 @@ def test_info_dataset(scene):
     assert d["has_semantic"] and not d["has_rgb"]
     # the fixture's GT points lie on whole metres in x, at y = 0 and two of five at z = 0
     assert d["gt_on_voxel_faces"] == pytest.approx([1.0, 1.0, 0.4])
+    assert len(d["cautions"]) == 1 and "--world-offset" in d["cautions"][0]
 
 
 def test_info_dataset_views(scene):
@@ -141,3 +146,19 @@ def test_query_command(scene, tmp_path):
     r = CliRunner().invoke(_app(), ["query", str(mp), "a desk lamp", "-o", str(out)])
     assert r.exit_code == 3
     assert "not one of the map's labels" in r.output and "table:/gone.npz" in r.output
+
+
+def test_eval_cautions_about_gt_on_voxel_faces(scene, tmp_path):
+    """The fixture's GT lies on the grid: eval still scores it (exit 0) and says once, after
+    the tables, that its coverage there follows rounding; the JSON carries the caution."""
+    from lilmaps_cli.cli import app
+
+    ds, mp = scene
+    js = tmp_path / "m.json"
+    r = CliRunner().invoke(app, ["eval", str(mp), "--dataset", str(ds), "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    flat = " ".join(r.output.replace("│", " ").split())
+    assert flat.count("caution:") == 1
+    assert "of the GT points lie on 5 cm voxel faces (a plane on the grid)" in flat
+    assert flat.index("caution:") > flat.index("per class (%)")  # after the tables
+    assert "--world-offset" in json.loads(js.read_text())["cautions"][0]

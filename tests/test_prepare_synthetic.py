@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -206,6 +207,9 @@ def test_cli_prepare_writes_a_dataset(tmp_path, studio_table):
     (["--resolution", "0x10"], "resolution"),
     (["--intrinsics", "1,2,3"], "intrinsics"),
     (["--sem-noise", "2"], "sem-noise"),
+    (["--world-offset", "0.01,0.01"], "world-offset"),
+    (["--world-offset", "0,0,inf"], "world-offset"),
+    (["--world-offset", "2000,0,0"], "world-offset"),
 ])
 def test_cli_bad_input_is_one_line(tmp_path, args, message, monkeypatch):
     monkeypatch.setattr(prep, "make_encoder", lambda spec, prompt: HashEncoder(prompt))
@@ -227,13 +231,15 @@ def test_cli_passes_reader_options(tmp_path, monkeypatch):
                               "--mesh", "/m/house.ply", "--category-mapping", "/m/cm.tsv",
                               "--intrinsics", "540,540,540,360", "--source-option",
                               "semantic_ids=instance", "--source-option", "camera_height=1.2",
-                              "--scannet20", "--render", "--hfov", "70", "--prompt", "a {}"])
+                              "--scannet20", "--render", "--hfov", "70", "--prompt", "a {}",
+                              "--world-offset", "0.01, -0.02,0.5"])
     assert res.exit_code == 0, res.output
     opts = captured["opts"]
     assert captured["source"] == "vlmaps:/data/seq"
     assert opts.source == VlmapsOptions(mesh="/m/house.ply", category_mapping="/m/cm.tsv",
                                         semantic_ids="instance", camera_height=1.2)
     assert opts.intrinsics == (540.0, 540.0, 540.0, 360.0)
+    assert opts.world_offset == (0.01, -0.02, 0.5)
     assert opts.label_set == "scannet20"  # --scannet20 is --label-set scannet20
     assert opts.render and opts.hfov_deg == 70.0 and opts.prompt == "a {}"
     assert (opts.width, opts.height) == (640, 480) and opts.with_rgb
@@ -303,6 +309,39 @@ def test_no_large_plane_of_a_prepared_scene_lies_on_a_voxel_face(tmp_path, hash_
                 moved[:, axis] += np.float32(nudge)
                 cov = np.isin(gt_keys, point_keys(moved, cell, 3)).mean()
                 assert abs(cov - covered) < 2e-3, (cell, axis, nudge, cov, covered)
+
+
+def test_world_offset_moves_poses_and_gt_points_and_nothing_else(tmp_path, hash_encoder):
+    """--world-offset adds its metres to every pose and GT point (any source: it moves the
+    SceneSource); the images are the same. Minus the built-in WORLD_OFFSET it gives back the
+    design frame, with the floor on voxel faces, which the dataset caution then names."""
+    from lilmaps_cli.geometry import share_on_voxel_faces
+    from lilmaps_cli.validate.dataset import voxel_face_caution
+
+    opts = replace(TINY, frames=2)
+    here, back = tmp_path / "here.h5", tmp_path / "back.h5"
+    prep.prepare_dataset("synthetic:studio", here, opts)
+    d = tuple(-float(v) for v in WORLD_OFFSET)
+    prep.prepare_dataset("synthetic:studio", back, replace(opts, world_offset=d))
+    with open_dataset(here) as a, open_dataset(back) as b:
+        np.testing.assert_allclose(b.gt_points.astype(np.float64),
+                                   a.gt_points.astype(np.float64) + d, atol=1e-6)
+        np.testing.assert_array_equal(b.gt_labels, a.gt_labels)
+        np.testing.assert_allclose(b.poses[:, :3, 3], a.poses[:, :3, 3] + d, atol=1e-12)
+        np.testing.assert_array_equal(b.poses[:, :3, :3], a.poses[:, :3, :3])
+        for fa, fb in zip(a.frames(), b.frames(), strict=True):
+            np.testing.assert_array_equal(fb.depth, fa.depth)
+            np.testing.assert_array_equal(fb.semantic, fa.semantic)
+        assert b.extra["world_offset"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-12)
+        rooms_a, rooms_b = a.extra["rooms"], b.extra["rooms"]
+        assert rooms_b[0]["lo"] == pytest.approx(np.add(rooms_a[0]["lo"], d[:2]), abs=1e-4)
+        assert voxel_face_caution(a.gt_points, here) is None
+        assert share_on_voxel_faces(b.gt_points, 0.05)[2] > 0.2  # the floor, on the grid
+        caution = voxel_face_caution(b.gt_points, back)
+        assert caution is not None and caution.startswith(f"{back}: ")
+        on_z = re.search(r" z (\d+\.\d) % of the GT points", caution)  # (a wall on x too)
+        assert on_z is not None and float(on_z.group(1)) > 20, caution
+        assert "--world-offset 0.0123,0.0123,0.0123" in caution
 
 
 def test_share_on_voxel_faces_counts_planes_on_the_grid_not_chance():

@@ -189,6 +189,9 @@ class PrepareOptions:
     label_set: str | None = None
     # fx, fy, cx, cy of the frames (``--intrinsics``); None: square pixels at ``hfov_deg``
     intrinsics: tuple[float, float, float, float] | None = None
+    # metres added to every pose and GT point (``--world-offset``): a scene whose floor or
+    # walls lie on voxel faces (a CAD floor at z = 0) moved off the grid (source.moved_world)
+    world_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # the source's own typed options (datasets/source_options.py, e.g. VlmapsOptions);
     # None: that source's defaults
     source: Any = None

@@ -232,6 +232,8 @@ def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
             f"{100 * c['accuracy']:.1f}, mR {100 * c['mean_recall']:.1f}, mP "
             f"{100 * c['mean_precision']:.1f}, mIoU {100 * c['miou']:.1f}"))
     out.print(per)
+    for caution in result.get("cautions", []):
+        console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1, sort_keys=True) + "\n")
         console.print(escape(f"wrote {json_out}"), highlight=False)

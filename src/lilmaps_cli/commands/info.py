@@ -13,9 +13,6 @@ from ..errors import InputFormatError
 from ..validate import shown
 from .common import guarded, out
 
-#: a share of GT points on voxel faces (one axis) worth a warning: a plane on the grid
-ON_FACE_WARN = 0.01
-
 
 def file_format(path: Path) -> str:
     """``"lilmaps-dataset"`` or ``"lilmaps-map"``; an :class:`InputFormatError` otherwise."""
@@ -51,6 +48,7 @@ def describe_dataset(path: Path) -> dict[str, Any]:
     from ..config import OctreeConfig
     from ..datasets.store import Dataset
     from ..geometry import share_on_voxel_faces
+    from ..validate.dataset import voxel_face_caution
 
     with Dataset(path) as ds:
         labels = ds.gt_labels
@@ -64,6 +62,7 @@ def describe_dataset(path: Path) -> dict[str, Any]:
             # reading the points checks them too (finite), as map and eval would
             "gt_bounds": _bounds(ds.gt_points),
             "gt_on_voxel_faces": share_on_voxel_faces(ds.gt_points, OctreeConfig().leaf_size),
+            "cautions": [c for c in (voxel_face_caution(ds.gt_points, path),) if c],
             "labels": {n: int(c) for n, c in zip(ds.label_names, counts, strict=True)},
             "label_set": ds.label_set,
             "text_encoder": ds.text_encoder, "prompt": ds.prompt,
@@ -126,12 +125,8 @@ def _print_dataset(d: dict[str, Any]) -> None:
         lo, hi = d["gt_bounds"]
         _row(t, "GT extent", " x ".join(f"{b - a:.2f}" for a, b in zip(lo, hi, strict=True))
              + " m")
-    faces = d["gt_on_voxel_faces"]
-    line = ", ".join(f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", faces, strict=True))
-    if max(faces) > ON_FACE_WARN:
-        line = (f"{line} of the GT points lie on 5 cm voxel faces: a map's coverage there "
-                "follows rounding (move the scene off the grid by a few mm)")
-    _row(t, "GT on voxel faces", line)
+    _row(t, "GT on voxel faces", ", ".join(
+        f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", d["gt_on_voxel_faces"], strict=True)))
     _row(t, "labels", str(len(d["labels"])))
     _row(t, "label set", d["label_set"] or "none (the source's own categories)")
     _row(t, "text encoder", f"{d['text_encoder']} (dim {d['embedding_dim']}, "
@@ -155,6 +150,8 @@ def _print_dataset(d: dict[str, Any]) -> None:
     for i, (name, n) in enumerate(d["labels"].items()):
         lt.add_row(str(i), escape(name), str(n), f"{100 * n / total:.1f}")
     out.print(lt)
+    for caution in d["cautions"]:
+        out.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)
 
 
 def _print_map(d: dict[str, Any]) -> None:

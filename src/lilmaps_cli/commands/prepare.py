@@ -30,16 +30,30 @@ def parse_resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
-def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
-    """``"540,540,540,360"`` -> ``(fx, fy, cx, cy)``."""
+def _numbers(text: str, n: int) -> tuple[float, ...] | None:
+    """``"1, 2,3"`` -> ``(1.0, 2.0, 3.0)`` when it is ``n`` finite numbers; else None."""
     try:
         vals = tuple(float(v) for v in text.replace(" ", "").split(","))
     except ValueError:
-        vals = ()
-    if (len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0
-            or vals[1] <= 0):
+        return None
+    return vals if len(vals) == n and all(math.isfinite(v) for v in vals) else None
+
+
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """``"540,540,540,360"`` -> ``(fx, fy, cx, cy)``."""
+    vals = _numbers(text, 4)
+    if vals is None or vals[0] <= 0 or vals[1] <= 0:
         raise LilmapsError(f"--intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {text!r}",
                            field="intrinsics")
+    return vals  # type: ignore[return-value]
+
+
+def parse_world_offset(text: str) -> tuple[float, float, float]:
+    """``"0.0123,0.0123,0.0123"`` -> ``(x, y, z)`` metres."""
+    vals = _numbers(text, 3)
+    if vals is None:
+        raise LilmapsError(f"--world-offset must be X,Y,Z in metres, got {text!r}",
+                           field="world_offset")
     return vals  # type: ignore[return-value]
 
 
@@ -103,6 +117,11 @@ def prepare_command(
                                                  "category_mapping.tsv."),
     intrinsics: str | None = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy "
                                           "(overrides --hfov)."),
+    world_offset: str | None = typer.Option(
+        None, "--world-offset", metavar="X,Y,Z",
+        help="Metres added to every pose and GT point: moves a scene whose floor or walls "
+             "lie on the 5 cm voxel faces (a CAD floor at z = 0; `lilmaps info` shows the "
+             "share) off the grid, e.g. 0.0123,0.0123,0.0123."),
     label_names: Path | None = typer.Option(None, "--label-names", help="mesh: names file, "
                                             "one label name per line (line i = id i)."),
     label_set: str | None = typer.Option(
@@ -141,6 +160,8 @@ def prepare_command(
                           render=render, with_rgb=not no_rgb, gt_region=gt_region, gt_tol=gt_tol,
                           label_set=label_set,
                           intrinsics=None if intrinsics is None else parse_intrinsics(intrinsics),
+                          world_offset=((0.0, 0.0, 0.0) if world_offset is None
+                                        else parse_world_offset(world_offset)),
                           source=src_opts)
     check_prepare_options(opts)
     table = text_encoder.partition(":")[2] if text_encoder.startswith("table:") else None

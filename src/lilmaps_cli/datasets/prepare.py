@@ -7,6 +7,9 @@ reader, embeds the label names with the text encoder ``opts.text_encoder`` (prom
 temporary file renamed into place at the end: an interrupted or failed prepare leaves no
 file under the output name (and an older file there untouched).
 
+``opts.world_offset`` (``--world-offset``) moves the world frame: every pose and GT point
+plus the offset (:func:`.source.moved_world`), for a scene whose planes lie on voxel faces.
+
 ``opts.label_set`` (``--label-set``) maps the source's categories onto a label set's classes
 first (:mod:`.label_sets`); its name goes into the dataset's ``label_set`` attribute.
 
@@ -30,7 +33,7 @@ from ..progress import ProgressCallback, report
 from ..validate.options import check_prepare_options
 from .label_sets import apply_label_set, load_label_set
 from .observed import frame_observes, observed_record
-from .source import SceneSource
+from .source import SceneSource, moved_world
 from .sources import load_source, parse_source_spec
 from .store import DatasetHeader, DatasetWriter
 
@@ -86,6 +89,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
     encoder = make_encoder(opts.text_encoder, opts.prompt)
     src = load_source(source_spec, opts)
     _check_source(src)
+    src = moved_world(src, opts.world_offset)
     if label_set is not None:
         src = apply_label_set(src, label_set)
     names = [natural_name(n) for n in src.label_names]

@@ -42,6 +42,7 @@ from ..config import BaselineConfig, MappingConfig, to_dict
 from ..encoders.per_pixel import encoder_revision, features_file
 from ..encoders.text import is_table_spec
 from ..errors import InputFormatError, LilmapsError
+from ..validate.dataset import voxel_face_caution
 from .method_labels import (
     INPUT_NAMES,
     UPDATE_MARKS,
@@ -292,6 +293,9 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             has_sem = ds.has_semantic
             text_encoder = ds.text_encoder
             grid.n_classes[name] = int(np.unique(ds.gt_labels[ds.gt_labels >= 0]).size)
+            caution = voxel_face_caution(ds.gt_points, path)
+        if caution is not None:
+            grid.notes.append(caution)
 
         def spec(method: str, cfg: Any, requires: dict[str, str] | None = None,
                  vocab: dict[str, Any] | None = None, *, evaluate: bool = True,

@@ -48,6 +48,7 @@ import numpy as np
 from ..datasets.store import Dataset
 from ..errors import InputFormatError, LilmapsError
 from ..maps import SemanticMap, load_map
+from ..validate.dataset import voxel_face_caution
 from ..vectors import normalize_rows
 
 UNMAPPED = -1
@@ -227,6 +228,8 @@ class EvalResult:
     region: str = "support"
     common: dict[str, float] | None = None  # metrics on the common support (common_with)
     points: PointResults | None = None  # per-point results (keep_points=True)
+    # what the metrics may not mean elsewhere (validate.dataset.voxel_face_caution)
+    cautions: list[str] = field(default_factory=list)
 
     def summary(self) -> dict[str, float]:
         return summary_metrics(self.confusion)
@@ -249,7 +252,7 @@ class EvalResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: accuracy, mean_recall, mean_precision, miou, mean_f1, coverage,
         the *_all means, per_class, n_points, n_unmapped, labels, map_kind, map_config,
-        map_stats, map_bytes, dataset_source."""
+        map_stats, map_bytes, dataset_source, region; common and cautions when there are."""
         d: dict[str, Any] = dict(self.summary())
         d["coverage"] = float(self.coverage)
         d["per_class"] = self.per_class()
@@ -264,6 +267,8 @@ class EvalResult:
         d["region"] = self.region
         if self.common is not None:
             d["common"] = dict(self.common)
+        if self.cautions:
+            d["cautions"] = list(self.cautions)
         return d
 
 
@@ -348,6 +353,7 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
         points = ds.gt_points[keep]
         gt = remap[gt_all[keep]]
         source = ds.source
+    cautions = [c for c in (voxel_face_caution(points, dpath),) if c]
 
     k = sel.shape[0]
     n = int(points.shape[0])
@@ -383,4 +389,4 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
         coverage=float(answered.mean()) if n else 0.0, n_points=n, map_kind=header.kind,
         map_config=dict(header.config), map_stats=dict(header.stats),
         dataset_source=source, map_bytes=int(m.nbytes()), region=region, common=common,
-        points=kept)
+        points=kept, cautions=cautions)

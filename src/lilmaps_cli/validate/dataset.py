@@ -64,3 +64,31 @@ def validate_dataset(f: Any, path: str | Path) -> Checked:
     if chk.dims["D"] == 0:
         chk.fail("label embeddings have no dimensions", field="labels/embeddings")
     return chk
+
+
+#: a share of a dataset's GT points on the voxel faces of one axis worth a caution
+ON_FACE_CAUTION = 0.01
+#: what the caution suggests (12.3 mm: the built-in scenes' own move, datasets/synthetic.py)
+OFF_GRID_HINT = "--world-offset 0.0123,0.0123,0.0123"
+
+
+def voxel_face_caution(gt_points: Any, path: str | Path) -> str | None:
+    """A caution, not an error, when more than :data:`ON_FACE_CAUTION` of the GT points lie
+    on the faces of the map's finest voxels along an axis
+    (:func:`lilmaps_cli.geometry.share_on_voxel_faces`): a plane on the grid, like a CAD
+    floor at z = 0. The depth seen there falls on either side of the face by its rounding,
+    so a map's coverage of those points, and every metric on them, follows the last bits of
+    the arithmetic and can differ from machine to machine. None when the dataset is off the
+    grid."""
+    from ..config import OctreeConfig
+    from ..geometry import share_on_voxel_faces
+
+    cell = OctreeConfig().leaf_size
+    faces = share_on_voxel_faces(gt_points, cell)
+    worst = [f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", faces, strict=True)
+             if v > ON_FACE_CAUTION]
+    if not worst:
+        return None
+    return (f"{path}: {', '.join(worst)} of the GT points lie on {100 * cell:g} cm voxel "
+            "faces (a plane on the grid), so a map's coverage there follows the depth's "
+            f"rounding; prepare the scene again with {OFF_GRID_HINT} to move it off the grid")

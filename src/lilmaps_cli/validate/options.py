@@ -154,6 +154,10 @@ def check_baseline_config(cfg: Any) -> None:
     check_input_config(cfg.inputs)
 
 
+#: metres: the largest --world-offset component (a move off the grid needs millimetres)
+WORLD_OFFSET_MAX = 1000.0
+
+
 def check_prepare_options(opts: Any) -> None:
     """:class:`~lilmaps_cli.config.PrepareOptions` of ``lilmaps prepare``."""
     check_types(opts)
@@ -167,3 +171,5 @@ def check_prepare_options(opts: Any) -> None:
     number("--sem-segment-noise", opts.sem_segment_noise, low=0, high=1)
     choice("--gt-region", opts.gt_region, ("all", "observed"))
     number("--gt-tol", opts.gt_tol, low=0, low_open=True)
+    for v in opts.world_offset:
+        number("--world-offset", v, low=-WORLD_OFFSET_MAX, high=WORLD_OFFSET_MAX)
