@@ -358,3 +358,26 @@ def test_share_on_voxel_faces_counts_planes_on_the_grid_not_chance():
     assert share[1] < 1e-3  # only chance: 2 x 5e-6 / 0.05
     assert share_on_voxel_faces(pts + 0.0123, 0.05)[2] < 1e-3  # moved off the grid
     assert share_on_voxel_faces(np.zeros((0, 3)), 0.05) == [0.0, 0.0, 0.0]
+
+
+def test_moved_world_of_any_source():
+    """A source without a world offset of its own (a reader's) gets one; zero moves nothing;
+    frames are moved as they stream, their images the same objects."""
+    from lilmaps_cli.datasets.source import SceneSource, moved_world
+    from lilmaps_cli.datasets.store import Frame
+
+    depth = np.ones((2, 3), np.float32)
+    pose = np.eye(4)
+    pose[:3, 3] = [1.0, 2.0, 3.0]
+    src = SceneSource(spec="mesh:/m.ply", label_names=["floor"],
+                      gt_points=np.zeros((4, 3), np.float32), gt_labels=np.zeros(4, np.int32),
+                      intrinsics=np.eye(3), width=3, height=2, n_frames=1,
+                      frames=lambda: iter([Frame(0, pose, depth)]), extra={"reader": "mesh"})
+    assert moved_world(src, (0.0, 0.0, 0.0)) is src
+    m = moved_world(src, (0.5, 0.0, -0.25))
+    assert m.gt_points.dtype == np.float32
+    np.testing.assert_array_equal(m.gt_points, [[0.5, 0.0, -0.25]] * 4)
+    assert m.extra == {"reader": "mesh", "world_offset": [0.5, 0.0, -0.25]}
+    (frame,) = list(m.frames())
+    np.testing.assert_array_equal(frame.pose[:3, 3], [1.5, 2.0, 2.75])
+    assert frame.depth is depth and pose[0, 3] == 1.0  # the source's own pose untouched
