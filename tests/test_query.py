@@ -217,6 +217,7 @@ def test_free_text_with_the_real_minilm_encoder(tmp_path):
     np.testing.assert_allclose(res.clusters[0].centroid, [3.5 * CELL, 3.5 * CELL, 2.5 * CELL],
                                atol=1e-6)
     assert res.clusters[0].mean_relevancy > 0  # 'a couch' beats floor and chair on the sofa
+    assert res.own_label == "sofa" and res.clusters[0].is_query  # classified as sofa
 
 
 def test_one_object_gives_one_cluster_whatever_the_top(tmp_path):
@@ -235,3 +236,68 @@ def test_one_object_gives_one_cluster_whatever_the_top(tmp_path):
     res = run_query(_map(), "sofa", tmp_path / "s.ply", top_k=3, min_cluster_size=1)
     assert [c.size for c in res.clusters] == [27, 1]
     assert res.clusters[0].mass > res.clusters[1].mass > 0
+
+
+def test_a_cluster_that_is_the_query_outranks_a_larger_one_that_only_scores_high(tmp_path):
+    """A wall of 300 points whose feature is 0.6 sofa + 0.8 chair (orthonormal labels)
+    scores 0.6 for "sofa", halfway above the floor's 0, so it lies in the scored region, and
+    its mass (300 x 0.6) is far above the 27-point sofa's (27 x 1). It is classified as
+    chair, though: the sofa, classified as sofa, is the best cluster; the wall is listed
+    after it as one that only scores high."""
+    from lilmaps_cli.query import query_summary
+
+    emb = np.eye(3, D, dtype=np.float32)  # floor, sofa, chair: orthonormal
+    floor = np.array([[i, j, 0] for i in range(20) for j in range(20)])
+    sofa = np.array([[i, j, k] for i in range(2, 5) for j in range(2, 5) for k in range(1, 4)])
+    wall = np.array([[15, j, k] for j in range(20) for k in range(1, 16)])
+    coords = np.concatenate([floor, sofa, wall])
+    feats = np.concatenate([np.tile(emb[0], (len(floor), 1)), np.tile(emb[1], (27, 1)),
+                            np.tile(0.6 * emb[1] + 0.8 * emb[2], (len(wall), 1))])
+    keys = pack_keys(coords)
+    order = np.argsort(keys)
+    header = MapHeader(kind="fusion3d", dataset_source="t", dataset_path="", text_encoder="",
+                       prompt="{}", label_names=NAMES, label_embeddings=emb)
+    m = SparseGridMap(header, CELL, 3, keys[order], np.ones(len(keys), np.int64),
+                      feats[order].astype(np.float32))
+    res = run_query(m, "sofa", tmp_path / "q.ply", top_k=27)
+    assert [(c.size, c.is_query) for c in res.clusters] == [(27, True), (300, False)]
+    assert res.clusters[1].mass > res.clusters[0].mass  # mass alone would rank the wall first
+    assert res.clusters[0].query_share == 1.0 and res.clusters[1].query_share == 0.0
+    assert (res.n_clusters, res.n_query_clusters, res.n_query_fragments) == (2, 1, 0)
+    assert res.own_label == "sofa"
+    assert query_summary(res) == ("1 cluster(s) are 'sofa' against the map's labels (most of "
+                                  "their points classified as 'sofa'); 1 more only score high")
+    d = res.to_dict()
+    assert d["clusters"][0]["is_query"] and not d["clusters"][1]["is_query"]
+
+
+def test_fragments_of_an_object_are_counted_apart(tmp_path):
+    """The stray sofa voxel (1 point, under 5 % of the blob's 27) is a fragment, not a
+    second sofa."""
+    from lilmaps_cli.query import query_summary
+
+    res = run_query(_map(), "sofa", tmp_path / "s.ply", top_k=3, min_cluster_size=1)
+    assert [c.size for c in res.clusters] == [27, 1]
+    assert (res.n_query_clusters, res.n_query_fragments) == (2, 1)
+    assert query_summary(res).startswith("1 cluster(s) and 1 fragment(s) under 5 % of the "
+                                         "largest one's points are 'sofa'")
+
+
+def test_cli_query_writes_the_clusters_as_json(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+
+    _map(tmp_path)
+    js = tmp_path / "q.json"
+    r = CliRunner().invoke(app, ["query", str(tmp_path / "map.h5"), "sofa", "-o",
+                                 str(tmp_path / "q.ply"), "--top", "28", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(js.read_text())
+    assert d["text"] == "sofa" and d["own_label"] == "sofa" and d["n_top"] == 28
+    assert (d["n_clusters"], d["n_query_clusters"], d["n_query_fragments"]) == (1, 1, 0)
+    (c,) = d["clusters"]
+    assert c["size"] == 27 and c["is_query"] and c["query_share"] == 1.0
+    assert "1 cluster(s) are 'sofa' against the map's labels" in " ".join(r.output.split())

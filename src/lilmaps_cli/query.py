@@ -27,9 +27,14 @@ extent. The scored region is the top points plus every point scoring at least ha
 the median point's score to the best (:data:`REGION_FRACTION`): an object the query names
 scores high over its whole surface, so the region covers it whole, whatever ``top_k``.
 Clusters are its connected components at the voxel scale (neighbours within 1.8 x the
-map's point spacing: 26-connected on a voxel grid), ranked by their mass, the summed
-score above the median point's (an object's cluster outranks a few stray points of
-similar score); ties: larger first.
+map's point spacing: 26-connected on a voxel grid). A cluster is *the query*
+(:attr:`Cluster.is_query`) when most of its points are classified, against the map's
+labels, as the query's own label (the label itself, or the label nearest to free text:
+"bed" for "a place to sleep"); the others merely score high (a ceiling above the sofa
+resembles "sofa" more than most points do, but "ceiling" more). Those that are the query
+rank first, then by mass, the summed score above the median point's (an object's cluster
+outranks a few stray points of similar score); ties: larger first. So a map that holds one
+sofa answers "sofa" with one cluster that is the query, whatever else scores high.
 """
 
 from __future__ import annotations
@@ -53,6 +58,9 @@ DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not 
 TIE_TOLERANCE = 1e-6  # scores this close to the k-th best are top points too
 #: the scored region: score >= median + REGION_FRACTION * (best - median)
 REGION_FRACTION = 0.5
+#: a cluster that is the query with under this share of the largest one's points is a
+#: fragment of an object (:func:`query_fragments`)
+FRAGMENT_SHARE = 0.05
 TOP_COLOR = np.array([255, 0, 0], dtype=np.uint8)
 INVALID_COLOR = np.array([128, 128, 128], dtype=np.uint8)
 
@@ -68,10 +76,17 @@ class Cluster:
     max_score: float
     mean_relevancy: float
     mass: float = 0.0  # summed score above the median point's score (the ranking key)
+    query_share: float = 0.0  # of its points, those classified as the query's own label
 
     @property
     def extent(self) -> np.ndarray:
         return self.bbox_max - self.bbox_min
+
+    @property
+    def is_query(self) -> bool:
+        """The label set would call the cluster what the query names: most of its points
+        are classified as the query's own label."""
+        return self.query_share > 0.5
 
     def to_dict(self) -> dict[str, Any]:
         return {"rank": self.rank, "size": self.size,
@@ -80,7 +95,8 @@ class Cluster:
                 "bbox_min": [float(v) for v in self.bbox_min],
                 "bbox_max": [float(v) for v in self.bbox_max],
                 "mean_score": self.mean_score, "max_score": self.max_score,
-                "mean_relevancy": self.mean_relevancy, "mass": self.mass}
+                "mean_relevancy": self.mean_relevancy, "query_share": self.query_share,
+                "is_query": self.is_query, "mass": self.mass}
 
 
 @dataclass
@@ -91,21 +107,29 @@ class QueryResult:
     n_points: int  # occupied points scored
     n_top: int
     threshold: float  # lowest score among the top points
-    clusters: list[Cluster]  # of the scored region, best first
+    clusters: list[Cluster]  # of the scored region, best first (at most max_clusters)
     ply_path: Path
     png_path: Path | None = None
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32), repr=False)
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False)
     relevancy: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False)
+    own: np.ndarray = field(default_factory=lambda: np.zeros(0, bool), repr=False)
     top: np.ndarray = field(default_factory=lambda: np.zeros(0, bool), repr=False)
     region: np.ndarray = field(default_factory=lambda: np.zeros(0, bool), repr=False)
     region_threshold: float = float("nan")  # lowest score of the scored region (not top)
+    n_clusters: int = 0  # clusters of the scored region, listed or not
+    n_query_clusters: int = 0  # of them, those that are the query (Cluster.is_query)
+    n_query_fragments: int = 0  # of those, fragments (query_fragments)
+    own_label: str = ""  # the query's own label (own_label)
 
     def to_dict(self) -> dict[str, Any]:
         return {"text": self.text, "embedding_source": self.embedding_source,
                 "map_kind": self.map_kind, "n_points": self.n_points, "n_top": self.n_top,
                 "threshold": self.threshold, "region_threshold": self.region_threshold,
-                "n_region": int(self.region.sum()), "ply": str(self.ply_path),
+                "n_region": int(self.region.sum()), "n_clusters": self.n_clusters,
+                "n_query_clusters": self.n_query_clusters,
+                "n_query_fragments": self.n_query_fragments, "own_label": self.own_label,
+                "ply": str(self.ply_path),
                 "png": str(self.png_path) if self.png_path else None,
                 "clusters": [c.to_dict() for c in self.clusters]}
 
@@ -153,21 +177,35 @@ def query_embedding(header: MapHeader, text: str, text_encoder_override: str | N
 
 
 # -- scoring, selection, clusters ---------------------------------------------------------
+def own_label(label_embeddings: np.ndarray, query: np.ndarray, query_label: int | None
+              ) -> int | None:
+    """The query's own label: ``query_label`` (a label-name query), else the label nearest
+    to the query's embedding; None for a map without labels."""
+    if query_label is not None:
+        return int(query_label)
+    if not len(label_embeddings):
+        return None
+    return int(np.argmax(normalize_rows(label_embeddings) @ query))
+
+
 def score_points(m: SemanticMap, points: np.ndarray, query: np.ndarray,
                  label_embeddings: np.ndarray, query_label: int | None,
-                 batch_size: int = 65536) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(score (M,), relevancy (M,), valid (M,))``: cosine to the query, its margin over
-    the best label other than the query's own (``query_label``, else the label nearest to
-    the query), and which points decode to a non-zero feature."""
+                 batch_size: int = 65536
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(score (M,), relevancy (M,), valid (M,), own (M,))``: cosine to the query, its
+    margin over the best label other than the query's own (``query_label``, else the label
+    nearest to the query), which points decode to a non-zero feature, and which of those
+    are classified as the query's own label (their nearest label)."""
     labels = normalize_rows(label_embeddings)
     other = np.ones(labels.shape[0], dtype=bool)
-    if labels.shape[0]:
-        own = query_label if query_label is not None else int(np.argmax(labels @ query))
+    own = own_label(label_embeddings, query, query_label)
+    if own is not None:
         other[own] = False
     n = points.shape[0]
     score = np.full(n, -1.0, dtype=np.float32)
     rel = np.full(n, -2.0, dtype=np.float32)
     valid = np.zeros(n, dtype=bool)
+    own_pts = np.zeros(n, dtype=bool)
     step = max(1, int(batch_size))
     for s in range(0, n, step):
         f = np.asarray(m.decode(points[s:s + step], batch_size=step), dtype=np.float32)
@@ -177,7 +215,9 @@ def score_points(m: SemanticMap, points: np.ndarray, query: np.ndarray,
         best_other = (f @ labels[other].T).max(axis=1) if other.any() else np.full_like(sc, -1)
         idx = np.arange(s, s + ok.shape[0])[ok]
         score[idx], rel[idx], valid[idx] = sc, sc - best_other, True
-    return score, rel, valid
+        if own is not None:
+            own_pts[idx] = (f @ labels.T).argmax(axis=1) == own
+    return score, rel, valid, own_pts
 
 
 def select_top(score: np.ndarray, valid: np.ndarray, top_k: int | None) -> np.ndarray:
@@ -222,12 +262,16 @@ def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
 
 
 def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
-                       relevancy: np.ndarray, radius: float, *, min_size: int = 3,
-                       max_clusters: int = 10, base: float | None = None) -> list[Cluster]:
+                       relevancy: np.ndarray, own: np.ndarray, radius: float, *,
+                       min_size: int = 3,
+                       max_clusters: int | None = None, base: float | None = None
+                       ) -> list[Cluster]:
     """Connected components of the selected points ``top`` (neighbours within
-    ``radius``), ranked by mass (summed ``score - base``; ``base`` default: the lowest
-    selected score), ties larger first. Clusters under ``min_size`` points are dropped
-    unless no cluster reaches it."""
+    ``radius``): those that are the query first (most points ``own``: classified as the
+    query's label), then by mass
+    (summed ``score - base``; ``base`` default: the lowest selected score), ties larger
+    first; the best ``max_clusters`` (None: all). Clusters under ``min_size`` points are
+    dropped unless no cluster reaches it."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -245,6 +289,7 @@ def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
     mean_score = np.bincount(comp, weights=sc, minlength=n_comp) / size
     mean_rel = np.bincount(comp, weights=relevancy[idx].astype(np.float64),
                            minlength=n_comp) / size
+    share = np.bincount(comp, weights=own[idx].astype(np.float64), minlength=n_comp) / size
     centroid = np.stack([np.bincount(comp, weights=p[:, a], minlength=n_comp) / size
                          for a in range(3)], axis=1)
     order = np.argsort(comp, kind="stable")
@@ -258,13 +303,24 @@ def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
     keep = np.flatnonzero(size >= min_size)
     if keep.size == 0:
         keep = np.arange(n_comp)
-    # mass to 4 significant decimals first (float noise must not outrank size), then size
-    keep = keep[np.lexsort((-size[keep], -np.round(mass[keep], 4)))][:max_clusters]
+    # the query first; then mass to 4 decimals (float noise must not outrank size); size
+    keep = keep[np.lexsort((-size[keep], -np.round(mass[keep], 4), share[keep] <= 0.5))]
+    keep = keep[:max_clusters]
     return [Cluster(rank=r + 1, size=int(size[c]), centroid=centroid[c],
                     bbox_min=bmin[c], bbox_max=bmax[c], mean_score=float(mean_score[c]),
                     max_score=float(smax[c]), mean_relevancy=float(mean_rel[c]),
-                    mass=float(mass[c]))
+                    mass=float(mass[c]), query_share=float(share[c]))
             for r, c in enumerate(keep)]
+
+
+def query_fragments(clusters: list[Cluster], share: float = FRAGMENT_SHARE) -> list[Cluster]:
+    """The clusters that are the query but hold under ``share`` of the points of the
+    largest such cluster: bits the scored region cut off an object's edge (a few points
+    beside a sofa of a thousand), not objects of their own."""
+    sizes = [c.size for c in clusters if c.is_query]
+    if not sizes:
+        return []
+    return [c for c in clusters if c.is_query and c.size < share * max(sizes)]
 
 
 def score_colors(score: np.ndarray, top: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -362,16 +418,18 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
     points = np.asarray(m.occupied_points(), dtype=np.float32)
     if points.shape[0] == 0:
         raise LilmapsError("the map is empty (no occupied points)")
-    score, rel, valid = score_points(m, points, q, header.label_embeddings, qlabel,
-                                     batch_size=batch_size)
+    score, rel, valid, own = score_points(m, points, q, header.label_embeddings, qlabel,
+                                          batch_size=batch_size)
     if not valid.any():
         raise LilmapsError("the map decodes no feature at any of its occupied points")
+    own_i = own_label(header.label_embeddings, q, qlabel)
     top = select_top(score, valid, top_k)
     region, region_t, median = scored_region(score, valid, top)
     spacing = point_spacing(points)
     radius = cluster_radius if cluster_radius is not None else 1.8 * spacing
-    clusters = cluster_top_points(points, region, score, rel, radius, min_size=min_cluster_size,
-                                  max_clusters=max_clusters, base=median)
+    every = cluster_top_points(points, region, score, rel, own, radius,
+                               min_size=min_cluster_size, base=median)
+    clusters = every[:max_clusters]
     write_points(out_ply, points, score_colors(score, top, valid),
               {"score": score, "relevancy": rel})
     png_path = None
@@ -385,4 +443,19 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
         n_points=int(points.shape[0]), n_top=int(top.sum()),
         threshold=float(score[top].min()) if top.any() else float("nan"),
         clusters=clusters, ply_path=Path(out_ply), png_path=png_path, points=points,
-        scores=score, relevancy=rel, top=top, region=region, region_threshold=region_t)
+        scores=score, relevancy=rel, own=own, top=top, region=region, region_threshold=region_t,
+        n_clusters=len(every), n_query_clusters=sum(c.is_query for c in every),
+        n_query_fragments=len(query_fragments(every)),
+        own_label=header.label_names[own_i] if own_i is not None else "")
+
+
+def query_summary(res: QueryResult) -> str:
+    """One line: how many clusters are the query (objects and fragments), how many only
+    score high."""
+    objects = res.n_query_clusters - res.n_query_fragments
+    frag = (f" and {res.n_query_fragments} fragment(s) under "
+            f"{100 * FRAGMENT_SHARE:.0f} % of the largest one's points"
+            if res.n_query_fragments else "")
+    return (f"{objects} cluster(s){frag} are {res.text!r} against the map's labels (most of "
+            f"their points classified as {res.own_label!r}); "
+            f"{res.n_clusters - res.n_query_clusters} more only score high")

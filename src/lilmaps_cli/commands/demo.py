@@ -151,7 +151,7 @@ def demo_command(
     import time
 
     from ..evaluation.report import expected_checks
-    from ..query import run_query
+    from ..query import query_summary, run_query
     from .evaluate import run_ablation_cli
 
     t0 = time.perf_counter()
@@ -193,7 +193,7 @@ def demo_command(
             query_files = [ply, png]
             best = res.clusters[0] if res.clusters else None
             where = ("" if best is None else
-                     f" {len(res.clusters)} cluster(s); the best (boxed in the PNG): "
+                     f" {query_summary(res)}; the best (boxed in the PNG): "
                      f"{best.size} points at "
                      + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
                      + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
