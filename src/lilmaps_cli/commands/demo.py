@@ -193,7 +193,9 @@ def demo_command(
             query_files = [ply, png]
             best = res.clusters[0] if res.clusters else None
             where = ("" if best is None else
-                     f" {query_summary(res)}; the best (boxed in the PNG): "
+                     f" {query_summary(res)}; the best"
+                     + ("" if best.is_query else "-scoring, not the query by the labels,")
+                     + " (boxed in the PNG): "
                      f"{best.size} points at "
                      + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
                      + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
