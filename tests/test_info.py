@@ -162,3 +162,32 @@ def test_eval_cautions_about_gt_on_voxel_faces(scene, tmp_path):
     assert "of the GT points lie on 5 cm voxel faces (a plane on the grid)" in flat
     assert flat.index("caution:") > flat.index("per class (%)")  # after the tables
     assert "--world-offset" in json.loads(js.read_text())["cautions"][0]
+
+
+@pytest.mark.parametrize("floor_z, cautioned", [(0.0, True), (0.025, False)])
+def test_map_cautions_when_a_frame_sees_a_plane_on_voxel_faces(tmp_path, floor_z, cautioned):
+    """A camera 2 m above a floor at z = 0 back-projects every depth point onto a voxel
+    face (z, to rounding): ``map`` still maps it and prints one caution naming the dataset
+    and the frame; the same floor at z = 0.025, mid-voxel, gets none."""
+    from lilmaps_cli.cli import app
+
+    w, h = 8, 6
+    emb = normalize_rows(np.random.default_rng(0).normal(size=(3, 12)))
+    # x, y off the grid: pixels 0.5 m apart from a camera at 0.3123, 0.2071
+    pose = look_at(np.array([0.3123, 0.2071, floor_z + 2.0]),
+                   np.array([0.3123, 0.2071, floor_z]))
+    header = DatasetHeader(source="synthetic:test", label_names=NAMES, label_embeddings=emb,
+                           gt_points=np.array([[0.31, 0.2, floor_z]], np.float32),
+                           gt_labels=np.array([0], np.int32),
+                           intrinsics=intrinsics_from_hfov(w, h, 90.0), width=w, height=h)
+    ds = tmp_path / "floor.h5"
+    write_dataset(ds, header, [Frame(0, pose, np.full((h, w), 2.0, np.float32),
+                                     semantic=np.zeros((h, w), np.int32))])
+    r = CliRunner().invoke(app, ["map", str(ds), "-o", str(tmp_path / "m.h5"), "--input",
+                                 "sem", "--map-iters", "2", "--decoder-iters", "2"])
+    assert r.exit_code == 0, r.output
+    flat = " ".join(r.output.replace("│", " ").split())
+    assert ("caution:" in flat) == cautioned, flat
+    if cautioned:
+        assert flat.count("caution:") == 1
+        assert ", frame 0: z 100.0 % of its depth points lie on 5 cm voxel faces" in flat

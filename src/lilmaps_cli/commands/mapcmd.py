@@ -239,3 +239,5 @@ def map_command(
         summary = run_mapping(dataset, output, cfg, on_progress=on_progress, resume=resume,
                               record_track=record_track, replay_track=decoder_track)
     out.print(_summary_table(summary))
+    for caution in summary.cautions:
+        console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)

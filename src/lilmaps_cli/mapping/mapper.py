@@ -59,6 +59,7 @@ from ..errors import InputFormatError, LilmapsError, NumericalError
 from ..mapheader import LILMAPS_KIND, MapHeader
 from ..memory import MemoryCap
 from ..progress import ProgressCallback, report
+from ..validate.dataset import voxel_face_caution
 from . import adaptive, track
 from .frame import algorithm1, map_frame
 from .mapfile import MapState, load_decoder_from_map
@@ -91,6 +92,9 @@ class MappingSummary:
     # Algorithm 1 seconds of the frames this run took from it (not in decoder_seconds)
     decoder_track: str = ""
     track_decoder_seconds: float = 0.0
+    # what the map may not mean elsewhere: the first frame of this run whose depth points
+    # lie on voxel faces (validate.dataset.voxel_face_caution), once
+    cautions: list[str] = field(default_factory=list)
 
 
 def _initial_state(cfg: MappingConfig, ds: Dataset, device: torch.device) -> MapState:
@@ -219,11 +223,18 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
         frame_seconds: list[float] = []
         frame_points: list[int] = []
         memory_cap = MemoryCap()
+        cautions: list[str] = []
         run_start = time.perf_counter()
         for pos in range(state.frames_done, total):
             t0 = time.perf_counter()
             index = schedule[pos]
             lpc = source(ds.frame(index))
+            if not cautions and len(lpc):
+                caution = voxel_face_caution(lpc.points, f"{ds.path}, frame {index}",
+                                             what="its depth points",
+                                             cell=cfg.octree.leaf_size)
+                if caution is not None:
+                    cautions.append(caution)
             try:
                 st = map_frame(state, lpc, stage)
             except NumericalError as e:
@@ -278,4 +289,4 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
         resumed_from=resumed_from,
         decoder_track="" if stage is None else (
             "recorded" if isinstance(stage, track.TrackRecorder) else "replayed"),
-        track_decoder_seconds=getattr(stage, "recorded_seconds", 0.0))
+        track_decoder_seconds=getattr(stage, "recorded_seconds", 0.0), cautions=cautions)

@@ -72,23 +72,25 @@ ON_FACE_CAUTION = 0.01
 OFF_GRID_HINT = "--world-offset 0.0123,0.0123,0.0123"
 
 
-def voxel_face_caution(gt_points: Any, path: str | Path) -> str | None:
-    """A caution, not an error, when more than :data:`ON_FACE_CAUTION` of the GT points lie
-    on the faces of the map's finest voxels along an axis
+def voxel_face_caution(points: Any, where: str | Path, *, what: str = "the GT points",
+                       cell: float | None = None) -> str | None:
+    """A caution, not an error, when more than :data:`ON_FACE_CAUTION` of ``points`` (the
+    GT points, or a frame's depth points: ``what``) lie on the faces of the map's finest
+    voxels (``cell``, default: the octree's 5 cm) along an axis
     (:func:`lilmaps_cli.geometry.share_on_voxel_faces`): a plane on the grid, like a CAD
     floor at z = 0. The depth seen there falls on either side of the face by its rounding,
     so a map's coverage of those points, and every metric on them, follows the last bits of
-    the arithmetic and can differ from machine to machine. None when the dataset is off the
-    grid."""
+    the arithmetic and can differ from machine to machine. ``where`` (the file, or the file
+    and frame) opens the line. None when the points are off the grid."""
     from ..config import OctreeConfig
     from ..geometry import share_on_voxel_faces
 
-    cell = OctreeConfig().leaf_size
-    faces = share_on_voxel_faces(gt_points, cell)
+    cell = OctreeConfig().leaf_size if cell is None else float(cell)
+    faces = share_on_voxel_faces(points, cell)
     worst = [f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", faces, strict=True)
              if v > ON_FACE_CAUTION]
     if not worst:
         return None
-    return (f"{path}: {', '.join(worst)} of the GT points lie on {100 * cell:g} cm voxel "
-            "faces (a plane on the grid), so a map's coverage there follows the depth's "
-            f"rounding; prepare the scene again with {OFF_GRID_HINT} to move it off the grid")
+    return (f"{where}: {', '.join(worst)} of {what} lie on {100 * cell:g} cm voxel faces (a "
+            "plane on the grid), so a map's coverage there follows the depth's rounding; "
+            f"prepare the scene again with {OFF_GRID_HINT} to move it off the grid")
