@@ -66,6 +66,10 @@ from .mapfile import MapState, load_decoder_from_map
 from .resume import check_resumable, partial_path, resume_point
 from .validate import validate_config
 
+#: depth points of a frame checked for lying on voxel faces (a plane on the grid holds a
+#: share of them in the tens of %, which a few thousand measure well)
+FACE_CHECK_POINTS = 4096
+
 
 @dataclass
 class MappingSummary:
@@ -229,8 +233,9 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
             t0 = time.perf_counter()
             index = schedule[pos]
             lpc = source(ds.frame(index))
-            if not cautions and len(lpc):
-                caution = voxel_face_caution(lpc.points, f"{ds.path}, frame {index}",
+            if not cautions and len(lpc):  # every frame until one is on the grid, cheaply
+                every = max(1, len(lpc) // FACE_CHECK_POINTS)
+                caution = voxel_face_caution(lpc.points[::every], f"{ds.path}, frame {index}",
                                              what="its depth points",
                                              cell=cfg.octree.leaf_size)
                 if caution is not None:
