@@ -343,8 +343,9 @@ def write_topdown_png(path: str | Path, points: np.ndarray, score: np.ndarray,
                       top: np.ndarray, valid: np.ndarray, clusters: list[Cluster],
                       title: str, spacing: float | None = None) -> None:
     """Top-down scatter of the occupied points coloured by score (higher scores drawn over
-    lower ones), top points red, cluster ranks at their centroids; axes in metres; square markers about one cell wide (the
-    points' ``spacing``). Written atomically."""
+    lower ones), top points red, cluster ranks at their centroids, the best cluster boxed
+    (its legend says when it is not the query); axes in metres; square markers about one
+    cell wide (the points' ``spacing``). Written atomically."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -376,7 +377,9 @@ def write_topdown_png(path: str | Path, points: np.ndarray, score: np.ndarray,
         ax.add_patch(Rectangle((float(best.bbox_min[0]) - pad, float(best.bbox_min[1]) - pad),
                                float(best.extent[0]) + 2 * pad, float(best.extent[1]) + 2 * pad,
                                fill=False, edgecolor="black", linewidth=1.8,
-                               label=f"best cluster ({best.size} points)"))
+                               label=(f"best cluster ({best.size} points)" if best.is_query
+                                      else f"best-scoring cluster ({best.size} points), "
+                                           "not the query by the labels")))
     for c in clusters:
         ax.annotate(str(c.rank), (float(c.centroid[0]), float(c.centroid[1])),
                     color="black", fontsize=9, fontweight="bold", ha="center", va="center",
