@@ -260,3 +260,36 @@ def test_ply_reads_what_trimesh_writes(tmp_path, encoding):
     np.testing.assert_allclose(m.vertices, box.vertices, atol=1e-6)
     np.testing.assert_array_equal(m.faces, box.faces)
     assert m.face_properties["red"].tolist() == [10] * 12
+
+
+def test_a_cad_room_on_the_grid_is_cautioned_and_moved_off_it(tmp_path):
+    """The user story of a CAD mesh: the room's floor, walls and ceiling lie on whole
+    metres, so `info` and `map` caution that its coverage follows rounding; prepared again
+    with --world-offset, the same room is off the grid and nothing is cautioned."""
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+
+    p, names = _room(tmp_path)
+    table = tmp_path / "labels.npz"
+    np.savez(table, labels=np.array(["wall", "floor"]),
+             embeddings=np.eye(2, 8, dtype=np.float32))
+    run = CliRunner().invoke
+    outputs = {}
+    for name, extra in (("cad", []), ("moved", ["--world-offset", "0.0123,0.0123,0.0123"])):
+        ds = tmp_path / f"{name}.h5"
+        r = run(app, ["prepare", f"mesh:{p}", "--label-names", str(names), "-o", str(ds),
+                      "--frames", "2", "--resolution", "32x24", "--density", "100",
+                      "--text-encoder", f"table:{table}", *extra])
+        assert r.exit_code == 0, r.output
+        info = run(app, ["info", str(ds)])
+        mapped = run(app, ["map", str(ds), "-o", str(tmp_path / f"{name}_map.h5"), "--input",
+                           "sem", "--map-iters", "2", "--decoder-iters", "2"])
+        assert info.exit_code == 0 and mapped.exit_code == 0, mapped.output
+        outputs[name] = [" ".join(o.output.split()) for o in (info, mapped)]
+    for text in outputs["cad"]:
+        assert "caution:" in text and "--world-offset 0.0123,0.0123,0.0123" in text
+    assert "of the GT points lie on 5 cm voxel faces" in outputs["cad"][0]
+    assert ", frame 0: " in outputs["cad"][1]
+    for text in outputs["moved"]:
+        assert "caution:" not in text
