@@ -212,11 +212,12 @@ def score_points(m: SemanticMap, points: np.ndarray, query: np.ndarray,
         ok = np.any(f != 0, axis=1)
         f = normalize_rows(f[ok])
         sc = f @ query
-        best_other = (f @ labels[other].T).max(axis=1) if other.any() else np.full_like(sc, -1)
+        sims = f @ labels.T  # (k, K) cosines to every label
+        best_other = sims[:, other].max(axis=1) if other.any() else np.full_like(sc, -1)
         idx = np.arange(s, s + ok.shape[0])[ok]
         score[idx], rel[idx], valid[idx] = sc, sc - best_other, True
         if own is not None:
-            own_pts[idx] = (f @ labels.T).argmax(axis=1) == own
+            own_pts[idx] = sims.argmax(axis=1) == own
     return score, rel, valid, own_pts
 
 
