@@ -42,7 +42,7 @@ def query_command(
     table = Table(title=escape(f"{text!r} in {map_path.name} ({res.map_kind}): best clusters"),
                   title_justify="left")
     for col in ("#", "points", "centroid x, y, z (m)", "extent x, y, z (m)", "mean cos",
-                "max cos", "relevancy", f"as {res.own_label}"):
+                "max cos", "relevancy", f"as {escape(res.own_label)}"):
         table.add_column(col, justify="left" if col.startswith("centroid") else "right")
     for c in res.clusters:
         table.add_row(str(c.rank), str(c.size),
