@@ -58,6 +58,9 @@ DEFAULT_TOP_FRACTION = 0.02  # top 2 % of the occupied points when top_k is not 
 TIE_TOLERANCE = 1e-6  # scores this close to the k-th best are top points too
 #: the scored region: score >= median + REGION_FRACTION * (best - median)
 REGION_FRACTION = 0.5
+#: a cluster is the query when more than this share of its points is classified as the
+#: query's own label (:attr:`Cluster.is_query`)
+QUERY_MAJORITY = 0.5
 #: a cluster that is the query with under this share of the largest one's points is a
 #: fragment of an object (:func:`query_fragments`)
 FRAGMENT_SHARE = 0.05
@@ -86,7 +89,7 @@ class Cluster:
     def is_query(self) -> bool:
         """The label set would call the cluster what the query names: most of its points
         are classified as the query's own label."""
-        return self.query_share > 0.5
+        return self.query_share > QUERY_MAJORITY
 
     def to_dict(self) -> dict[str, Any]:
         return {"rank": self.rank, "size": self.size,
@@ -189,16 +192,15 @@ def own_label(label_embeddings: np.ndarray, query: np.ndarray, query_label: int 
 
 
 def score_points(m: SemanticMap, points: np.ndarray, query: np.ndarray,
-                 label_embeddings: np.ndarray, query_label: int | None,
+                 label_embeddings: np.ndarray, own: int | None,
                  batch_size: int = 65536
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(score (M,), relevancy (M,), valid (M,), own (M,))``: cosine to the query, its
-    margin over the best label other than the query's own (``query_label``, else the label
-    nearest to the query), which points decode to a non-zero feature, and which of those
-    are classified as the query's own label (their nearest label)."""
+    margin over the best label other than the query's own (``own``, :func:`own_label`),
+    which points decode to a non-zero feature, and which of those are classified as the
+    query's own label (their nearest label)."""
     labels = normalize_rows(label_embeddings)
     other = np.ones(labels.shape[0], dtype=bool)
-    own = own_label(label_embeddings, query, query_label)
     if own is not None:
         other[own] = False
     n = points.shape[0]
@@ -264,15 +266,12 @@ def point_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
 
 def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
                        relevancy: np.ndarray, own: np.ndarray, radius: float, *,
-                       min_size: int = 3,
-                       max_clusters: int | None = None, base: float | None = None
-                       ) -> list[Cluster]:
+                       min_size: int = 3, base: float | None = None) -> list[Cluster]:
     """Connected components of the selected points ``top`` (neighbours within
     ``radius``): those that are the query first (most points ``own``: classified as the
-    query's label), then by mass
-    (summed ``score - base``; ``base`` default: the lowest selected score), ties larger
-    first; the best ``max_clusters`` (None: all). Clusters under ``min_size`` points are
-    dropped unless no cluster reaches it."""
+    query's label), then by mass (summed ``score - base``; ``base`` default: the lowest
+    selected score), ties larger first. Clusters under ``min_size`` points are dropped
+    unless no cluster reaches it."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -305,8 +304,8 @@ def cluster_top_points(points: np.ndarray, top: np.ndarray, score: np.ndarray,
     if keep.size == 0:
         keep = np.arange(n_comp)
     # the query first; then mass to 4 decimals (float noise must not outrank size); size
-    keep = keep[np.lexsort((-size[keep], -np.round(mass[keep], 4), share[keep] <= 0.5))]
-    keep = keep[:max_clusters]
+    keep = keep[np.lexsort((-size[keep], -np.round(mass[keep], 4),
+                            share[keep] <= QUERY_MAJORITY))]
     return [Cluster(rank=r + 1, size=int(size[c]), centroid=centroid[c],
                     bbox_min=bmin[c], bbox_max=bmax[c], mean_score=float(mean_score[c]),
                     max_score=float(smax[c]), mean_relevancy=float(mean_rel[c]),
@@ -422,11 +421,11 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
     points = np.asarray(m.occupied_points(), dtype=np.float32)
     if points.shape[0] == 0:
         raise LilmapsError("the map is empty (no occupied points)")
-    score, rel, valid, own = score_points(m, points, q, header.label_embeddings, qlabel,
+    own_i = own_label(header.label_embeddings, q, qlabel)
+    score, rel, valid, own = score_points(m, points, q, header.label_embeddings, own_i,
                                           batch_size=batch_size)
     if not valid.any():
         raise LilmapsError("the map decodes no feature at any of its occupied points")
-    own_i = own_label(header.label_embeddings, q, qlabel)
     top = select_top(score, valid, top_k)
     region, region_t, median = scored_region(score, valid, top)
     spacing = point_spacing(points)
