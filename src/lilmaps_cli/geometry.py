@@ -106,6 +106,9 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -
 
 #: metres: a point this close to a voxel face sits on it as far as rounding goes
 ON_FACE_TOL = 5e-6
+#: metres: a move that takes every plane on a 5 mm grid at least 2.3 mm off the faces of
+#: 5, 10 and 20 cm voxels (the built-in scenes' world frame, ``prepare --world-offset``)
+OFF_GRID_OFFSET = (0.0123, 0.0123, 0.0123)
 
 
 def share_on_voxel_faces(points: np.ndarray, cell: float, tol: float = ON_FACE_TOL

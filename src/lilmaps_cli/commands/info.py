@@ -48,9 +48,10 @@ def describe_dataset(path: Path) -> dict[str, Any]:
     from ..config import OctreeConfig
     from ..datasets.store import Dataset
     from ..geometry import share_on_voxel_faces
-    from ..validate.dataset import voxel_face_caution
+    from ..validate.dataset import face_share_caution
 
     with Dataset(path) as ds:
+        faces = share_on_voxel_faces(ds.gt_points, OctreeConfig().leaf_size)
         labels = ds.gt_labels
         counts = np.bincount(labels[labels >= 0], minlength=len(ds.label_names))
         k = ds.intrinsics
@@ -61,8 +62,8 @@ def describe_dataset(path: Path) -> dict[str, Any]:
             "gt_points": int(labels.shape[0]), "gt_unlabelled": int((labels < 0).sum()),
             # reading the points checks them too (finite), as map and eval would
             "gt_bounds": _bounds(ds.gt_points),
-            "gt_on_voxel_faces": share_on_voxel_faces(ds.gt_points, OctreeConfig().leaf_size),
-            "cautions": [c for c in (voxel_face_caution(ds.gt_points, path),) if c],
+            "gt_on_voxel_faces": faces,
+            "cautions": [c for c in (face_share_caution(faces, path),) if c],
             "labels": {n: int(c) for n, c in zip(ds.label_names, counts, strict=True)},
             "label_set": ds.label_set,
             "text_encoder": ds.text_encoder, "prompt": ds.prompt,

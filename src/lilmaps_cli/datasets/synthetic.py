@@ -35,7 +35,7 @@ import numpy as np
 
 from ..config import PrepareOptions
 from ..errors import LilmapsError
-from ..geometry import camera_matrix
+from ..geometry import OFF_GRID_OFFSET, camera_matrix
 from ..scenes.apartment import SyntheticScene, build_apartment
 from ..scenes.presets import PRESET_NAMES
 from .source import SceneSource
@@ -44,7 +44,7 @@ from .store import Frame
 
 DEFAULT_FRAMES = 300
 #: metres: the dataset's world frame = the scene's design frame + this (module docstring)
-WORLD_OFFSET = np.array([0.0123, 0.0123, 0.0123])
+WORLD_OFFSET = np.array(OFF_GRID_OFFSET)
 
 
 def in_current_world_frame(extra: Mapping[str, Any]) -> bool:

@@ -12,6 +12,7 @@ range) when that frame is read, so no frame is read twice.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,8 +69,6 @@ def validate_dataset(f: Any, path: str | Path) -> Checked:
 
 #: a share of a dataset's GT points on the voxel faces of one axis worth a caution
 ON_FACE_CAUTION = 0.01
-#: what the caution suggests (12.3 mm: the built-in scenes' own move, datasets/synthetic.py)
-OFF_GRID_HINT = "--world-offset 0.0123,0.0123,0.0123"
 
 
 def voxel_face_caution(points: Any, where: str | Path, *, what: str = "the GT points",
@@ -86,11 +85,22 @@ def voxel_face_caution(points: Any, where: str | Path, *, what: str = "the GT po
     from ..geometry import share_on_voxel_faces
 
     cell = OctreeConfig().leaf_size if cell is None else float(cell)
-    faces = share_on_voxel_faces(points, cell)
+    return face_share_caution(share_on_voxel_faces(points, cell), where, what=what,
+                              cell=cell)
+
+
+def face_share_caution(faces: Sequence[float], where: str | Path, *,
+                       what: str = "the GT points", cell: float | None = None) -> str | None:
+    """:func:`voxel_face_caution` from shares already measured (per axis, on ``cell``)."""
+    from ..config import OctreeConfig
+    from ..geometry import OFF_GRID_OFFSET
+
+    cell = OctreeConfig().leaf_size if cell is None else float(cell)
     worst = [f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", faces, strict=True)
              if v > ON_FACE_CAUTION]
     if not worst:
         return None
+    hint = ",".join(f"{v:g}" for v in OFF_GRID_OFFSET)
     return (f"{where}: {', '.join(worst)} of {what} lie on {100 * cell:g} cm voxel faces (a "
             "plane on the grid), so a map's coverage there follows the depth's rounding; "
-            f"prepare the scene again with {OFF_GRID_HINT} to move it off the grid")
+            f"prepare the scene again with --world-offset {hint} to move it off the grid")
