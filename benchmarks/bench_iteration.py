@@ -5,9 +5,12 @@ table sizes of a frame of ``bench_mapping``'s tour at the paper's settings (batc
 frame's 38400 sampled points touching 24951 / 2152 / 1792 corner rows of 16 floats on the
 three levels and 760 F vectors of 512, D = 512, the full decoder frozen in the mapper's
 precision): the decoder's inputs (trilinear interpolation and the F rows' gather), the
-decoder's written-out forward and backward (``frozen_cosine_grads``), the scatter of the
-gradients back to the frame's tables, and Adam's step over them. Beside it, the decoder's
-matrix products alone (the same shapes, nothing else): the floor of the arithmetic.
+decoder's written-out forward and backward (its body and the Gram form of its last layer,
+``mapping.gram.frozen_cosine_grads``), the scatter of the gradients back to the frame's
+tables, and Adam's step over them. Beside it, the decoder's matrix products alone (the
+same shapes, nothing else): the floor of the arithmetic; and the same forward and backward
+with the last layer in D dimensions (``W z`` forward, ``d cos / dy`` times ``W`` backward:
+the mapper before the Gram form), in the same rounds, so their ratio compares.
 
 The stages run in turn, iteration after iteration, as in ``map_frame``'s loop, so each
 sees the caches the others leave (Adam's pass over the whole tables evicts the rest); the
@@ -52,19 +55,21 @@ def main() -> None:
     from lilmaps_cli.config import DecoderConfig
     from lilmaps_cli.device import resolve_precision
     from lilmaps_cli.mapping.adam import make_adam
-    from lilmaps_cli.mapping.decoders.common import make_decoder
+    from lilmaps_cli.mapping.decoders.common import cosines_and_grad, make_decoder
     from lilmaps_cli.mapping.frame import (
         FrameTables,
         bf16_copy,
         sample_inputs,
         scatter_sample_grads,
     )
+    from lilmaps_cli.mapping.gram import FrozenHead, frozen_cosine_grads
 
     torch.set_num_threads(args.threads)
     precision = resolve_precision(args.precision, torch.device("cpu"))
     gen = torch.Generator().manual_seed(0)
     rng = np.random.default_rng(0)
     decoder = make_decoder(DecoderConfig(), 16, DIM, gen)
+    head = FrozenHead.of(decoder.head, torch.bfloat16 if precision == "bf16" else torch.float32)
     decoder = bf16_copy(decoder) if precision == "bf16" else decoder
     for p in decoder.parameters():
         p.requires_grad_(False)
@@ -79,6 +84,7 @@ def main() -> None:
                          torch.randn(F_ROWS, 512, generator=gen), np.zeros(0, np.int64),
                          torch.from_numpy(rng.integers(0, F_ROWS, POINTS)))
     unit = torch.nn.functional.normalize(torch.randn(POINTS, DIM, generator=gen), dim=1)
+    t_v, t_c = head.project(unit)  # the targets as the frozen last layer sees them
     corners = tables.corners.requires_grad_(True)
     fv = tables.fvectors.requires_grad_(True)
     corners.grad, fv.grad = torch.zeros_like(corners), torch.zeros_like(fv)
@@ -94,10 +100,10 @@ def main() -> None:
                 t0 = time.perf_counter()
                 e, f_b = sample_inputs(tables, corners, fv, sl)
                 t1 = time.perf_counter()
-                _, ge, gf = decoder.frozen_cosine_grads(e, f_b, unit[sl])
+                _, ge, gf = frozen_cosine_grads(decoder, head, e, f_b, t_v[sl], t_c[sl],
+                                                scale)
                 t2 = time.perf_counter()
-                scatter_sample_grads(tables, sl, ge.mul_(scale), gf.mul_(scale), corners.grad,
-                                     fv.grad)
+                scatter_sample_grads(tables, sl, ge, gf, corners.grad, fv.grad)
                 t3 = time.perf_counter()
             opt.step()
             t4 = time.perf_counter()
@@ -105,35 +111,53 @@ def main() -> None:
                 spent[k] += b - a
         return {k: 1e3 * v / n for k, v in spent.items()}
 
-    # the decoder's products alone, the same shapes (forward 3, backward to the inputs 3)
+    # the decoder's products alone, the same shapes (forward: FC1, FC2, G z; backward to
+    # the inputs: FC2, FC1)
     dt = next(decoder.parameters()).dtype
     w1, w2, w3 = (layer.weight.detach() for layer in (decoder.fc1, decoder.fc2, decoder.fc3))
     b1, b2, b3 = (layer.bias.detach() for layer in (decoder.fc1, decoder.fc2, decoder.fc3))
     x16 = torch.randn(BATCH, 16, generator=gen).to(dt)
     h = torch.randn(BATCH, w1.shape[0], generator=gen).to(dt)
     z = torch.randn(BATCH, w2.shape[0], generator=gen).to(dt)
-    gp = torch.randn(BATCH, DIM, generator=gen).to(dt)
 
     def products_round(n: int) -> float:
         t = time.perf_counter()
         for _ in range(n):
             torch.addmm(b1, x16, w1.t())
             torch.addmm(b2, h, w2.t())
-            torch.addmm(b3, z, w3.t())
-            gzs = gp @ w3
+            gzs = torch.addmm(head.wb, z, head.gram)
             gh = gzs @ w2
             gh @ w1
         return 1e3 * (time.perf_counter() - t) / n
 
+    e0, f0 = sample_inputs(tables, corners.detach(), fv.detach(), slice(0, BATCH))
+
+    def decoder_round(n: int, plain: bool) -> float:
+        """The decoder's forward and backward alone on one batch, its last layer in the
+        Gram form or (``plain``) in D dimensions."""
+        t = time.perf_counter()
+        for _ in range(n):
+            if plain:
+                zb, saved = decoder.frozen_body(e0, f0)
+                _, gp = cosines_and_grad(torch.addmm(b3, zb, w3.t()), unit[:BATCH])
+                decoder.frozen_body_grads(saved, (gp.to(dt) @ w3).mul_(scale))
+            else:
+                frozen_cosine_grads(decoder, head, e0, f0, t_v[:BATCH], t_c[:BATCH], scale)
+        return 1e3 * (time.perf_counter() - t) / n
+
     one_round(20)  # warm-up
     products_round(20)
-    rounds, products = [], []
+    decoder_round(20, True)
+    rounds, products, gram_ms, plain_ms = [], [], [], []
     for _ in range(args.repeats):
         rounds.append(one_round(args.iters))
         products.append(products_round(args.iters))
+        gram_ms.append(decoder_round(args.iters, False))
+        plain_ms.append(decoder_round(args.iters, True))
     stage_ms = {k: float(np.median([r[k] for r in rounds])) for k in STAGES}
     total = float(np.median([sum(r.values()) for r in rounds]))
     products_ms = float(np.median(products))
+    plain_over_gram = float(np.median([p / g for p, g in zip(plain_ms, gram_ms, strict=True)]))
     adam_params = corners.numel() + fv.numel()
     results = {
         "precision": args.precision, "precision_resolved": precision, "threads": args.threads,
@@ -142,14 +166,21 @@ def main() -> None:
         "ms_per_iteration": total, "stage_ms": stage_ms,
         "decoder_products_alone_ms": products_ms,
         "products_share_of_iteration": products_ms / total,
+        "decoder_alone_gram_ms": float(np.median(gram_ms)),
+        "decoder_alone_plain_ms": float(np.median(plain_ms)),
+        "plain_over_gram": plain_over_gram,
         "adam_gb_per_s": 28 * adam_params / (stage_ms["adam"] * 1e-3) / 1e9,  # 7 float passes
-        "rounds": rounds, "products_rounds_ms": products,
+        "rounds": rounds, "products_rounds_ms": products, "decoder_gram_rounds_ms": gram_ms,
+        "decoder_plain_rounds_ms": plain_ms,
     }
     targets = [
         ("ms per eq. (1) iteration, reported",
          f"{total:.2f} ms ({', '.join(f'{k} {v:.2f}' for k, v in stage_ms.items())})", True),
         ("the decoder's products alone, reported",
          f"{products_ms:.2f} ms ({100 * products_ms / total:.0f} % of the iteration)", True),
+        ("the decoder's forward and backward, Gram form against D dimensions, reported",
+         f"{np.median(gram_ms):.2f} ms against {np.median(plain_ms):.2f} ms "
+         f"({plain_over_gram:.2f}x, the median of the rounds' ratios)", True),
         ("Adam's memory traffic, reported",
          f"{results['adam_gb_per_s']:.1f} GB/s over {adam_params / 1e6:.2f} M parameters",
          True),

@@ -387,3 +387,38 @@ def test_decoding_in_chunks_gives_one_calls_features(scene, reference):
         np.testing.assert_allclose(m.decode(pts, batch_size=batch), whole.numpy(),
                                    atol=1e-6, rtol=1e-5)
     assert inside.any() and not whole[~inside].any()
+
+
+def test_gram_form_maps_what_the_plain_decoder_maps(scene, tmp_path, monkeypatch):
+    """eq. (1) through its Gram form (:mod:`lilmaps_cli.mapping.gram`, what the built-in
+    decoders run) and through the plain D-dim decoder with autograd (what a decoder
+    without a body gets) build the same map up to float32 rounding, which Adam amplifies
+    (it moves every parameter by about lr = 0.03 a step whatever its gradient's size, so a
+    gradient near 0 may flip its sign): after three iterations of one frame all but
+    0.1 % of the corner features' and F vectors' values within 1e-3 (a wrong gradient
+    would move most by a step), after three frames the same voxels and observation counts
+    and the same accuracy."""
+    from lilmaps_cli.mapping import frame
+
+    def both(name: str, **kw) -> tuple[MapState, MapState, list[float]]:
+        gram, plain = tmp_path / f"gram_{name}.h5", tmp_path / f"plain_{name}.h5"
+        run_mapping(scene["path"], gram, _cfg(**kw))
+        with monkeypatch.context() as mp:
+            mp.setattr(frame, "has_body", lambda decoder: False)
+            run_mapping(scene["path"], plain, _cfg(**kw))
+        acc = [_accuracy(load_map(p), scene)[0] for p in (gram, plain)]
+        return MapState.load(gram)[0], MapState.load(plain)[0], acc
+
+    sa, sb, _ = both("short", max_frames=1, map_iters=3)
+    pairs = [(la.features.data, lb.features.data)
+             for la, lb in zip(sa.octree.levels, sb.octree.levels, strict=True)]
+    pairs.append((sa.octree.fvectors.data, sb.octree.fvectors.data))
+    for a, b in pairs:  # a gradient near 0 may flip its sign: up to a step apart, rarely
+        apart = (a - b).abs()  # (measured: at most 0.01 % of the values beyond 1e-3)
+        assert float((apart > 1e-3).float().mean()) < 1e-3
+        assert float(apart.max()) < 2 * 3 * sa.cfg.lr_features
+    sa, sb, acc = both("long", max_frames=3)
+    np.testing.assert_array_equal(sa.counts.data, sb.counts.data)
+    for la, lb in zip(sa.octree.levels, sb.octree.levels, strict=True):
+        np.testing.assert_array_equal(la.corners.keys, lb.corners.keys)
+    assert acc[0] >= 0.95 and abs(acc[0] - acc[1]) <= 0.01, acc

@@ -272,7 +272,9 @@ def _fused_iterations(decoder: Any, lr: float, encodings: torch.Tensor,
     k_old, j_old = enc_old.shape[0], f_table.shape[0]
     loss_v = loss_f_v = torch.zeros(())
     try:
-        with torch.no_grad():
+        # inference mode: no autograd bookkeeping (version counters, view tracking) on the
+        # hundreds of small operations an iteration runs; the same arithmetic
+        with torch.inference_mode():
             for it in range(iters):
                 e_all = torch.cat([enc_old, encodings.to(dtype)])
                 f_all = torch.cat([f_table, fvec.to(dtype)])

@@ -20,6 +20,7 @@ from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
 from .adam import make_adam
 from .decoders.common import set_trainable
+from .gram import FrozenHead, frozen_cosine_grads, has_body, projected_update_targets
 from .interp import scatter_weighted, weighted_rows
 from .mapfile import MapState
 from .update import unit_update_targets
@@ -173,8 +174,29 @@ def decode_rows(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Te
                    None if f_b is None else f_b.to(torch.bfloat16)).float()
 
 
-#: rows per block of :func:`unit_targets` (a block's prediction and targets stay in cache)
+def decode_body(decoder: torch.nn.Module, tables: FrameTables, corners: torch.Tensor,
+                fvectors: torch.Tensor | None, sl: slice | torch.Tensor) -> torch.Tensor:
+    """The frozen decoder's last-layer input ``z`` (in the decoder's dtype) for sample rows
+    ``sl`` (a decoder with ``frozen_body``, :func:`.gram.has_body`): what the map
+    predicts there, before its last layer (:class:`.gram.FrozenHead`)."""
+    e, f_b = sample_inputs(tables, corners, fvectors, sl)
+    return decoder.frozen_body(e, f_b)[0]
+
+
+#: rows per block of the targets (a block's prediction and targets stay in cache)
 _TARGET_CHUNK = 2048
+
+
+def _target_blocks(n_obs: torch.Tensor, predicts: bool
+                   ) -> list[tuple[torch.Tensor, bool]]:
+    """The sample's rows in blocks of :data:`_TARGET_CHUNK`, first those whose voxel was
+    observed before (``n_obs > 1``, with ``predicts``: they get a prediction), then the
+    rest, each with whether it is asked for a prediction."""
+    seen = n_obs > 1 if predicts else torch.zeros_like(n_obs, dtype=torch.bool)
+    return [(rows[s:s + _TARGET_CHUNK], ask)
+            for rows, ask in ((torch.nonzero(seen).reshape(-1), True),
+                              (torch.nonzero(~seen).reshape(-1), False))
+            for s in range(0, len(rows), _TARGET_CHUNK)]
 
 
 def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
@@ -182,27 +204,53 @@ def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
                  out: torch.Tensor) -> torch.Tensor:
     """eq. (1)'s target of every sampled point, as unit rows (the loss is a cosine), into
     ``out`` (S, D): the measurement update of its measured feature ``palette[pal_idx]``
-    and the map's prediction (:func:`.update.unit_update_targets`). ``predict(rows)``
-    gives the prediction (k, D) at the sample rows ``rows`` (an index tensor); it is asked
-    for the rows whose voxel was observed before (``n_obs > 1``; the others have none and
-    take their measurement) in blocks of :data:`_TARGET_CHUNK` rows, so the prediction
-    never exists as one (S, D) array, each block's rows are still in cache when their
-    targets are formed, and the products keep one shape (a new row count is a new
-    matrix-product primitive that oneDNN keeps). ``predict`` None: no prediction (rule
-    ``none``, or no point observed before). Constant during the frame's iterations, so
-    computed once."""
+    and the map's prediction (:func:`.update.unit_update_targets`), for a decoder without
+    a body (:func:`.gram.has_body`; the built-in ones get :func:`projected_targets`).
+    ``predict(rows)`` gives the prediction (k, D) at the sample rows ``rows`` (an index
+    tensor); it is asked for the rows whose voxel was observed before (``n_obs > 1``; the
+    others have none and take their measurement) in blocks of :data:`_TARGET_CHUNK` rows,
+    so the prediction never exists as one (S, D) array, each block's rows are still in
+    cache when their targets are formed, and the products keep one shape (a new row count
+    is a new matrix-product primitive that oneDNN keeps). ``predict`` None: no prediction
+    (rule ``none``, or no point observed before). Constant during the frame's
+    iterations, so computed once."""
     palette_sq = torch.linalg.vecdot(palette, palette)  # |meas|^2 once per palette entry
-    seen = n_obs > 1 if predict is not None else torch.zeros_like(n_obs, dtype=torch.bool)
-    for rows, ask in ((torch.nonzero(seen).reshape(-1), predict),
-                      (torch.nonzero(~seen).reshape(-1), None)):
-        for s in range(0, len(rows), _TARGET_CHUNK):
-            r = rows[s:s + _TARGET_CHUNK]
-            idx = pal_idx.index_select(0, r)
-            pred = None if ask is None else ask(r)
-            out[r] = unit_update_targets(rule, palette.index_select(0, idx), pred,
-                                         n_obs.index_select(0, r),
-                                         palette_sq.index_select(0, idx))
+    for r, ask in _target_blocks(n_obs, predict is not None):
+        idx = pal_idx.index_select(0, r)
+        pred = predict(r) if ask and predict is not None else None
+        out[r] = unit_update_targets(rule, palette.index_select(0, idx), pred,
+                                     n_obs.index_select(0, r), palette_sq.index_select(0, idx))
     return out
+
+
+def projected_targets(rule: str, head: FrozenHead, palette: torch.Tensor,
+                      pal_idx: torch.Tensor, n_obs: torch.Tensor,
+                      predict: Callable[[torch.Tensor], torch.Tensor] | None,
+                      out_v: torch.Tensor, out_c: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`unit_targets` as the frozen decoder's last layer ``head`` sees them: each
+    unit target ``t`` as ``(t W, t . b)`` into ``out_v`` (S, L) and ``out_c`` (S,)
+    (:func:`.gram.projected_update_targets`). ``predict(rows)`` gives the prediction's
+    last-layer inputs (k, L) (:func:`decode_body`), asked as :func:`unit_targets` asks;
+    the palette is projected once (its entries the sample uses: pass those)."""
+    meas_v, meas_c = head.project(palette)
+    palette_sq = torch.linalg.vecdot(palette, palette)
+    for r, ask in _target_blocks(n_obs, predict is not None):
+        idx = pal_idx.index_select(0, r)
+        z = predict(r) if ask and predict is not None else None
+        out_v[r], out_c[r] = projected_update_targets(
+            rule, head, meas_v.index_select(0, idx), meas_c.index_select(0, idx),
+            palette_sq.index_select(0, idx), n_obs.index_select(0, r), z)
+    return out_v, out_c
+
+
+def sample_palette(index: np.ndarray, palette: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The palette entries a sample's points use and the points' indices into them: the
+    targets are formed (and projected) for those entries only."""
+    used = _used_entries(index, len(palette))
+    lookup = np.zeros(len(palette), np.int64)
+    lookup[used] = np.arange(len(used))
+    return palette[used], lookup[index]
 
 
 def require_finite(stage: str, what: str, *tensors: torch.Tensor) -> None:
@@ -284,9 +332,15 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
 
     # 3. measurement update: eq. (1)'s targets from the measurements and the map's
     #    prediction before this frame's optimisation at the sampled points whose finest
-    #    voxel was observed before (targets are mixed per batch)
-    palette = torch.from_numpy(np.ascontiguousarray(lpc.palette, np.float32)).to(dev)
-    pal_idx = torch.from_numpy(lpc.index[sample].astype(np.int64)).to(dev)
+    #    voxel was observed before (targets are mixed per batch). A decoder with a body
+    #    (both built-in ones) gets them as its frozen last layer sees them (.gram): then
+    #    an iteration's last layer is one L x L product, not two L x D ones
+    head = None
+    if has_body(frame_decoder):
+        head = FrozenHead.of(state.decoder.head, next(frame_decoder.parameters()).dtype)
+    pal_used, pal_local = sample_palette(lpc.index[sample], lpc.palette)
+    palette = torch.from_numpy(np.ascontiguousarray(pal_used, np.float32)).to(dev)
+    pal_idx = torch.from_numpy(pal_local).to(dev)
     n_obs = torch.from_numpy(n_obs_np).to(dev)
     predict = None
     if cfg.update != "none" and bool((n_obs_np > 1).any()):
@@ -294,13 +348,22 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
         fv_pred = tables.fvectors
         if bf16 and fv_pred is not None:
             fv_pred = fv_pred.to(torch.bfloat16)
-        predict = partial(decode_rows, frame_decoder, tables, tables.corners, fv_pred,
-                          bf16=bf16)
-    unit = None
+        predict = (partial(decode_body, frame_decoder, tables, tables.corners, fv_pred)
+                   if head is not None else
+                   partial(decode_rows, frame_decoder, tables, tables.corners, fv_pred,
+                           bf16=bf16))
+    unit = t_v = t_c = None
     if iters:
         with torch.no_grad():
-            unit = unit_targets(cfg.update, palette, pal_idx, n_obs, predict,
-                                state.scratch.rows("targets", n_sample, state.embedding_dim, dev))
+            if head is not None:
+                t_v, t_c = projected_targets(
+                    cfg.update, head, palette, pal_idx, n_obs, predict,
+                    state.scratch.rows("targets", n_sample, head.in_features, dev),
+                    state.scratch.rows("target_bias", n_sample, 1, dev)[:, 0])
+            else:
+                unit = unit_targets(cfg.update, palette, pal_idx, n_obs, predict,
+                                    state.scratch.rows("targets", n_sample,
+                                                       state.embedding_dim, dev))
 
     # 4. eq. (1): optimise the frame's corner features and F vectors, decoder frozen
     t2 = time.perf_counter()
@@ -313,11 +376,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
                        "lr": cfg.lr_features if cfg.lr_fvectors is None else cfg.lr_fvectors})
     opt = make_adam(groups, cfg.lr_features)
     bs = min(cfg.batch_size, n_sample)
-    # a decoder may compute the cosines and their gradients itself (both built-in ones):
-    # then the step needs no autograd, and the gradients land in the same buffers every
-    # iteration (autograd would allocate and zero a table-sized gradient each time)
-    fused = getattr(frame_decoder, "frozen_cosine_grads", None)
-    if fused is not None:
+    # with a body the step needs no autograd, and the gradients land in the same buffers
+    # every iteration (autograd would allocate and zero a table-sized gradient each time)
+    if head is not None:
         corners.grad = torch.zeros_like(corners)
         if fv is not None:
             fv.grad = torch.zeros_like(fv)
@@ -329,12 +390,12 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
             sl: slice | torch.Tensor = slice(start, start + bs)
         else:
             sl = torch.arange(start, start + bs, device=dev) % n_sample
-        if fused is not None:
-            with torch.no_grad():
+        if head is not None and t_v is not None and t_c is not None:
+            with torch.inference_mode():  # no autograd bookkeeping; the same arithmetic
                 e, f_b = sample_inputs(tables, corners, fv, sl)
-                cos_sum, ge, gf = fused(e, f_b, _rows(unit, sl))
-                scatter_sample_grads(tables, sl, ge.mul_(scale),
-                                     None if gf is None else gf.mul_(scale), corners.grad,
+                cos_sum, ge, gf = frozen_cosine_grads(frame_decoder, head, e, f_b,
+                                                      _rows(t_v, sl), _rows(t_c, sl), scale)
+                scatter_sample_grads(tables, sl, ge, gf, corners.grad,
                                      None if fv is None else fv.grad)
                 loss = -cos_sum / bs
         else:

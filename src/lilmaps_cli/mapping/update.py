@@ -18,7 +18,9 @@ prediction and every rule returns the measurement).
 
 Every rule is ``a * pred_n + b * meas`` with one pair of numbers per point
 (:func:`update_coefficients`, ``pred_n`` the unit prediction), so eq. (1)'s unit targets come
-in two passes over the rows (:func:`unit_update_targets`) rather than one per operation.
+in two passes over the rows (:func:`unit_update_targets`) rather than one per operation, and
+from row sums alone (:func:`unit_update_coefficients`): the mapper forms them as the
+decoder's frozen last layer sees them, never in D dimensions (:mod:`.gram`).
 """
 
 from __future__ import annotations
@@ -77,22 +79,36 @@ def update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None,
     return a[:, None] * F.normalize(pred, dim=-1, eps=1e-12) + b[:, None] * meas
 
 
-def unit_update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None,
-                        n_obs: torch.Tensor, meas_sq: torch.Tensor) -> torch.Tensor:
-    """``update_targets(...)`` scaled to unit rows (eq. (1)'s loss is a cosine), from the
-    row sums ``meas . pred``, ``|pred|^2`` and the given ``meas_sq`` = ``|meas|^2`` (N,):
-    the target's norm follows from ``|a pred_n + b meas|^2 = a^2 + b^2 |meas|^2 + 2 a b
-    meas . pred_n``, so the rows are read twice and written once."""
+def unit_update_coefficients(rule: str, dot: torch.Tensor | None, p_sq: torch.Tensor | None,
+                             meas_sq: torch.Tensor, n_obs: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ca, cb)`` (N,) each such that ``ca * pred + cb * meas`` is the update's target
+    scaled to unit length, from the row sums ``dot`` = ``meas . pred``, ``p_sq`` =
+    ``|pred|^2`` and ``meas_sq`` = ``|meas|^2`` (``dot`` and ``p_sq`` None: no prediction,
+    ``ca`` 0). The target's norm follows from ``|a pred_n + b meas|^2 = a^2 + b^2 |meas|^2 +
+    2 a b meas . pred_n``, so neither the target nor ``pred_n`` is formed."""
     _check(rule)
     m_norm = meas_sq.clamp_min(0.0).sqrt()
-    if rule == "none" or pred is None:
-        return meas / m_norm.clamp_min(1e-12)[:, None]
-    dot = torch.linalg.vecdot(meas, pred)
-    p_norm = torch.linalg.vector_norm(pred, dim=1)
+    if rule == "none" or dot is None or p_sq is None:
+        return torch.zeros_like(meas_sq), 1.0 / m_norm.clamp_min(1e-12)
+    p_norm = p_sq.clamp_min(0.0).sqrt()
     # cos as F.cosine_similarity has it (eps 1e-8 on each norm), pred_n as F.normalize
     cos = dot / (m_norm.clamp_min(1e-8) * p_norm.clamp_min(1e-8))
     a, b = update_coefficients(rule, cos, n_obs)
     a_pred = a / p_norm.clamp_min(1e-12)  # a * pred_n = a_pred * pred
     t_sq = (a_pred * p_norm) ** 2 + b * b * meas_sq + 2.0 * a_pred * b * dot
     inv = 1.0 / t_sq.clamp_min(0.0).sqrt().clamp_min(1e-12)
-    return torch.addcmul(meas * (b * inv)[:, None], pred, (a_pred * inv)[:, None])
+    return a_pred * inv, b * inv
+
+
+def unit_update_targets(rule: str, meas: torch.Tensor, pred: torch.Tensor | None,
+                        n_obs: torch.Tensor, meas_sq: torch.Tensor) -> torch.Tensor:
+    """``update_targets(...)`` scaled to unit rows (eq. (1)'s loss is a cosine), from the
+    row sums ``meas . pred``, ``|pred|^2`` and the given ``meas_sq`` = ``|meas|^2`` (N,)
+    (:func:`unit_update_coefficients`), so the rows are read twice and written once."""
+    if rule == "none" or pred is None:
+        _, cb = unit_update_coefficients(rule, None, None, meas_sq, n_obs)
+        return meas * cb[:, None]
+    ca, cb = unit_update_coefficients(rule, torch.linalg.vecdot(meas, pred),
+                                      torch.linalg.vecdot(pred, pred), meas_sq, n_obs)
+    return torch.addcmul(meas * cb[:, None], pred, ca[:, None])

@@ -63,22 +63,34 @@ class FullDecoder(nn.Module):
         return replay_cosines_and_grads(self, e, f, unit, dtype, f_index, grad_from,
                                         grad_scale, grads_into)
 
-    def frozen_cosine_sum(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
-                          ) -> torch.Tensor:
-        """``cosine_similarity(self(e, f), unit).sum()`` for unit rows ``unit`` with
-        gradients for ``e`` and ``f`` only: the decoder is frozen (eq. (1), where the map's
-        corner features and F vectors learn). Forward and backward written out
-        (:class:`_FrozenCosineSum`), the products in the weights' dtype (a bfloat16 copy of
-        the decoder computes in bfloat16), the cosines and their gradient in float32."""
-        return _FrozenCosineSum.apply(e, f, unit, self)
+    @property
+    def head(self) -> nn.Linear:
+        """The last layer (FC3): frozen in eq. (1), it runs in its Gram form
+        (:mod:`...gram`)."""
+        return self.fc3
 
-    def frozen_cosine_grads(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor
-                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(cosine_similarity(self(e, f), unit).sum(), its gradient for e, for f)`` with
-        the decoder frozen, computed in one pass and without autograd: what
-        :meth:`frozen_cosine_sum` computes, for a caller that carries the gradients on
-        itself (eq. (1)'s loop, :mod:`..frame`)."""
-        return frozen_cosines_and_grads(self, e, f, unit)
+    def frozen_body(self, e: torch.Tensor, f: torch.Tensor
+                    ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """The decoder up to its last layer with the weights constants (eq. (1)): ``z = s *
+        F`` (B, L) in the weights' dtype (a bfloat16 copy computes in bfloat16), and what
+        :meth:`frozen_body_grads` needs of the pass."""
+        w1, b1, w2, b2 = (t.detach() for t in (self.fc1.weight, self.fc1.bias,
+                                               self.fc2.weight, self.fc2.bias))
+        fc = f.detach().to(w1.dtype)
+        h = torch.addmm(b1, e.detach().to(w1.dtype), w1.t()).relu_()  # (B, H)
+        sv = torch.addmm(b2, h, w2.t())  # (B, L): s
+        return sv * fc, (h, sv, fc, e.dtype, f.dtype)
+
+    def frozen_body_grads(self, saved: tuple[torch.Tensor, ...], gz: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gradients for ``e`` and ``f`` (in their dtypes) of the pass
+        :meth:`frozen_body` saved, given ``gz`` = d/dz (B, L)."""
+        h, sv, fc, e_dtype, f_dtype = saved
+        w1, w2 = self.fc1.weight.detach(), self.fc2.weight.detach()
+        gzc = gz.to(w1.dtype)
+        gf = gzc * sv
+        gh = torch.ops.aten.threshold_backward(gzc.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
+        return (gh @ w1).to(e_dtype), gf.to(f_dtype)
 
 
 def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
@@ -211,39 +223,3 @@ class _CosineSumReplay(torch.autograd.Function):
         return (*(g * grad for g in ctx.grads),
                 None if de is None else de * grad, None if df is None else df * grad,
                 None, None, None, None, None)
-
-
-class _FrozenCosineSum(torch.autograd.Function):
-    """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * f_k), unit_k)`` and its gradient for ``e`` and
-    ``f`` (the weights are constants), computed together in one pass: a dozen operations
-    instead of the graph autograd records for the decoder and
-    :func:`torch.nn.functional.cosine_similarity`."""
-
-    @staticmethod
-    def forward(ctx, e, f, unit, decoder):  # type: ignore[override]
-        total, ge, gf = frozen_cosines_and_grads(decoder, e, f, unit)
-        ctx.grads = (ge, gf)
-        return total
-
-    @staticmethod
-    def backward(ctx, grad):  # type: ignore[override]
-        ge, gf = ctx.grads
-        return ge * grad, gf * grad, None, None
-
-
-def frozen_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
-                             unit: torch.Tensor
-                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``sum_k cos(decoder(e_k, f_k), unit_k)`` and its gradients for ``e`` and ``f`` (in
-    their dtypes), the weights constants: the products in the weights' dtype, the cosines
-    and their gradient in float32 (:func:`_block_cosines`)."""
-    w1, b1, w2, b2, w3, b3 = (t.detach() for t in (
-        decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
-        decoder.fc3.weight, decoder.fc3.bias))
-    dtype = w1.dtype
-    ec, fc = e.detach().to(dtype), f.detach().to(dtype)
-    h, sv, _, cos, gp = _block_cosines(w1, b1, w2, b2, w3, b3, ec, fc, unit, keep_s=True)
-    gzs = gp.to(dtype) @ w3  # d/d(s * F)
-    gf = gzs * sv
-    gh = torch.ops.aten.threshold_backward(gzs.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
-    return cos.sum(), (gh @ w1).to(e.dtype), gf.to(f.dtype)

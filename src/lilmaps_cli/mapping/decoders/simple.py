@@ -10,7 +10,6 @@ import torch
 from torch import nn
 
 from ...config import DecoderConfig
-from .common import cosines_and_grad
 
 
 class SimpleDecoder(nn.Module):
@@ -25,19 +24,29 @@ class SimpleDecoder(nn.Module):
     def forward(self, e: torch.Tensor, f: torch.Tensor | None = None) -> torch.Tensor:
         return self.fc2(torch.relu(self.fc1(e)))
 
-    def frozen_cosine_grads(self, e: torch.Tensor, f: torch.Tensor | None, unit: torch.Tensor
-                            ) -> tuple[torch.Tensor, torch.Tensor, None]:
-        """``(cosine_similarity(self(e), unit).sum(), its gradient for e, None)`` with the
-        decoder frozen, in one pass and without autograd (eq. (1)'s loop, :mod:`..frame`,
-        carries the gradients itself): the products in the weights' dtype (a bfloat16 copy
-        computes in bfloat16), the cosines and their gradient in float32."""
-        w1, b1, w2, b2 = (t.detach() for t in (self.fc1.weight, self.fc1.bias,
-                                               self.fc2.weight, self.fc2.bias))
-        ec = e.detach().to(w1.dtype)
-        h = torch.addmm(b1, ec, w1.t()).relu_()
-        cos, gp = cosines_and_grad(torch.addmm(b2, h, w2.t()), unit)
-        gh = torch.ops.aten.threshold_backward(gp.to(w1.dtype) @ w2, h, 0)
-        return cos.sum(), (gh @ w1).to(e.dtype), None
+    @property
+    def head(self) -> nn.Linear:
+        """The last layer (FC2): frozen in eq. (1), it runs in its Gram form
+        (:mod:`...gram`)."""
+        return self.fc2
+
+    def frozen_body(self, e: torch.Tensor, f: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.dtype]]:
+        """The MLP up to its last layer with the weights constants (eq. (1)): ``z =
+        relu(FC1(e))`` (B, H) in the weights' dtype (a bfloat16 copy computes in bfloat16),
+        and what :meth:`frozen_body_grads` needs of the pass."""
+        w1, b1 = self.fc1.weight.detach(), self.fc1.bias.detach()
+        h = torch.addmm(b1, e.detach().to(w1.dtype), w1.t()).relu_()
+        return h, (h, e.dtype)
+
+    def frozen_body_grads(self, saved: tuple[torch.Tensor, torch.dtype], gz: torch.Tensor
+                          ) -> tuple[torch.Tensor, None]:
+        """The gradient for ``e`` (in its dtype) of the pass :meth:`frozen_body` saved,
+        given ``gz`` = d/dz (B, H); no F."""
+        h, e_dtype = saved
+        w1 = self.fc1.weight.detach()
+        gh = torch.ops.aten.threshold_backward(gz.to(w1.dtype), h, 0)
+        return (gh @ w1).to(e_dtype), None
 
 
 def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> SimpleDecoder:
