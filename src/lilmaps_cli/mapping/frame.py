@@ -6,7 +6,7 @@ the whole per-frame sequence and its determinism)."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
 from typing import TYPE_CHECKING
@@ -199,6 +199,19 @@ def _target_blocks(n_obs: torch.Tensor, predicts: bool
             for s in range(0, len(rows), _TARGET_CHUNK)]
 
 
+def _target_block_inputs(palette_sq: torch.Tensor, pal_idx: torch.Tensor, n_obs: torch.Tensor,
+                         predict: Callable[[torch.Tensor], torch.Tensor] | None
+                         ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                             torch.Tensor, torch.Tensor]]:
+    """Per block of :func:`_target_blocks`: ``(rows, palette entries of the rows, the
+    prediction at the rows or None, their observation numbers, the entries' |meas|^2)``,
+    what :func:`unit_targets` and :func:`projected_targets` form a block's targets from."""
+    for r, ask in _target_blocks(n_obs, predict is not None):
+        idx = pal_idx.index_select(0, r)
+        pred = predict(r) if ask and predict is not None else None
+        yield r, idx, pred, n_obs.index_select(0, r), palette_sq.index_select(0, idx)
+
+
 def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
                  n_obs: torch.Tensor, predict: Callable[[torch.Tensor], torch.Tensor] | None,
                  out: torch.Tensor) -> torch.Tensor:
@@ -215,11 +228,8 @@ def unit_targets(rule: str, palette: torch.Tensor, pal_idx: torch.Tensor,
     (rule ``none``, or no point observed before). Constant during the frame's
     iterations, so computed once."""
     palette_sq = torch.linalg.vecdot(palette, palette)  # |meas|^2 once per palette entry
-    for r, ask in _target_blocks(n_obs, predict is not None):
-        idx = pal_idx.index_select(0, r)
-        pred = predict(r) if ask and predict is not None else None
-        out[r] = unit_update_targets(rule, palette.index_select(0, idx), pred,
-                                     n_obs.index_select(0, r), palette_sq.index_select(0, idx))
+    for r, idx, pred, n_r, sq_r in _target_block_inputs(palette_sq, pal_idx, n_obs, predict):
+        out[r] = unit_update_targets(rule, palette.index_select(0, idx), pred, n_r, sq_r)
     return out
 
 
@@ -235,12 +245,9 @@ def projected_targets(rule: str, head: FrozenHead, palette: torch.Tensor,
     the palette is projected once (its entries the sample uses: pass those)."""
     meas_v, meas_c = head.project(palette)
     palette_sq = torch.linalg.vecdot(palette, palette)
-    for r, ask in _target_blocks(n_obs, predict is not None):
-        idx = pal_idx.index_select(0, r)
-        z = predict(r) if ask and predict is not None else None
+    for r, idx, z, n_r, sq_r in _target_block_inputs(palette_sq, pal_idx, n_obs, predict):
         out_v[r], out_c[r] = projected_update_targets(
-            rule, head, meas_v.index_select(0, idx), meas_c.index_select(0, idx),
-            palette_sq.index_select(0, idx), n_obs.index_select(0, r), z)
+            rule, head, meas_v.index_select(0, idx), meas_c.index_select(0, idx), sq_r, n_r, z)
     return out_v, out_c
 
 
