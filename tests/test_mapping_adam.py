@@ -44,6 +44,39 @@ def test_fused_adam_equals_torch_optims_fused_adam_bit_for_bit() -> None:
         assert not torch.equal(o, s)  # it moved
 
 
+def test_fused_adam_sees_every_change_of_a_parameters_gradient() -> None:
+    """A loop that writes its gradients into the same buffers every step (Algorithm 1's)
+    has FusedAdam reuse its kernel lists; a gradient replaced by a new tensor, set to None
+    (not stepped) or given back, and a group's new lr, are each seen at the next step:
+    torch.optim's fused Adam bit for bit throughout."""
+    def run(opt_cls):  # type: ignore[no-untyped-def]
+        a, b, c = _params(3)
+        opt = opt_cls([{"params": [a, b], "lr": 3e-2}, {"params": [c], "lr": 1e-3}])
+        buffers = [torch.zeros_like(p) for p in (a, b, c)]
+        for p, buf in zip((a, b, c), buffers, strict=True):
+            p.grad = buf
+        g = torch.Generator().manual_seed(1)
+        for i in range(8):
+            for buf in buffers:
+                buf.copy_(torch.randn(buf.shape, generator=g))
+            if i == 3:
+                b.grad = torch.randn(b.shape, generator=g)  # a new tensor from now on
+            if i == 4:
+                opt.param_groups[1]["lr"] = 5e-3
+            if i == 5:
+                c.grad = None
+            if i == 6:
+                c.grad = buffers[2]
+            opt.step()
+        return [a.detach(), b.detach(), c.detach()]
+
+    ours = run(lambda groups: FusedAdam(groups, lr=1e-2))
+    ref = run(lambda groups: torch.optim.Adam(groups, lr=1e-2, fused=True))
+    for o, r, s in zip(ours, ref, _params(3), strict=True):
+        assert torch.equal(o, r)
+        assert not torch.equal(o, s)
+
+
 def test_the_fused_update_is_adam() -> None:
     """One parameter, three steps, against Adam written out (Kingma & Ba, with PyTorch's
     bias correction and eps outside the square root)."""

@@ -382,6 +382,35 @@ def test_replay_grads_into_buffers_are_the_returned_grads(rows, dtype):
         assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("rows, dtype", [(300, torch.float32), (700, torch.float32),
+                                         (700, torch.bfloat16)])
+def test_a_bound_replay_pass_follows_its_arrays_updated_in_place(rows, dtype):
+    """Algorithm 1 binds one replay pass to its arrays once and updates them in place
+    between runs (Adam steps the weights, the encodings and F): every run equals a fresh
+    replay of the current values bit for bit (one block and several; float32 products,
+    and bfloat16 ones, whose cast of the weights it makes again at each run)."""
+    dec, e, table, f_index, unit = _full_decoder_and_rows(8, rows=rows, dtype=torch.float32)
+    scale, grad_from = torch.tensor(-1.0 / rows), rows // 2
+    ec, tc = e.to(dtype), table.to(dtype)
+    grads = [torch.full_like(p, float("nan")) for p in dec.parameters()]
+    de, df = torch.full((rows - grad_from, e.shape[1]), float("nan")), torch.empty_like(table)
+    replay = dec.replay_pass(ec, tc, unit, f_index, grad_from, dtype, scale, grads, de, df,
+                             f_index[grad_from:])
+    for _ in range(3):
+        replay.run()
+        total, ref_grads, ref_de, ref_df = dec.replay_cosine_grads(ec, tc, unit, dtype,
+                                                                   f_index, grad_from, scale)
+        assert torch.equal(replay.total(), total)
+        for a, b in zip([*grads, de, df], [*ref_grads, ref_de[grad_from:], ref_df],
+                        strict=True):
+            assert torch.equal(a, b)
+        with torch.no_grad():  # the next iteration's values, written in place
+            for p in dec.parameters():
+                p.mul_(0.9).add_(0.01)
+            ec.mul_(1.1)
+            tc.add_(0.05)
+
+
 def test_a_step_leaves_the_decoder_owning_its_weights(matterport_clip):
     """Algorithm 1 steps the weights as views of one flat buffer; after the step each
     weight holds its own storage again (a copy or a save of the decoder holds no other

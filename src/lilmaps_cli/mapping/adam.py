@@ -53,6 +53,8 @@ class FusedAdam:
     def __init__(self, params: Sequence[torch.Tensor] | Sequence[dict[str, Any]], lr: float):
         self.param_groups = _groups(params, lr)
         self.state: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
+        self._plan: list[list[list[list[torch.Tensor]]]] | None = None  # see step()
+        self._plan_grads: list[torch.Tensor | None] = []
 
     def _state(self, p: torch.Tensor) -> dict[str, torch.Tensor]:
         st = self.state.get(p)
@@ -63,10 +65,11 @@ class FusedAdam:
             self.state[p] = st
         return st
 
-    @torch.no_grad()
-    def step(self) -> None:
+    def _batches(self) -> list[list[list[list[torch.Tensor]]]]:
+        """Per group, the kernel's tensor lists: one set per (device, dtype), as
+        torch.optim groups them, of the parameters that have a gradient."""
+        out = []
         for group in self.param_groups:
-            # one kernel call per (device, dtype), as torch.optim groups them
             batches: dict[tuple[torch.device, torch.dtype], list[list[torch.Tensor]]] = {}
             for p in group["params"]:
                 if p.grad is None:
@@ -76,9 +79,23 @@ class FusedAdam:
                 for dst, t in zip(lists, (p, p.grad, st["exp_avg"], st["exp_avg_sq"],
                                           st["step"]), strict=True):
                     dst.append(t)
-            for ps, grads, m, v, steps in batches.values():
+            out.append(list(batches.values()))
+        return out
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step of every parameter with a gradient. The kernel's lists are built
+        once and reused while every parameter keeps the same gradient tensor (a loop that
+        writes its gradients into the same buffers every iteration: Algorithm 1's, eq.
+        (1)'s), rebuilt when one changes (a new tensor, or None after ``zero_grad``)."""
+        grads = [p.grad for group in self.param_groups for p in group["params"]]
+        if self._plan is None or len(grads) != len(self._plan_grads) or any(
+                g is not h for g, h in zip(grads, self._plan_grads, strict=True)):
+            self._plan, self._plan_grads = self._batches(), grads
+        for group, batches in zip(self.param_groups, self._plan, strict=True):
+            for ps, gs, m, v, steps in batches:
                 torch._foreach_add_(steps, 1)
-                torch._fused_adam_(ps, grads, m, v, [], steps, amsgrad=False, lr=group["lr"],
+                torch._fused_adam_(ps, gs, m, v, [], steps, amsgrad=False, lr=group["lr"],
                                    beta1=BETAS[0], beta2=BETAS[1], weight_decay=0.0, eps=EPS,
                                    maximize=False, grad_scale=None, found_inf=None)
 

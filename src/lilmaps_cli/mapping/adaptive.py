@@ -213,11 +213,11 @@ def f_regulariser(old_unit: torch.Tensor, fvec: torch.Tensor, perm: torch.Tensor
     n = old_unit.shape[0] + 1
     order = perm.tolist()
     j_star, partner = order.index(n - 1), order[n - 1]  # perm[j*] = J; perm[J]
-    norm = torch.linalg.vector_norm(fvec).clamp_min(1e-8)
+    norm = torch.linalg.vector_norm(fvec).clamp_min_(1e-8)
     u_new = fvec / norm
     pair = torch.stack([u_new if j == n - 1 else old_unit[j] for j in (j_star, partner)])
-    cos_pair = torch.linalg.vecdot(pair, u_new.expand_as(pair))  # cos_j*, cos_J
-    grad = ((pair - cos_pair[:, None] * u_new).sum(0)) * (-1.0 / n) / norm
+    cos_pair = torch.linalg.vecdot(pair, u_new)  # cos_j*, cos_J
+    grad = pair.sub_(cos_pair[:, None] * u_new).sum(0).mul_(-1.0 / n).div_(norm)
     loss = None
     if value:
         u = torch.cat([old_unit, u_new[None]])
@@ -237,59 +237,80 @@ def _replay_rows(decoder: torch.nn.Module, enc: torch.Tensor, f_rows: torch.Tens
 
 
 def _fused_iterations(decoder: Any, lr: float, encodings: torch.Tensor,
-                      fvec: torch.Tensor, enc_old: torch.Tensor, f_table: torch.Tensor,
-                      old_f: torch.Tensor, unit: torch.Tensor, f_index: torch.Tensor,
-                      dtype: torch.dtype, iters: int, generator: torch.Generator
+                      fvec: torch.Tensor, old_enc: torch.Tensor, old_f: torch.Tensor,
+                      unit: torch.Tensor, f_index: torch.Tensor, dtype: torch.dtype,
+                      iters: int, generator: torch.Generator
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """Algorithm 1's iterations with a decoder that computes its replay's gradients itself
-    (the full decoder's ``replay_cosine_grads``): every known and new feature in one batch
-    (``enc_old`` and ``f_table``, in ``dtype``, are the replayed constants), ``loss_F``'s
+    (the full decoder's ``replay_pass``): every known and new feature in one batch (the old
+    encodings ``old_enc`` and F vectors ``old_f`` replayed constants), ``loss_F``'s
     gradient written out (:func:`f_regulariser`), every gradient put into the parameters'
-    ``.grad`` (the same buffers every iteration), then Adam's step. No autograd graph is
-    recorded. The values are those of autograd's backward of ``loss + loss_F`` to
-    rounding: the loss's scale ``-1 / K`` multiplies each row's first gradient inside the
-    replay instead of the weights' gradients after it, and the encodings' and F's
-    gradients are rounded to ``dtype`` as autograd's were (it carried them back through
-    the cast of the inputs). The same random draws: one permutation of the F vectors per
-    iteration. Returns the last iteration's ``(loss, loss_F)``.
+    ``.grad``, then Adam's step. No autograd graph is recorded. The values are those of
+    autograd's backward of ``loss + loss_F`` to rounding: the loss's scale ``-1 / K``
+    multiplies each row's first gradient inside the replay instead of the weights'
+    gradients after it, and the encodings' and F's gradients are rounded to ``dtype`` as
+    autograd's were (it carried them back through the cast of the inputs). The same random
+    draws: one permutation of the F vectors per iteration. Returns the last iteration's
+    ``(loss, loss_F)``.
 
-    During the iterations the parameters (the encodings, F and the decoder's weights) are
-    views of one flat buffer and their gradients views of another, which the replay
-    computes into: Adam (rate ``lr``) steps them in one kernel call, not one per tensor
-    (Adam is elementwise: the same values; a quarter of its time at the step's sizes)."""
-    k_all = unit.shape[0]
-    params = [encodings, fvec, *decoder.parameters()]
-    flat = torch.cat([p.detach().reshape(-1) for p in params])
-    flat.grad = torch.zeros_like(flat)
-    offsets = np.cumsum([0, *(p.numel() for p in params)]).tolist()
-    for p, lo, hi in zip(params, offsets[:-1], offsets[1:], strict=True):
-        p.data = flat[lo:hi].view_as(p)
-        p.grad = flat.grad[lo:hi].view_as(p)
-    optimizer = make_adam([flat], lr)
-    w_grads = [p.grad for p in params[2:]]
+    During the iterations every array lives in place, so an iteration allocates and copies
+    nothing of its own: the encodings, old then new, are one (K, m) array, and the F
+    vectors, old then new, followed by the decoder's weights, one flat buffer; the
+    parameters (the new encodings, F and the weights) are views of these, their gradients
+    views of two more buffers, which the replay pass (bound once to them all) computes
+    into. Adam (rate ``lr``) steps the two learning tails in one kernel call (Adam is
+    elementwise: the same values as per tensor)."""
+    k_old, k_all, j_old, f_size = len(old_enc), unit.shape[0], len(old_f), fvec.shape[1]
+    weights = list(decoder.parameters())
+    enc_all = torch.cat([old_enc, encodings.detach()])
+    flat = torch.cat([old_f.reshape(-1), fvec.detach().reshape(-1),
+                      *(w.detach().reshape(-1) for w in weights)])
+    enc_grad, flat_grad = torch.zeros_like(enc_all), torch.zeros_like(flat)
+    encodings.data, encodings.grad = enc_all[k_old:], enc_grad[k_old:]
+    offsets = np.cumsum([j_old * f_size, f_size, *(w.numel() for w in weights)]).tolist()
+    for p, lo, hi in zip([fvec, *weights], offsets[:-1], offsets[1:], strict=True):
+        p.data, p.grad = flat[lo:hi].view_as(p), flat_grad[lo:hi].view_as(p)
+    learning = [enc_all.view(-1)[k_old * enc_all.shape[1]:], flat[j_old * f_size:]]
+    for p, g in zip(learning, [enc_grad.view(-1)[k_old * enc_all.shape[1]:],
+                               flat_grad[j_old * f_size:]], strict=True):
+        p.grad = g
+    optimizer = make_adam(learning, lr)
+    f_all = flat[:(j_old + 1) * f_size].view(j_old + 1, f_size)
+    # the replay's inputs: the arrays themselves, or (bfloat16 products) their casts,
+    # whose learning rows are refreshed every iteration; then the gradients are rounded
+    rounds = dtype != enc_all.dtype
+    e_in, f_in = (enc_all.to(dtype), f_all.to(dtype)) if rounds else (enc_all, f_all)
+    de = torch.empty_like(encodings) if rounds else encodings.grad
+    df = torch.empty_like(fvec) if rounds else fvec.grad
     scale = -(torch.ones((), device=unit.device) / k_all)  # d loss / d cosine sum
+    replay = decoder.replay_pass(e_in, f_in, unit, f_index, k_old, dtype, scale,
+                                 [w.grad for w in weights], de, df,
+                                 torch.zeros(k_all - k_old, dtype=torch.int64,
+                                             device=unit.device))  # all use the new F
     old_unit = old_f / torch.linalg.vector_norm(old_f, dim=1, keepdim=True).clamp_min(1e-8)
-    k_old, j_old = enc_old.shape[0], f_table.shape[0]
-    loss_v = loss_f_v = torch.zeros(())
+    f_new = fvec.detach()[0]
+    loss_f_v = torch.zeros(())
     try:
         # inference mode: no autograd bookkeeping (version counters, view tracking) on the
         # hundreds of small operations an iteration runs; the same arithmetic
         with torch.inference_mode():
             for it in range(iters):
-                e_all = torch.cat([enc_old, encodings.to(dtype)])
-                f_all = torch.cat([f_table, fvec.to(dtype)])
-                total, _, de, df = decoder.replay_cosine_grads(e_all, f_all, unit, dtype,
-                                                               f_index, k_old, scale, w_grads)
-                encodings.grad.copy_(de[k_old:].to(dtype))
+                if rounds:
+                    e_in[k_old:].copy_(encodings)
+                    f_in[j_old:].copy_(fvec)
+                replay.run()
+                if rounds:
+                    encodings.grad.copy_(de.to(dtype))
+                    fvec.grad.copy_(df.to(dtype))
                 perm = torch.randperm(j_old + 1, generator=generator)
-                value, g_f = f_regulariser(old_unit, fvec[0], perm, value=it == iters - 1)
+                value, g_f = f_regulariser(old_unit, f_new, perm, value=it == iters - 1)
                 if value is not None:
                     loss_f_v = value
-                fvec.grad.copy_(df[j_old:].to(dtype)).add_(g_f)
-                loss_v = -total / k_all
+                fvec.grad.add_(g_f)
                 optimizer.step()
+            loss_v = -replay.total() / k_all
     finally:
-        for p in params:  # each its own storage again
+        for p in [encodings, fvec, *weights]:  # each its own storage again
             p.data = p.data.clone()
             p.grad = None
     return loss_v, loss_f_v
@@ -353,19 +374,16 @@ def optimize(decoder: torch.nn.Module, memory: AdaptiveMemory, in_features: np.n
     dtype = torch.bfloat16 if bf16 else torch.float32
     # a decoder may compute the cosines itself, forward and backward written out: then the
     # old and the new features go through it as ONE batch (the old rows constants)
-    fused = getattr(decoder, "replay_cosine_grads", None) if uses_f else None
+    fused = getattr(decoder, "replay_pass", None) if uses_f else None
     unit_old, unit_new = unit[:k_old], unit[k_old:]
-    f_old_rows = enc_old_c = f_table = None
-    if fused is not None:
-        enc_old_c = old_enc.to(dtype)
-        f_table = memory.fvectors.detach().to(dtype)
-    elif uses_f and k_old:
+    f_old_rows = None
+    if fused is None and uses_f and k_old:
         f_old_rows = memory.fvectors.detach().index_select(0, memory.f_index).to(dtype)
     loss_v = loss_f_v = torch.zeros(())
     if fused is not None:  # the full decoder (uses_f): gradients computed, not recorded
-        loss_v, loss_f_v = _fused_iterations(decoder, lr, encodings, fvec, enc_old_c,
-                                             f_table, memory.fvectors.detach(), unit, f_index,
-                                             dtype, iters, generator)
+        loss_v, loss_f_v = _fused_iterations(decoder, lr, encodings, fvec, old_enc,
+                                             memory.fvectors.detach(), unit, f_index, dtype,
+                                             iters, generator)
     else:
         optimizer = make_adam(params + dec_params, lr)
         for _ in range(iters):

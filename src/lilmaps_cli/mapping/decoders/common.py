@@ -10,6 +10,7 @@ Kaiming-uniform bounds) so that a seeded run is reproducible."""
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -76,13 +77,45 @@ def decoder_nbytes(dec: nn.Module) -> int:
     return sum(p.numel() * p.element_size() for p in dec.parameters())
 
 
-def cosines_and_grad(p: torch.Tensor, unit: torch.Tensor
+class CosineBuffers(NamedTuple):
+    """Where :func:`cosines_and_grad` writes, for a caller that runs it on rows of one
+    shape many times (Algorithm 1's iterations): ``(B,)`` norms, cosines and two scale
+    factors, ``(B, D)`` the targets' scaled rows and the gradient, all in the sums' dtype."""
+
+    norm: torch.Tensor
+    cos: torch.Tensor
+    inv: torch.Tensor
+    scale: torch.Tensor
+    unit_scaled: torch.Tensor
+    grad: torch.Tensor
+
+    @classmethod
+    def empty(cls, rows: int, dim: int, dtype: torch.dtype, device: torch.device | str,
+              cos: torch.Tensor | None = None) -> CosineBuffers:
+        """Buffers for ``rows`` rows of ``dim`` values; ``cos`` (rows,) when the cosines
+        go into a caller's array."""
+        def vec() -> torch.Tensor:
+            return torch.empty(rows, dtype=dtype, device=device)
+
+        def mat() -> torch.Tensor:
+            return torch.empty((rows, dim), dtype=dtype, device=device)
+        return cls(vec(), vec() if cos is None else cos, vec(), vec(), mat(), mat())
+
+
+def cosines_and_grad(p: torch.Tensor, unit: torch.Tensor, out: CosineBuffers | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """``cos(p_k, unit_k)`` for decoder outputs ``p`` (B, D) and unit rows ``unit``, and
     ``d cos / d p = (unit - cos * p / |p|) / |p|``, both in float32 (or ``unit``'s wider
-    dtype); ``|p|`` is clamped at 1e-8 as ``F.cosine_similarity`` does."""
-    p = p.to(torch.promote_types(unit.dtype, torch.float32))
-    norm = torch.linalg.vector_norm(p, dim=1).clamp_min_(1e-8)
-    cos = torch.linalg.vecdot(p, unit) / norm
-    a = 1.0 / norm
-    return cos, torch.addcmul(unit * a[:, None], p, (-a * cos / norm)[:, None])
+    dtype); ``|p|`` is clamped at 1e-8 as ``F.cosine_similarity`` does. ``out``: computed
+    into these buffers (the same operations, so the same values, without allocating)."""
+    f32 = torch.promote_types(unit.dtype, torch.float32)
+    p = p.to(f32)
+    if out is None:
+        out = CosineBuffers.empty(p.shape[0], p.shape[1], f32, p.device)
+    norm = torch.linalg.vector_norm(p, dim=1, out=out.norm).clamp_min_(1e-8)
+    cos = torch.linalg.vecdot(p, unit, out=out.cos).div_(norm)
+    inv = torch.reciprocal(norm, out=out.inv)  # 1 / |p|
+    scale = torch.neg(inv, out=out.scale).mul_(cos).div_(norm)  # -cos / |p|^2
+    grad = torch.addcmul(torch.mul(unit, inv[:, None], out=out.unit_scaled), p, scale[:, None],
+                         out=out.grad)
+    return cos, grad

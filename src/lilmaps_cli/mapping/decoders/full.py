@@ -8,12 +8,13 @@ maps ``s * F`` to the language feature (D)::
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from ...config import DecoderConfig
-from .common import cosines_and_grad
+from .common import CosineBuffers, cosines_and_grad
 
 
 class FullDecoder(nn.Module):
@@ -63,6 +64,17 @@ class FullDecoder(nn.Module):
         return replay_cosines_and_grads(self, e, f, unit, dtype, f_index, grad_from,
                                         grad_scale, grads_into)
 
+    def replay_pass(self, e: torch.Tensor, f: torch.Tensor, unit: torch.Tensor,
+                    f_index: torch.Tensor | None, grad_from: int, dtype: torch.dtype,
+                    grad_scale: torch.Tensor | None, grads: Sequence[torch.Tensor],
+                    de: torch.Tensor | None, df: torch.Tensor | None,
+                    df_index: torch.Tensor | None) -> ReplayPass:
+        """What :meth:`replay_cosine_grads` computes, bound to its inputs and outputs for a
+        caller that runs it many times on arrays it updates in place (Algorithm 1's
+        iterations): a :class:`ReplayPass`."""
+        return ReplayPass(self, e, f, unit, f_index, grad_from, dtype, grad_scale, grads,
+                          de, df, df_index)
+
     @property
     def head(self) -> nn.Linear:
         """The last layer (FC3): frozen in eq. (1), it runs in its Gram form
@@ -100,18 +112,178 @@ def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
 #: rows per block of the replay: the block's (rows, L) arrays stay in the CPU's L2 cache
 REPLAY_BLOCK = 512
 
+_threshold_backward_into = torch.ops.aten.threshold_backward.grad_input
 
-def _block_cosines(w1, b1, w2, b2, w3, b3, e, f, unit, keep_s):  # type: ignore[no-untyped-def]
-    """One block of rows through the decoder (weights and inputs in the products' dtype):
-    ``h = relu(FC1(e))``, ``s = FC2(h)``, ``z = s * f``, the cosines of ``FC3(z)`` with
-    the unit rows ``unit`` and their gradient ``d cos / d FC3(z)``, both in float32 (or
-    ``unit``'s wider dtype). ``s`` is returned only with ``keep_s`` (else ``z`` is computed
-    in its place)."""
-    h = torch.addmm(b1, e, w1.t()).relu_()  # (B, H)
-    sv = torch.addmm(b2, h, w2.t())  # (B, L): s
-    z = sv * f if keep_s else sv.mul_(f)  # s * F
-    cos, gp = cosines_and_grad(torch.addmm(b3, z, w3.t()), unit)
-    return h, (sv if keep_s else None), z, cos, gp
+
+class _LearningRows(NamedTuple):
+    """A block's learning rows (Algorithm 1's new features): views of the block's working
+    arrays from its first learning row on, and of the outputs their gradients go to."""
+
+    gz: torch.Tensor  # d/d(s * F)
+    sv: torch.Tensor  # s
+    gh: torch.Tensor  # d/d(FC1 output)
+    gf: torch.Tensor  # d/dF, before it is summed into its F's row
+    df_index: torch.Tensor  # the rows of df their F gradients go to
+    de: torch.Tensor  # d/de
+
+
+class _Block(NamedTuple):
+    """One block of a :class:`ReplayPass`'s rows: views of its inputs, outputs and working
+    arrays, taken once. ``learn`` (the block's learning rows' views) is None when none of
+    its rows learns."""
+
+    first: bool
+    e: torch.Tensor
+    unit: torch.Tensor
+    f: torch.Tensor | None  # the F rows themselves (no f_index), else gathered into fb
+    f_index: torch.Tensor | None
+    fb: torch.Tensor
+    h: torch.Tensor
+    sv: torch.Tensor
+    z: torch.Tensor
+    pred: torch.Tensor
+    cosine: CosineBuffers
+    gz: torch.Tensor
+    gh_in: torch.Tensor
+    gh: torch.Tensor
+    learn: _LearningRows | None
+
+
+class ReplayPass:
+    """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, forward and
+    backward written out, for inputs and outputs bound once: Algorithm 1 runs it every
+    iteration on the same arrays (updated in place between runs), so every view, working
+    array and cast copy is made once, not per iteration.
+
+    The rows go one block of :data:`REPLAY_BLOCK` at a time (each block's arrays stay in
+    cache). The products run in ``dtype`` (``e`` and ``f`` given in it); the decoder's
+    weights are read through views of their storage taken here (update them in place),
+    cast to ``dtype`` at each :meth:`run` where it is not theirs. The cosines and their
+    first gradient are in the sums' dtype (float32, or ``unit``'s wider dtype), and so are
+    the gradients, which accumulate over the blocks: the weights' into ``grads`` (six
+    tensors shaped like the weights; overwritten), the learning rows' (``grad_from`` on)
+    encoding gradients into ``de`` (one row each; overwritten) and their F gradients added
+    into the rows ``df_index`` of ``df`` (zeroed first). With ``grad_scale`` (a scalar
+    tensor) the gradients are those of ``grad_scale * total``, the scale applied to each
+    row's first gradient; :meth:`total` stays the plain sum. ``f_index``: row ``k`` uses
+    ``f[f_index[k]]`` (gathered block by block: the few distinct F vectors stay in cache),
+    else ``f`` holds one row per row."""
+
+    def __init__(self, decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
+                 unit: torch.Tensor, f_index: torch.Tensor | None, grad_from: int,
+                 dtype: torch.dtype, grad_scale: torch.Tensor | None,
+                 grads: Sequence[torch.Tensor], de: torch.Tensor | None = None,
+                 df: torch.Tensor | None = None, df_index: torch.Tensor | None = None
+                 ) -> None:
+        rows, dev = e.shape[0], e.device
+        self.sums_dtype = torch.promote_types(unit.dtype, torch.float32)
+        own = [w.detach() for w in (decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight,
+                                    decoder.fc2.bias, decoder.fc3.weight, decoder.fc3.bias)]
+        self._casts = [(torch.empty_like(w, dtype=dtype), w) for w in own
+                       if w.dtype != dtype]
+        casts = iter(c for c, _ in self._casts)
+        self._w = [w if w.dtype == dtype else next(casts) for w in own]
+        self._wt = [w.t() for w in self._w[::2]]  # FC1, FC2, FC3 transposed
+        self._f, self._scale, self._grads, self._df = f, grad_scale, list(grads), df
+        self._product_dtype = dtype
+        size = min(rows, REPLAY_BLOCK)
+        hidden, f_size, out_dim = (decoder.fc1.out_features, decoder.f_size,
+                                   decoder.out_dim)
+
+        def work(cols: int, dt: torch.dtype = dtype) -> torch.Tensor:
+            return torch.empty((size, cols), dtype=dt, device=dev)
+        fb, h, sv, z, pred = (work(f_size), work(hidden), work(f_size), work(f_size),
+                              work(out_dim))
+        gz, gh_in, gh, gf = work(f_size), work(hidden), work(hidden), work(f_size,
+                                                                           self.sums_dtype)
+        self._cos = torch.empty(rows, dtype=self.sums_dtype, device=dev)
+        cos_work = CosineBuffers.empty(size, out_dim, self.sums_dtype, dev)
+        self._blocks = []
+        for s in range(0, rows, REPLAY_BLOCK):
+            n = min(REPLAY_BLOCK, rows - s)
+            g0 = max(grad_from - s, 0)  # first row of the block that learns
+            learn = None
+            if g0 < n:
+                r0, r1 = s + g0 - grad_from, s + n - grad_from  # into de, df_index
+                learn = _LearningRows(gz[g0:n], sv[g0:n], gh[g0:n], gf[g0:n],
+                                      df_index[r0:r1], de[r0:r1])
+            self._blocks.append(_Block(
+                s == 0, e[s:s + n], unit[s:s + n], f[s:s + n] if f_index is None else None,
+                None if f_index is None else f_index[s:s + n], fb[:n], h[:n], sv[:n],
+                z[:n], pred[:n],
+                CosineBuffers(*(b[:n] for b in cos_work._replace(cos=self._cos[s:s + n]))),
+                gz[:n], gh_in[:n], gh[:n], learn))
+
+    def _mm(self, i: int, first: bool, a: torch.Tensor, b: torch.Tensor) -> None:
+        """The weights' gradient ``i`` = (the first block) or += (a later one) ``a @ b``."""
+        g = self._grads[i]
+        if not first:
+            g += a @ b
+        elif a.dtype == g.dtype:
+            torch.mm(a, b, out=g)
+        else:
+            g.copy_(a @ b)
+
+    def _sum(self, i: int, first: bool, x: torch.Tensor) -> None:
+        """The weights' gradient ``i`` = (first block) or += (a later one) ``x.sum(0)``."""
+        g = self._grads[i]
+        if first:
+            torch.sum(x, 0, dtype=g.dtype, out=g)
+        else:
+            g += x.sum(0, dtype=g.dtype)
+
+    def run(self) -> None:
+        """One forward and backward pass over every row, into the bound outputs."""
+        for cast, w in self._casts:
+            cast.copy_(w)
+        w1, b1, w2, b2, w3, b3 = self._w
+        w1t, w2t, w3t = self._wt
+        if not self._blocks:  # no rows: no gradient
+            for g in self._grads:
+                g.zero_()
+        if self._df is not None:
+            self._df.zero_()
+        dtype = self._product_dtype
+        for blk in self._blocks:
+            fb = blk.f if blk.f_index is None else torch.index_select(self._f, 0, blk.f_index,
+                                                                      out=blk.fb)
+            h = torch.addmm(b1, blk.e, w1t, out=blk.h).relu_()  # (B, H)
+            sv = torch.addmm(b2, h, w2t, out=blk.sv)  # (B, L): s
+            z = torch.mul(sv, fb, out=blk.z)  # s * F
+            _, gp = cosines_and_grad(torch.addmm(b3, z, w3t, out=blk.pred), blk.unit,
+                                     blk.cosine)  # d cos / d FC3(z)
+            if self._scale is not None:
+                gp.mul_(self._scale)
+            gpc = gp.to(dtype)
+            self._mm(4, blk.first, gpc.t(), z)
+            self._sum(5, blk.first, gp)
+            gzs = torch.mm(gpc, w3, out=blk.gz)  # d/d(s * F)
+            learn = blk.learn
+            if learn is not None:  # d/dF of the learning rows, summed into their F's row
+                if dtype == learn.gf.dtype:
+                    torch.mul(learn.gz, learn.sv, out=learn.gf)
+                else:
+                    learn.gf.copy_(learn.gz * learn.sv)
+                self._df.index_add_(0, learn.df_index, learn.gf)
+            gz = gzs.mul_(fb)  # d/ds
+            self._mm(2, blk.first, gz.t(), h)
+            self._sum(3, blk.first, gz)
+            gh = _threshold_backward_into(torch.mm(gz, w2, out=blk.gh_in), h, 0,
+                                          grad_input=blk.gh)  # d/d(FC1 output)
+            self._mm(0, blk.first, gh.t(), blk.e)
+            self._sum(1, blk.first, gh)
+            if learn is not None:
+                if dtype == learn.de.dtype:
+                    torch.mm(learn.gh, w1, out=learn.de)
+                else:
+                    learn.de.copy_(learn.gh @ w1)
+
+    def total(self) -> torch.Tensor:
+        """The last :meth:`run`'s ``sum_k cos``, summed block by block (a scalar)."""
+        total = torch.zeros((), dtype=self.sums_dtype, device=self._cos.device)
+        for blk in self._blocks:
+            total += blk.cosine.cos.sum()
+        return total
 
 
 def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Tensor,
@@ -121,86 +293,27 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
                              grads_into: Sequence[torch.Tensor] | None = None
                              ) -> tuple[torch.Tensor, list[torch.Tensor],
                                         torch.Tensor | None, torch.Tensor | None]:
-    """``sum_k cos(FC3(FC2(relu(FC1(e_k))) * F_k), unit_k)`` and its gradient, written out:
-    ``(total, [d/dw1, d/db1, d/dw2, d/db2, d/dw3, d/db3], d/de, d/df)``, the last two
-    None when no row learns (``grad_from`` = rows) and else nonzero only from row
-    ``grad_from`` on (``f``'s rows: those the learning rows use). With ``grad_scale`` (a
-    scalar tensor) the gradients are those of ``grad_scale * total`` (the scale applied to
-    each row's first gradient, before the products: no extra pass over the weights'
-    gradients); ``total`` stays the plain sum. The rows go through
-    forward and backward one block of :data:`REPLAY_BLOCK` at a time (each block's arrays
-    stay in cache and are updated in place), the gradients accumulate in float32 (or
-    ``unit``'s wider dtype) over the blocks, the products run in ``dtype``, the cosines
-    and their first gradient in float32. Algorithm 1's loss over every known and new
-    feature in one pass (:meth:`FullDecoder.cosine_sum`). ``grads_into`` (six tensors
-    shaped like the weights, in the sums' dtype; overwritten): the weights' gradients are
-    computed into them (the first block's products with ``out=``, the same values) and
-    they are the returned list."""
+    """One :class:`ReplayPass` with fresh outputs: ``(total, [d/dw1, d/db1, d/dw2, d/db2,
+    d/dw3, d/db3], d/de, d/df)``, the last two None when no row learns (``grad_from`` =
+    rows) and else shaped like ``e`` and ``f``, nonzero only from row ``grad_from`` on
+    (``f``'s rows: those the learning rows use). ``grads_into`` (six tensors shaped like
+    the weights, in the sums' dtype; overwritten): the weights' gradients are computed into
+    them and they are the returned list. Algorithm 1's loss over every known and new
+    feature in one pass (:meth:`FullDecoder.cosine_sum`)."""
     f32 = torch.promote_types(unit.dtype, torch.float32)  # the sums' dtype
-    weights = (decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight, decoder.fc2.bias,
-               decoder.fc3.weight, decoder.fc3.bias)
-    w1c, b1c, w2c, b2c, w3c, b3c = (w.detach().to(dtype) for w in weights)
-    # the weights' gradients: the first block's products, then the later blocks' added
-    grads: list[torch.Tensor | None] = [None] * 6
-
-    def acc_mm(i: int, a: torch.Tensor, b: torch.Tensor) -> None:  # grads[i] (+)= a @ b
-        g = grads[i]
-        if g is not None:
-            g += a @ b
-        elif grads_into is None:
-            grads[i] = (a @ b).to(f32)
-        elif a.dtype == f32:
-            grads[i] = torch.mm(a, b, out=grads_into[i])
-        else:
-            grads[i] = grads_into[i].copy_(a @ b)
-
-    def acc_sum(i: int, x: torch.Tensor) -> None:  # grads[i] (+)= x.sum(0)
-        g = grads[i]
-        if g is not None:
-            g += x.sum(0, dtype=f32)
-        elif grads_into is None:
-            grads[i] = x.sum(0, dtype=f32)
-        else:
-            grads[i] = torch.sum(x, 0, dtype=f32, out=grads_into[i])
-    rows = e.shape[0]
-    de = torch.zeros(e.shape, dtype=f32, device=e.device) if grad_from < rows else None
-    df = torch.zeros(f.shape, dtype=f32, device=e.device) if grad_from < rows else None
-    total = torch.zeros((), dtype=f32, device=e.device)
-    for s in range(0, rows, REPLAY_BLOCK):
-        eb, ub = e[s:s + REPLAY_BLOCK], unit[s:s + REPLAY_BLOCK]
-        fb = f[s:s + REPLAY_BLOCK] if f_index is None else \
-            f.index_select(0, f_index[s:s + REPLAY_BLOCK])
-        g0 = max(grad_from - s, 0)  # first row of the block that learns
-        learns = g0 < len(eb)
-        h, sv, z, cos, gp = _block_cosines(w1c, b1c, w2c, b2c, w3c, b3c, eb, fb, ub,
-                                           keep_s=learns)
-        total += cos.sum()
-        if grad_scale is not None:
-            gp.mul_(grad_scale)
-        gpc = gp.to(dtype)
-        acc_mm(4, gpc.t(), z)
-        acc_sum(5, gp)
-        gzs = gpc @ w3c  # d/d(s * F)
-        if learns:  # d/dF of the learning rows, summed into their F's row
-            gf = (gzs[g0:] * sv[g0:]).to(f32)
-            if f_index is None:
-                df[s + g0:s + len(eb)] += gf
-            else:
-                df.index_add_(0, f_index[s + g0:s + len(eb)], gf)
-        gz = gzs.mul_(fb)  # d/ds
-        acc_mm(2, gz.t(), h)
-        acc_sum(3, gz)
-        gh = torch.ops.aten.threshold_backward(gz @ w2c, h, 0)  # d/d(FC1 output)
-        acc_mm(0, gh.t(), eb)
-        acc_sum(1, gh)
-        if learns:
-            de[s + g0:s + len(eb)] = gh[g0:] @ w1c
-    if grads_into is not None:
-        out = [gi.zero_() if g is None else g for gi, g in zip(grads_into, grads, strict=True)]
-    else:
-        out = [torch.zeros_like(t, dtype=f32) if g is None else g
-               for t, g in zip(weights, grads, strict=True)]
-    return total, out, de, df
+    rows, dev = e.shape[0], e.device
+    grads = list(grads_into) if grads_into is not None else [
+        torch.empty_like(p, dtype=f32) for p in decoder.parameters()]
+    de = df = df_index = None
+    if grad_from < rows:
+        de = torch.zeros(e.shape, dtype=f32, device=dev)
+        df = torch.zeros(f.shape, dtype=f32, device=dev)
+        df_index = (f_index if f_index is not None else
+                    torch.arange(rows, device=dev))[grad_from:]
+    replay = ReplayPass(decoder, e, f, unit, f_index, grad_from, dtype, grad_scale, grads,
+                        None if de is None else de[grad_from:], df, df_index)
+    replay.run()
+    return replay.total(), grads, de, df
 
 
 class _CosineSumReplay(torch.autograd.Function):
