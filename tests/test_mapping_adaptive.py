@@ -188,6 +188,20 @@ def test_optimize_is_reproducible(matterport_clip):
     assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
 
 
+def test_a_step_without_iterations_adds_the_features_and_reports_finite_losses(
+        matterport_clip):
+    """N_opt = 0: the new features join the memory at their initial encodings, the
+    decoder is left as it was, and the step's losses are finite numbers (no replay ran)."""
+    _, emb = matterport_clip
+    dec, mem, gen = _setup("full", emb.shape[1], seed=3)
+    optimize(dec, mem, emb[:4], tau=TAU, iters=5, lr=1e-3, generator=gen)
+    before = [p.detach().clone() for p in dec.parameters()]
+    res = optimize(dec, mem, emb[4:8], tau=TAU, iters=0, lr=1e-3, generator=gen)
+    assert res.new_features == 4 and len(mem) == 8
+    assert np.isfinite(res.loss) and np.isfinite(res.loss_f)
+    assert all(torch.equal(a, p) for a, p in zip(before, dec.parameters(), strict=True))
+
+
 # -- the replay: batched, exact, optionally bf16 ---------------------------------------------
 def test_cosine_sum_and_its_gradient_are_the_cosine_similaritys():
     from lilmaps_cli.mapping.adaptive import _CosineSum

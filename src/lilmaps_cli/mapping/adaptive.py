@@ -308,7 +308,7 @@ def _fused_iterations(decoder: Any, lr: float, encodings: torch.Tensor,
                     loss_f_v = value
                 fvec.grad.add_(g_f)
                 optimizer.step()
-            loss_v = -replay.total() / k_all
+            loss_v = -replay.total() / k_all if iters else torch.zeros(())
     finally:
         for p in [encodings, fvec, *weights]:  # each its own storage again
             p.data = p.data.clone()
