@@ -90,16 +90,15 @@ class CosineBuffers(NamedTuple):
     grad: torch.Tensor
 
     @classmethod
-    def empty(cls, rows: int, dim: int, dtype: torch.dtype, device: torch.device | str,
-              cos: torch.Tensor | None = None) -> CosineBuffers:
-        """Buffers for ``rows`` rows of ``dim`` values; ``cos`` (rows,) when the cosines
-        go into a caller's array."""
+    def empty(cls, rows: int, dim: int, dtype: torch.dtype, device: torch.device | str
+              ) -> CosineBuffers:
+        """Buffers for ``rows`` rows of ``dim`` values."""
         def vec() -> torch.Tensor:
             return torch.empty(rows, dtype=dtype, device=device)
 
         def mat() -> torch.Tensor:
             return torch.empty((rows, dim), dtype=dtype, device=device)
-        return cls(vec(), vec() if cos is None else cos, vec(), vec(), mat(), mat())
+        return cls(vec(), vec(), vec(), vec(), mat(), mat())
 
 
 def cosines_and_grad(p: torch.Tensor, unit: torch.Tensor, out: CosineBuffers | None = None
