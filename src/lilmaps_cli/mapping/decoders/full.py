@@ -179,10 +179,15 @@ class ReplayPass:
         self.sums_dtype = torch.promote_types(unit.dtype, torch.float32)
         own = [w.detach() for w in (decoder.fc1.weight, decoder.fc1.bias, decoder.fc2.weight,
                                     decoder.fc2.bias, decoder.fc3.weight, decoder.fc3.bias)]
-        self._casts = [(torch.empty_like(w, dtype=dtype), w) for w in own
-                       if w.dtype != dtype]
-        casts = iter(c for c, _ in self._casts)
-        self._w = [w if w.dtype == dtype else next(casts) for w in own]
+        self._w: list[torch.Tensor] = []  # the weights as the products read them
+        self._casts: list[tuple[torch.Tensor, torch.Tensor]] = []  # (cast, weight)
+        for w in own:
+            if w.dtype == dtype:
+                self._w.append(w)
+            else:
+                cast = torch.empty_like(w, dtype=dtype)
+                self._casts.append((cast, w))
+                self._w.append(cast)
         self._wt = [w.t() for w in self._w[::2]]  # FC1, FC2, FC3 transposed
         self._f, self._scale, self._grads, self._df = f, grad_scale, list(grads), df
         self._product_dtype = dtype
@@ -306,8 +311,8 @@ def replay_cosines_and_grads(decoder: FullDecoder, e: torch.Tensor, f: torch.Ten
         torch.empty_like(p, dtype=f32) for p in decoder.parameters()]
     de = df = df_index = None
     if grad_from < rows:
-        de = torch.zeros(e.shape, dtype=f32, device=dev)
-        df = torch.zeros(f.shape, dtype=f32, device=dev)
+        de = torch.zeros(e.shape, dtype=f32, device=dev)  # the replayed rows' stay 0
+        df = torch.empty(f.shape, dtype=f32, device=dev)  # the pass zeroes it
         df_index = (f_index if f_index is not None else
                     torch.arange(rows, device=dev))[grad_from:]
     replay = ReplayPass(decoder, e, f, unit, f_index, grad_from, dtype, grad_scale, grads,
