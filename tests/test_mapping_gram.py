@@ -216,3 +216,49 @@ def test_bf16_copy_of_the_simple_decoder_stays_close():
     assert out["bf16"][1].dtype == torch.float32
     assert abs(float(out["bf16"][0] - out["fp32"][0])) < 0.05 * 40
     torch.testing.assert_close(out["bf16"][1], out["fp32"][1], atol=0.05, rtol=0.05)
+
+
+@pytest.mark.parametrize("kind", ["full", "simple"])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_an_iteration_into_its_buffers_equals_the_allocating_one(kind, bf16):
+    """eq. (1)'s iteration written into buffers made once (:class:`.frame.IterationBuffers`)
+    gives the allocating pass's cosine sum and corner and F gradients bit for bit, batch
+    after batch on the same buffers while the corner features and F vectors change
+    between them (Adam's steps), and its results are the buffers, not new arrays."""
+    dec32 = _decoder(kind, seed=12).float()
+    dec = frame.bf16_copy(dec32) if bf16 else dec32
+    head = FrozenHead.of(dec32.head, next(dec.parameters()).dtype)
+    t64 = _tables(dec32.feature_size, kind == "full", seed=13)
+    tables = frame.FrameTables(t64.corners.float(), [], t64.local, t64.weights.float(),
+                               None if t64.fvectors is None else t64.fvectors.float(),
+                               t64.f_rows, t64.f_local)
+    g = torch.Generator().manual_seed(14)
+    v, c = head.project(nn.functional.normalize(torch.randn(60, 24, generator=g), dim=1))
+    corners, fv = tables.corners.clone(), None if tables.fvectors is None else tables.fvectors
+    batch = 20
+    bufs = frame.IterationBuffers.empty(dec, head, tables, batch)
+    scale = -(torch.ones(()) / batch)
+    grads = {name: (torch.zeros_like(corners), None if fv is None else torch.zeros_like(fv))
+             for name in ("fresh", "bound")}
+    for rows in (slice(0, 20), slice(20, 40), torch.arange(50, 70) % 60):
+        got = {}
+        for name, out in (("fresh", None), ("bound", bufs)):
+            e, f_b = frame.sample_inputs(tables, corners, fv, rows, out)
+            cos_sum, ge, gf = frozen_cosine_grads(
+                dec, head, e, f_b, frame._rows(v, rows), frame._rows(c, rows), scale,
+                None if out is None else out.body, None if out is None else out.head)
+            frame.scatter_sample_grads(tables, rows, ge, gf, *grads[name], out)
+            got[name] = (cos_sum, ge, gf, e)
+        (cos_f, ge_f, gf_f, _), (cos_b, ge_b, gf_b, e_b) = got["fresh"], got["bound"]
+        assert torch.equal(cos_f, cos_b) and torch.equal(ge_f, ge_b)
+        assert e_b.data_ptr() == bufs.e.data_ptr()
+        body_ge = bufs.body.ge_cast if bufs.body.ge_cast is not None else bufs.body.ge
+        assert ge_b.data_ptr() == body_ge.data_ptr()
+        for fresh, bound in zip(grads["fresh"], grads["bound"], strict=True):
+            assert (fresh is None and bound is None) or torch.equal(fresh, bound)
+        if fv is not None:
+            assert torch.equal(gf_f, gf_b) and gf_f.abs().sum() > 0
+        assert grads["bound"][0].abs().sum() > 0
+        corners.add_(0.05 * torch.randn(corners.shape, generator=g))  # Adam's step
+        if fv is not None:
+            fv.mul_(1.01)

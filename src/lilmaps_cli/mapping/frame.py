@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -20,8 +20,8 @@ from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
 from .adam import make_adam
 from .decoders.common import set_trainable
-from .gram import FrozenHead, frozen_cosine_grads, has_body, projected_update_targets
-from .interp import scatter_weighted, weighted_rows
+from .gram import FrozenHead, HeadBuffers, frozen_cosine_grads, has_body, projected_update_targets
+from .interp import csr_row_offsets, scatter_weighted, weighted_rows
 from .mapfile import MapState
 from .update import unit_update_targets
 
@@ -127,17 +127,50 @@ def bf16_copy(decoder: torch.nn.Module) -> torch.nn.Module:
     return out
 
 
+class IterationBuffers(NamedTuple):
+    """Where one eq. (1) iteration of a decoder with a body (:func:`.gram.has_body`)
+    writes, made once per frame for its batch size (:meth:`empty`): the batch's CSR row
+    offsets, its encodings (B, m) and F rows (B, L; None without F vectors), the
+    decoder's body buffers, the head's (:class:`.gram.HeadBuffers`) and the weighted
+    gradient rows of the scatter (B, K, m). Every iteration overwrites them all."""
+
+    crow: torch.Tensor
+    e: torch.Tensor
+    f: torch.Tensor | None
+    body: Any
+    head: HeadBuffers
+    scattered: torch.Tensor
+
+    @classmethod
+    def empty(cls, decoder: torch.nn.Module, head: FrozenHead, tables: FrameTables,
+              rows: int) -> IterationBuffers:
+        corners, fv = tables.corners, tables.fvectors
+        dev, k, m = corners.device, tables.local.shape[1], corners.shape[1]
+        f = None if fv is None else torch.empty((rows, fv.shape[1]), dtype=fv.dtype,
+                                                device=dev)
+        body = decoder.body_buffers(rows, corners.dtype,
+                                    corners.dtype if fv is None else fv.dtype, dev)
+        z_dtype = next(decoder.parameters()).dtype
+        return cls(csr_row_offsets(rows, k, dev),
+                   torch.empty((rows, m), dtype=corners.dtype, device=dev), f, body,
+                   head.buffers(rows, z_dtype),
+                   torch.empty((rows, k, m), dtype=corners.dtype, device=dev))
+
+
 def sample_inputs(tables: FrameTables, corners: torch.Tensor, fvectors: torch.Tensor | None,
-                  sl: slice | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+                  sl: slice | torch.Tensor, out: IterationBuffers | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The decoder's inputs for sample rows ``sl`` from frame-local parameters: the
     encodings (trilinear sums of the corner features over the levels) and the F rows (None
-    without F vectors)."""
+    without F vectors); into ``out`` when given (eq. (1)'s iterations, no autograd)."""
     # a sparse product; its backward is index_add (deterministic on CPU), as is
     # index_select's (advanced indexing's, index_put with accumulate, is not)
-    e = weighted_rows(corners, _rows(tables.local, sl), _rows(tables.weights, sl))
+    e = weighted_rows(corners, _rows(tables.local, sl), _rows(tables.weights, sl),
+                      None if out is None else out.e, None if out is None else out.crow)
     f_b = None
     if fvectors is not None and tables.f_local is not None:
-        f_b = fvectors.index_select(0, _rows(tables.f_local, sl))
+        f_b = torch.index_select(fvectors, 0, _rows(tables.f_local, sl),
+                                 out=None if out is None else out.f)
     return e, f_b
 
 
@@ -149,13 +182,15 @@ def _rows(t: torch.Tensor, sl: slice | torch.Tensor) -> torch.Tensor:
 
 def scatter_sample_grads(tables: FrameTables, sl: slice | torch.Tensor, ge: torch.Tensor,
                          gf: torch.Tensor | None, corners_grad: torch.Tensor,
-                         f_grad: torch.Tensor | None) -> None:
+                         f_grad: torch.Tensor | None, out: IterationBuffers | None = None
+                         ) -> None:
     """The backward of :func:`sample_inputs`, written out: the gradients ``ge`` (B, m) of
     sample rows ``sl``'s encodings and ``gf`` (B, L) of their F rows carried back to the
     frame-local parameters they were gathered from, into ``corners_grad`` and ``f_grad``
     (overwritten, in place: the same buffers every iteration). The same operations, in the
     same order, as autograd's backward of the interpolation (:mod:`.interp`)."""
-    scatter_weighted(ge, _rows(tables.local, sl), _rows(tables.weights, sl), corners_grad)
+    scatter_weighted(ge, _rows(tables.local, sl), _rows(tables.weights, sl), corners_grad,
+                     None if out is None else out.scattered)
     if f_grad is not None and gf is not None and tables.f_local is not None:
         f_grad.zero_().index_add_(0, _rows(tables.f_local, sl), gf)
 
@@ -384,11 +419,14 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
     opt = make_adam(groups, cfg.lr_features)
     bs = min(cfg.batch_size, n_sample)
     # with a body the step needs no autograd, and the gradients land in the same buffers
-    # every iteration (autograd would allocate and zero a table-sized gradient each time)
+    # every iteration (autograd would allocate and zero a table-sized gradient each time);
+    # the iteration's other arrays are made once for the frame too (IterationBuffers)
+    bufs = None
     if head is not None:
         corners.grad = torch.zeros_like(corners)
         if fv is not None:
             fv.grad = torch.zeros_like(fv)
+        bufs = IterationBuffers.empty(frame_decoder, head, tables, bs)
     scale = -(torch.ones((), device=dev) / bs)  # d loss / d cosine sum, as autograd has it
     last_loss: torch.Tensor | None = None
     for it in range(iters):
@@ -397,13 +435,14 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
             sl: slice | torch.Tensor = slice(start, start + bs)
         else:
             sl = torch.arange(start, start + bs, device=dev) % n_sample
-        if head is not None and t_v is not None and t_c is not None:
+        if head is not None and t_v is not None and t_c is not None and bufs is not None:
             with torch.inference_mode():  # no autograd bookkeeping; the same arithmetic
-                e, f_b = sample_inputs(tables, corners, fv, sl)
+                e, f_b = sample_inputs(tables, corners, fv, sl, bufs)
                 cos_sum, ge, gf = frozen_cosine_grads(frame_decoder, head, e, f_b,
-                                                      _rows(t_v, sl), _rows(t_c, sl), scale)
+                                                      _rows(t_v, sl), _rows(t_c, sl), scale,
+                                                      bufs.body, bufs.head)
                 scatter_sample_grads(tables, sl, ge, gf, corners.grad,
-                                     None if fv is None else fv.grad)
+                                     None if fv is None else fv.grad, bufs)
                 loss = -cos_sum / bs
         else:
             loss = -adaptive.cosine_sum(

@@ -27,10 +27,12 @@ features of unit-scale norm.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 
+from .decoders.common import cast_buffer, cast_into
 from .update import unit_update_coefficients
 
 
@@ -71,27 +73,67 @@ class FrozenHead:
         rows = rows.to(self.weight.dtype)
         return rows @ self.weight, torch.mv(rows, self.bias)
 
-    def output_stats(self, z: torch.Tensor
+    def buffers(self, rows: int, z_dtype: torch.dtype) -> HeadBuffers:
+        """Where :meth:`output_stats` and :meth:`cosines_and_grad` write for ``rows`` inputs
+        of ``z_dtype`` (a loop over batches of one size: eq. (1)'s iterations)."""
+        sums, dev, L = self.bb.dtype, self.gram.device, self.in_features
+
+        def vec() -> torch.Tensor:
+            return torch.empty(rows, dtype=sums, device=dev)
+
+        return HeadBuffers(torch.empty((rows, L), dtype=self.gram.dtype, device=dev),
+                           cast_buffer((rows, L), self.gram.dtype, sums, dev),
+                           cast_buffer((rows, L), z_dtype, sums, dev), vec(), vec(), vec(),
+                           vec(), vec(), torch.empty((rows, L), dtype=sums, device=dev))
+
+    def output_stats(self, z: torch.Tensor, out: HeadBuffers | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """For inputs ``z`` (N, L): ``(z, q, z . W^T b, |y|^2)`` with ``z`` itself and
         ``q = G z + W^T b`` = ``W^T y`` in the sums' dtype (the product in ``z``'s; ``z``
-        cast once for every later row sum) and ``y = W z + b``."""
-        q = torch.addmm(self.wb, z, self.gram).to(self.bb.dtype)
-        zf = z.to(self.bb.dtype)
-        z_wb = torch.mv(zf, self.wb_sums)
-        return zf, q, z_wb, torch.linalg.vecdot(zf, q).add_(z_wb).add_(self.bb)
+        cast once for every later row sum) and ``y = W z + b``; into ``out``
+        (:meth:`buffers`) when given (the same operations, so the same values)."""
+        buf = _NO_BUFFERS if out is None else out
+        sums = self.bb.dtype
+        q = cast_into(torch.addmm(self.wb, z, self.gram, out=buf.q), sums, buf.q_cast)
+        zf = cast_into(z, sums, buf.z_cast)
+        z_wb = torch.mv(zf, self.wb_sums, out=buf.z_wb)
+        return zf, q, z_wb, torch.linalg.vecdot(zf, q, out=buf.sq).add_(z_wb).add_(self.bb)
 
-    def cosines_and_grad(self, z: torch.Tensor, v: torch.Tensor, c: torch.Tensor
+    def cosines_and_grad(self, z: torch.Tensor, v: torch.Tensor, c: torch.Tensor,
+                         out: HeadBuffers | None = None
                          ) -> tuple[torch.Tensor, torch.Tensor]:
         """``cos(y_k, t_k)`` for ``y = W z + b`` and unit targets given as their
         projections ``v`` = t W (N, L) and ``c`` = t . b (N,), and ``d cos / dz`` (N, L),
         both in the sums' dtype; ``|y|`` is clamped at 1e-8 as ``F.cosine_similarity``
-        clamps it."""
-        zf, q, _, sq = self.output_stats(z)
+        clamps it. Into ``out`` (:meth:`buffers`) when given."""
+        buf = _NO_BUFFERS if out is None else out
+        zf, q, _, sq = self.output_stats(z, out)
         norm = sq.clamp_min_(0.0).sqrt_().clamp_min_(1e-8)
-        cos = torch.linalg.vecdot(zf, v).add_(c).div_(norm)
-        a = 1.0 / norm
-        return cos, torch.addcmul(v * a[:, None], q, (-a * cos / norm)[:, None])
+        cos = torch.linalg.vecdot(zf, v, out=buf.cos).add_(c).div_(norm)
+        a = torch.reciprocal(norm, out=buf.inv)  # 1 / |y|
+        scale = torch.neg(a, out=buf.scale).mul_(cos).div_(norm)  # -cos / |y|^2
+        grad = torch.mul(v, a[:, None], out=buf.grad)
+        return cos, torch.addcmul(grad, q, scale[:, None], out=buf.grad)
+
+
+class HeadBuffers(NamedTuple):
+    """Where :meth:`FrozenHead.output_stats` and :meth:`FrozenHead.cosines_and_grad`
+    write (N rows): ``G z + W^T b`` in the products' dtype and its cast to the sums' (None
+    where they agree), ``z``'s cast, then (N,) ``z . W^T b``, ``|y|^2``, the cosines,
+    ``1 / |y|`` and ``-cos / |y|^2``, and (N, L) the gradient."""
+
+    q: torch.Tensor | None
+    q_cast: torch.Tensor | None
+    z_cast: torch.Tensor | None
+    z_wb: torch.Tensor | None
+    sq: torch.Tensor | None
+    cos: torch.Tensor | None
+    inv: torch.Tensor | None
+    scale: torch.Tensor | None
+    grad: torch.Tensor | None
+
+
+_NO_BUFFERS = HeadBuffers(*[None] * len(HeadBuffers._fields))
 
 
 def projected_update_targets(rule: str, head: FrozenHead, meas_v: torch.Tensor,
@@ -116,16 +158,18 @@ def projected_update_targets(rule: str, head: FrozenHead, meas_v: torch.Tensor,
 
 def frozen_cosine_grads(decoder: nn.Module, head: FrozenHead, e: torch.Tensor,
                         f: torch.Tensor | None, v: torch.Tensor, c: torch.Tensor,
-                        grad_scale: torch.Tensor
+                        grad_scale: torch.Tensor, body_out: Any = None,
+                        head_out: HeadBuffers | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One eq. (1) batch through a frozen decoder that exposes its body
     (``frozen_body`` / ``frozen_body_grads``: both built-in decoders) and its last layer in
     the Gram form ``head``: ``(sum_k cos(decoder(e_k, f_k), t_k), d/de, d/df)`` for the
     unit targets projected as ``v``, ``c`` (:meth:`FrozenHead.project`), the gradients
     those of ``grad_scale`` times the sum (the scale applied before the body's backward
-    products). No autograd."""
-    z, saved = decoder.frozen_body(e, f)
-    cos, gz = head.cosines_and_grad(z, v, c)
+    products). No autograd. ``body_out`` (the decoder's ``body_buffers``) and ``head_out``
+    (:meth:`FrozenHead.buffers`): the pass writes there instead of allocating."""
+    z, saved = decoder.frozen_body(e, f, out=body_out)
+    cos, gz = head.cosines_and_grad(z, v, c, head_out)
     ge, gf = decoder.frozen_body_grads(saved, gz.mul_(grad_scale))
     return cos.sum(), ge, gf
 

@@ -24,33 +24,47 @@ import torch
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
 
 
-def _csr(rows: torch.Tensor, weights: torch.Tensor, n_cols: int) -> torch.Tensor:
+def csr_row_offsets(n: int, k: int, device: torch.device | str) -> torch.Tensor:
+    """The CSR row offsets of ``n`` rows of ``k`` entries each (``0, k, 2k, ... nk``): the
+    same for every batch of one size, so a loop makes them once."""
+    return torch.arange(0, n * k + 1, k, device=device, dtype=torch.int64)
+
+
+def _csr(rows: torch.Tensor, weights: torch.Tensor, n_cols: int,
+         crow: torch.Tensor | None = None) -> torch.Tensor:
     n, k = rows.shape
-    crow = torch.arange(0, n * k + 1, k, device=rows.device, dtype=torch.int64)
+    if crow is None:
+        crow = csr_row_offsets(n, k, rows.device)
     return torch.sparse_csr_tensor(crow, rows.reshape(-1), weights.reshape(-1),
                                    size=(n, n_cols), check_invariants=False)
 
 
-def weighted_rows_value(table: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor
+def weighted_rows_value(table: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
+                        out: torch.Tensor | None = None, crow: torch.Tensor | None = None
                         ) -> torch.Tensor:
     """(N, m): ``sum_k weights[:, k, None] * table[rows[:, k]]``, no gradient recorded.
-    ``rows`` (N, K) int64 in [0, len(table)), ``weights`` (N, K) in ``table``'s dtype."""
+    ``rows`` (N, K) int64 in [0, len(table)), ``weights`` (N, K) in ``table``'s dtype.
+    ``out`` (N, m) in ``table``'s dtype and ``crow`` (:func:`csr_row_offsets`): written
+    there and built from those (a loop over batches of one size)."""
     if rows.shape[0] == 0 or table.shape[0] == 0:
         return torch.zeros((rows.shape[0], table.shape[1]), dtype=table.dtype,
                            device=table.device)
     if table.dtype in (torch.float16, torch.bfloat16):  # no half-precision CSR product:
         return weighted_rows_value(table.float(), rows, weights).to(table.dtype)  # in fp32
     w = weights if weights.dtype == table.dtype else weights.to(table.dtype)
-    return torch.sparse.mm(_csr(rows, w, table.shape[0]), table.detach())
+    csr = _csr(rows, w, table.shape[0], crow)
+    if out is None:
+        return torch.sparse.mm(csr, table.detach())
+    return torch.mm(csr, table.detach(), out=out)
 
 
 def scatter_weighted(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
-                     into: torch.Tensor) -> torch.Tensor:
+                     into: torch.Tensor, work: torch.Tensor | None = None) -> torch.Tensor:
     """The backward of :func:`weighted_rows`: ``into`` (R, m) zeroed, then row
-    ``rows[n, k]`` += ``weights[n, k] * grad_out[n]`` (index_add, in order). Returns
-    ``into``."""
-    g = (grad_out[:, None, :] * weights[..., None]).reshape(-1, grad_out.shape[1])
-    return into.zero_().index_add_(0, rows.reshape(-1), g)
+    ``rows[n, k]`` += ``weights[n, k] * grad_out[n]`` (index_add, in order); ``work``
+    (N, K, m): where the weighted rows are formed. Returns ``into``."""
+    g = torch.mul(grad_out[:, None, :], weights[..., None], out=work)
+    return into.zero_().index_add_(0, rows.reshape(-1), g.reshape(-1, grad_out.shape[1]))
 
 
 class _WeightedRows(torch.autograd.Function):
@@ -67,10 +81,13 @@ class _WeightedRows(torch.autograd.Function):
         return scatter_weighted(grad_out.contiguous(), rows, weights, into), None, None
 
 
-def weighted_rows(table: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor
+def weighted_rows(table: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
+                  out: torch.Tensor | None = None, crow: torch.Tensor | None = None
                   ) -> torch.Tensor:
     """(N, m): ``sum_k weights[:, k, None] * table[rows[:, k]]`` (trilinear interpolation
-    summed over the levels), differentiable in ``table``."""
+    summed over the levels), differentiable in ``table``. Where no gradient is recorded,
+    ``out`` and ``crow`` serve as in :func:`weighted_rows_value` (autograd's result is a
+    new tensor)."""
     if table.requires_grad and torch.is_grad_enabled():
         return _WeightedRows.apply(table, rows, weights)
-    return weighted_rows_value(table, rows, weights)
+    return weighted_rows_value(table, rows, weights, out, crow)

@@ -101,6 +101,30 @@ class CosineBuffers(NamedTuple):
         return cls(vec(), vec(), vec(), vec(), mat(), mat())
 
 
+def cast_into(x: torch.Tensor, dtype: torch.dtype, buf: torch.Tensor | None) -> torch.Tensor:
+    """``x.to(dtype)``: ``x`` itself when it has ``dtype``, else written into ``buf`` when
+    given (``copy_`` rounds as ``to`` does), else a new tensor."""
+    if x.dtype == dtype:
+        return x
+    return x.to(dtype) if buf is None else buf.copy_(x)
+
+
+def cast_buffer(shape: tuple[int, ...], have: torch.dtype, want: torch.dtype,
+                device: torch.device | str) -> torch.Tensor | None:
+    """A ``want``-typed buffer for :func:`cast_into` of a ``have``-typed array, None where
+    the cast is none."""
+    return None if have == want else torch.empty(shape, dtype=want, device=device)
+
+
+def relu_backward(grad: torch.Tensor, h: torch.Tensor, out: torch.Tensor | None = None
+                  ) -> torch.Tensor:
+    """``grad`` through ``h = relu(.)``: zero where ``h`` is (autograd's
+    ``threshold_backward``), into ``out`` when given."""
+    if out is None:
+        return torch.ops.aten.threshold_backward(grad, h, 0)
+    return torch.ops.aten.threshold_backward.grad_input(grad, h, 0, grad_input=out)
+
+
 def cosines_and_grad(p: torch.Tensor, unit: torch.Tensor, out: CosineBuffers | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """``cos(p_k, unit_k)`` for decoder outputs ``p`` (B, D) and unit rows ``unit``, and

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from ...config import DecoderConfig
-from .common import CosineBuffers, cosines_and_grad
+from .common import CosineBuffers, cast_buffer, cast_into, cosines_and_grad, relu_backward
 
 
 class FullDecoder(nn.Module):
@@ -81,28 +81,74 @@ class FullDecoder(nn.Module):
         (:mod:`...gram`)."""
         return self.fc3
 
-    def frozen_body(self, e: torch.Tensor, f: torch.Tensor
-                    ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+    def body_buffers(self, rows: int, in_dtype: torch.dtype, f_dtype: torch.dtype,
+                     device: torch.device | str) -> BodyBuffers:
+        """Where :meth:`frozen_body` and :meth:`frozen_body_grads` write for ``rows`` rows
+        of ``in_dtype`` encodings and ``f_dtype`` F rows (a loop over batches of one size:
+        eq. (1)'s iterations)."""
+        dt = self.fc1.weight.dtype
+        m, hid, L = self.feature_size, self.fc1.out_features, self.f_size
+
+        def mat(width: int, dtype: torch.dtype = dt) -> torch.Tensor:
+            return torch.empty((rows, width), dtype=dtype, device=device)
+
+        return BodyBuffers(cast_buffer((rows, m), in_dtype, dt, device),
+                           cast_buffer((rows, L), f_dtype, dt, device), mat(hid), mat(L),
+                           mat(L), cast_buffer((rows, L), torch.float32, dt, device), mat(L),
+                           mat(hid), mat(hid), mat(m),
+                           cast_buffer((rows, m), dt, in_dtype, device),
+                           cast_buffer((rows, L), dt, f_dtype, device))
+
+    def frozen_body(self, e: torch.Tensor, f: torch.Tensor, out: BodyBuffers | None = None
+                    ) -> tuple[torch.Tensor, tuple]:
         """The decoder up to its last layer with the weights constants (eq. (1)): ``z = s *
         F`` (B, L) in the weights' dtype (a bfloat16 copy computes in bfloat16), and what
-        :meth:`frozen_body_grads` needs of the pass."""
+        :meth:`frozen_body_grads` needs of the pass; with ``out``
+        (:meth:`body_buffers`), the pass and its backward write there (the same
+        operations, so the same values, without allocating)."""
+        buf = _NO_BUFFERS if out is None else out
         w1, b1, w2, b2 = (t.detach() for t in (self.fc1.weight, self.fc1.bias,
                                                self.fc2.weight, self.fc2.bias))
-        fc = f.detach().to(w1.dtype)
-        h = torch.addmm(b1, e.detach().to(w1.dtype), w1.t()).relu_()  # (B, H)
-        sv = torch.addmm(b2, h, w2.t())  # (B, L): s
-        return sv * fc, (h, sv, fc, e.dtype, f.dtype)
+        fc = cast_into(f.detach(), w1.dtype, buf.f_cast)
+        h = torch.addmm(b1, cast_into(e.detach(), w1.dtype, buf.e_cast), w1.t(),
+                        out=buf.h).relu_()  # (B, H)
+        sv = torch.addmm(b2, h, w2.t(), out=buf.sv)  # (B, L): s
+        return torch.mul(sv, fc, out=buf.z), (h, sv, fc, e.dtype, f.dtype, buf)
 
-    def frozen_body_grads(self, saved: tuple[torch.Tensor, ...], gz: torch.Tensor
+    def frozen_body_grads(self, saved: tuple, gz: torch.Tensor
                           ) -> tuple[torch.Tensor, torch.Tensor]:
         """The gradients for ``e`` and ``f`` (in their dtypes) of the pass
-        :meth:`frozen_body` saved, given ``gz`` = d/dz (B, L)."""
-        h, sv, fc, e_dtype, f_dtype = saved
+        :meth:`frozen_body` saved, given ``gz`` = d/dz (B, L; overwritten)."""
+        h, sv, fc, e_dtype, f_dtype, buf = saved
         w1, w2 = self.fc1.weight.detach(), self.fc2.weight.detach()
-        gzc = gz.to(w1.dtype)
-        gf = gzc * sv
-        gh = torch.ops.aten.threshold_backward(gzc.mul_(fc) @ w2, h, 0)  # d/d(FC1 output)
-        return (gh @ w1).to(e_dtype), gf.to(f_dtype)
+        gzc = cast_into(gz, w1.dtype, buf.gz_cast)
+        gf = torch.mul(gzc, sv, out=buf.gf)
+        gh = relu_backward(torch.mm(gzc.mul_(fc), w2, out=buf.gh_in), h, buf.gh)  # d/d(FC1 out)
+        return (cast_into(torch.mm(gh, w1, out=buf.ge), e_dtype, buf.ge_cast),
+                cast_into(gf, f_dtype, buf.gf_cast))
+
+
+class BodyBuffers(NamedTuple):
+    """Where :meth:`FullDecoder.frozen_body` and its backward write (B rows): casts of
+    their inputs and outputs to and from the weights' dtype (None where the dtypes agree),
+    ``h`` (B, H), ``s`` and ``z = s * F`` (B, L), then d/dz's cast, d/dF, d/dh before and
+    after the relu, d/de."""
+
+    e_cast: torch.Tensor | None
+    f_cast: torch.Tensor | None
+    h: torch.Tensor | None
+    sv: torch.Tensor | None
+    z: torch.Tensor | None
+    gz_cast: torch.Tensor | None
+    gf: torch.Tensor | None
+    gh_in: torch.Tensor | None
+    gh: torch.Tensor | None
+    ge: torch.Tensor | None
+    ge_cast: torch.Tensor | None
+    gf_cast: torch.Tensor | None
+
+
+_NO_BUFFERS = BodyBuffers(*[None] * len(BodyBuffers._fields))
 
 
 def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
@@ -111,8 +157,6 @@ def build(cfg: DecoderConfig, feature_size: int, out_dim: int) -> FullDecoder:
 
 #: rows per block of the replay: the block's (rows, L) arrays stay in the CPU's L2 cache
 REPLAY_BLOCK = 512
-
-_threshold_backward_into = torch.ops.aten.threshold_backward.grad_input
 
 
 class _LearningRows(NamedTuple):
@@ -273,8 +317,7 @@ class ReplayPass:
             gz = gzs.mul_(fb)  # d/ds
             self._mm(2, blk.first, gz.t(), h)
             self._sum(3, blk.first, gz)
-            gh = _threshold_backward_into(torch.mm(gz, w2, out=blk.gh_in), h, 0,
-                                          grad_input=blk.gh)  # d/d(FC1 output)
+            gh = relu_backward(torch.mm(gz, w2, out=blk.gh_in), h, blk.gh)  # d/d(FC1 output)
             self._mm(0, blk.first, gh.t(), blk.e)
             self._sum(1, blk.first, gh)
             if learn is not None:
