@@ -118,3 +118,35 @@ def test_the_mappers_adam_does_not_import_torch_dynamo() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_stepping_leading_rows_is_exact_while_the_rest_has_had_no_gradient() -> None:
+    """eq. (1)'s Adam steps only the rows its batches have touched so far (a growing
+    prefix): while the other rows have had only zero gradients, the result equals
+    torch.optim's step of every row bit for bit (parameters and moments); and the rows
+    after the prefix are indeed left out (a gradient there is not applied)."""
+    def run(opt_cls, leading: bool, leak: bool = False):  # type: ignore[no-untyped-def]
+        a, b = _params(5)[:2]
+        opt = opt_cls([{"params": [a], "lr": 3e-2}, {"params": [b], "lr": 1e-2}])
+        a.grad, b.grad = torch.zeros_like(a), torch.zeros_like(b)
+        g = torch.Generator().manual_seed(2)
+        for i, (ka, kb) in enumerate([(3, 1), (3, 2), (10, 2), (25, 5), (25, 5), (40, 7)]):
+            a.grad[:ka] = torch.randn((ka, a.shape[1]), generator=g)
+            b.grad[:kb] = torch.randn((kb, b.shape[1]), generator=g) * (i + 1)
+            if leak:
+                a.grad[ka:] = 1.0
+            if leading:
+                opt.step({a: ka, b: kb})
+            else:
+                opt.step()
+        moments = [opt.state[p][k].clone() for p in (a, b) for k in ("exp_avg", "exp_avg_sq")]
+        return [a.detach().clone(), b.detach().clone(), *moments]
+
+    ours = run(lambda groups: FusedAdam(groups, lr=1e-2), leading=True)
+    ref = run(lambda groups: torch.optim.Adam(groups, lr=1e-2, fused=True), leading=False)
+    for o, r in zip(ours, ref, strict=True):
+        assert torch.equal(o, r)
+    start = _params(5)[0]
+    leaked = run(lambda groups: FusedAdam(groups, lr=1e-2), leading=True, leak=True)[0]
+    assert torch.equal(leaked[25:], ours[0][25:]) and not torch.equal(ours[0], start)
+    assert torch.equal(leaked[:3], ours[0][:3])

@@ -20,7 +20,7 @@ device it does not serve.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Protocol
 
 import torch
@@ -83,17 +83,24 @@ class FusedAdam:
         return out
 
     @torch.no_grad()
-    def step(self) -> None:
+    def step(self, rows: Mapping[torch.Tensor, int] | None = None) -> None:
         """One Adam step of every parameter with a gradient. The kernel's lists are built
         once and reused while every parameter keeps the same gradient tensor (a loop that
         writes its gradients into the same buffers every iteration: Algorithm 1's, eq.
-        (1)'s), rebuilt when one changes (a new tensor, or None after ``zero_grad``)."""
+        (1)'s), rebuilt when one changes (a new tensor, or None after ``zero_grad``).
+
+        ``rows``: for parameters in it, only their leading rows (dim 0) are stepped. The
+        caller guarantees the other rows have had only zero gradients so far: then their
+        moments are zero, and a step leaves a row with zero moments and a zero gradient
+        unchanged (parameter and moments to the bit), so skipping them is exact."""
         grads = [p.grad for group in self.param_groups for p in group["params"]]
         if self._plan is None or len(grads) != len(self._plan_grads) or any(
                 g is not h for g, h in zip(grads, self._plan_grads, strict=True)):
             self._plan, self._plan_grads = self._batches(), grads
         for group, batches in zip(self.param_groups, self._plan, strict=True):
             for ps, gs, m, v, steps in batches:
+                if rows:
+                    ps, gs, m, v = _leading(rows, ps, gs, m, v)
                 torch._foreach_add_(steps, 1)
                 torch._fused_adam_(ps, gs, m, v, [], steps, amsgrad=False, lr=group["lr"],
                                    beta1=BETAS[0], beta2=BETAS[1], weight_decay=0.0, eps=EPS,
@@ -108,6 +115,26 @@ class FusedAdam:
                     p.grad = None
                 else:
                     p.grad.zero_()
+
+
+def _leading(rows: Mapping[torch.Tensor, int], ps: list[torch.Tensor], *others: list[torch.Tensor]
+             ) -> tuple[list[torch.Tensor], ...]:
+    """The kernel's lists with each parameter in ``rows`` (and its gradient and moments)
+    cut to its leading rows."""
+    cut = [rows.get(p) for p in ps]
+    return tuple([t if k is None else t[:k] for t, k in zip(lst, cut, strict=True)]
+                 for lst in (ps, *others))
+
+
+def step_rows(optimizer: Stepper, rows: Mapping[torch.Tensor, int]) -> None:
+    """``optimizer.step()``, stepping only the leading ``rows[p]`` rows of each parameter
+    ``p`` in ``rows`` where the optimiser can (:meth:`FusedAdam.step`: the rows after them
+    must have had only zero gradients); ``torch.optim`` steps them all, to the same
+    values."""
+    if isinstance(optimizer, FusedAdam):
+        optimizer.step(rows)
+    else:
+        optimizer.step()
 
 
 def fused_kernel_serves(params: Iterable[torch.Tensor]) -> bool:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -18,7 +18,7 @@ from ..device import resolve_precision
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, NumericalError
 from . import adaptive, warmstart
-from .adam import make_adam
+from .adam import make_adam, step_rows
 from .decoders.common import set_trainable
 from .gram import FrozenHead, HeadBuffers, frozen_cosine_grads, has_body, projected_update_targets
 from .interp import csr_row_offsets, scatter_weighted, weighted_rows
@@ -75,46 +75,92 @@ class FrameTables:
     """The frame's sample expressed in frame-local parameter rows.
 
     ``corners`` / ``fvectors`` are copies of the map rows the sample touches (all levels'
-    corners stacked); ``local`` (S, n_levels * 8) indexes ``corners``, ``weights`` holds the
-    trilinear weights (0 where a level has no voxel), ``f_local`` (S,) indexes ``fvectors``.
+    corners in one table); ``local`` (S, n_levels * 8) indexes ``corners``, ``weights``
+    holds the trilinear weights (0 where a level has no voxel), ``f_local`` (S,) indexes
+    ``fvectors``. :func:`frame_tables` numbers both tables' rows in the order the sample
+    first touches them (``corner_first`` / ``f_first``: the first sample row that touches
+    each row, nondecreasing), so the rows that eq. (1)'s batches, taken in sample order,
+    have touched so far are a prefix of each table (:func:`touched_rows`).
     """
 
     corners: torch.Tensor
-    corner_rows: list[np.ndarray]  # per level: map rows of the stacked corner blocks
+    corner_rows: list[np.ndarray]  # per level: the map rows of its corners
     local: torch.Tensor
     weights: torch.Tensor
     fvectors: torch.Tensor | None
     f_rows: np.ndarray
     f_local: torch.Tensor | None
+    corner_local: list[np.ndarray] = field(default_factory=list)  # per level: their rows here
+    corner_first: np.ndarray | None = None
+    f_first: np.ndarray | None = None
+
+
+def _first_touch_order(first: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(order, rank)`` of rows by their first touching sample row ``first`` (ties in row
+    order): new row ``j`` is old row ``order[j]``, old row ``i`` becomes ``rank[i]``."""
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return order, rank
 
 
 def frame_tables(state: MapState, points: np.ndarray, vidx: np.ndarray) -> FrameTables:
     """Gather the corner features and F vectors that ``points`` (with voxel indices
-    ``vidx``) touch. Works on unique voxels first, so its cost follows the frame."""
+    ``vidx``) touch, numbered by the sample row that first touches them
+    (:class:`FrameTables`). Works on unique voxels first, so its cost follows the frame."""
     tree, dev = state.octree, state.device
     n, nl = len(points), len(tree.levels)
     local = np.zeros((n, nl, 8), np.int64)
     weights = np.zeros((n, nl, 8), np.float32)
-    rows_per_level, parts, base = [], [], 0
+    rows_per_level, parts, firsts, levels, base = [], [], [], [], 0
     for li, lv in enumerate(tree.levels):
         ok = vidx[:, li] >= 0
         at: slice | np.ndarray = slice(None) if ok.all() else ok  # a slice copies less
-        uv, vinv = np.unique(vidx[at, li], return_inverse=True)
+        uv, v_first, vinv = np.unique(vidx[at, li], return_index=True, return_inverse=True)
+        if not isinstance(at, slice):
+            v_first = np.flatnonzero(ok)[v_first]
         uc, cinv = np.unique(lv.voxel_corners.data[uv].reshape(-1), return_inverse=True)
-        local[at, li] = cinv.reshape(len(uv), 8)[vinv.reshape(-1)] + base
+        c_first = np.full(len(uc), n, np.int64)
+        np.minimum.at(c_first, cinv, np.repeat(v_first, 8))  # a corner: its voxels' first
+        levels.append((at, cinv.reshape(len(uv), 8) + base, vinv.reshape(-1)))
         weights[at, li] = lv.trilinear_weights(points[at])
         rows_per_level.append(uc)
+        firsts.append(c_first)
         parts.append(lv.features.data[torch.from_numpy(uc).to(dev)])
         base += len(uc)
-    fv = f_local = None
+    first = np.concatenate(firsts) if firsts else np.zeros(0, np.int64)
+    order, rank = _first_touch_order(first)
+    for li, (at, cinv, vinv) in enumerate(levels):
+        local[at, li] = rank[cinv][vinv]
+    starts = np.cumsum([0, *(len(u) for u in rows_per_level)])
+    corner_local = [rank[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
+    corners = torch.cat(parts).index_select(0, torch.from_numpy(order).to(dev))
+    fv = f_local = f_first = None
     f_rows = np.zeros(0, np.int64)
     if tree.f_size:
-        f_rows, finv = np.unique(vidx[:, tree.coarse], return_inverse=True)
+        f_rows, f_first, finv = np.unique(vidx[:, tree.coarse], return_index=True,
+                                          return_inverse=True)
+        f_order, f_rank = _first_touch_order(f_first)
+        f_rows, f_first = f_rows[f_order], f_first[f_order]
         fv = tree.fvectors.data[torch.from_numpy(f_rows).to(dev)].clone()
-        f_local = torch.from_numpy(finv.reshape(-1)).to(dev)
-    return FrameTables(torch.cat(parts).clone(), rows_per_level,
+        f_local = torch.from_numpy(f_rank[finv.reshape(-1)]).to(dev)
+    return FrameTables(corners, rows_per_level,
                        torch.from_numpy(local.reshape(n, nl * 8)).to(dev),
-                       torch.from_numpy(weights.reshape(n, nl * 8)).to(dev), fv, f_rows, f_local)
+                       torch.from_numpy(weights.reshape(n, nl * 8)).to(dev), fv, f_rows, f_local,
+                       corner_local, first[order], f_first)
+
+
+def touched_rows(first: np.ndarray | None, n_rows: int, batch: int, n_sample: int,
+                 iters: int) -> list[int]:
+    """Per eq. (1) iteration, how many leading rows of a table numbered by first touch
+    (:class:`FrameTables`; ``first`` None: every row) its batches so far have touched,
+    at least one: iteration ``it`` takes sample rows ``it * batch`` on, wrapping around the
+    ``n_sample`` rows. The rows after them have had no gradient yet, so Adam leaves them
+    unchanged (zero moments, zero gradient) and may skip them."""
+    if first is None or n_rows == 0:
+        return [n_rows] * iters
+    ends = np.minimum((np.arange(iters) + 1) * batch, n_sample)
+    return np.maximum(np.searchsorted(first, ends, side="left"), 1).tolist()
 
 
 def bf16_copy(decoder: torch.nn.Module) -> torch.nn.Module:
@@ -427,6 +473,9 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
         if fv is not None:
             fv.grad = torch.zeros_like(fv)
         bufs = IterationBuffers.empty(frame_decoder, head, tables, bs)
+    # Adam steps only the rows the batches have touched so far (a prefix of each table)
+    corner_rows = touched_rows(tables.corner_first, len(corners), bs, n_sample, iters)
+    f_rows = touched_rows(tables.f_first, 0 if fv is None else len(fv), bs, n_sample, iters)
     scale = -(torch.ones((), device=dev) / bs)  # d loss / d cosine sum, as autograd has it
     last_loss: torch.Tensor | None = None
     for it in range(iters):
@@ -441,15 +490,17 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
                 cos_sum, ge, gf = frozen_cosine_grads(frame_decoder, head, e, f_b,
                                                       _rows(t_v, sl), _rows(t_c, sl), scale,
                                                       bufs.body, bufs.head)
-                scatter_sample_grads(tables, sl, ge, gf, corners.grad,
-                                     None if fv is None else fv.grad, bufs)
+                nc, nf = corner_rows[it], f_rows[it]
+                scatter_sample_grads(tables, sl, ge, gf, corners.grad[:nc],
+                                     None if fv is None else fv.grad[:nf], bufs)
                 loss = -cos_sum / bs
+            step_rows(opt, {corners: nc} if fv is None else {corners: nc, fv: nf})
         else:
             loss = -adaptive.cosine_sum(
                 decode_rows(frame_decoder, tables, corners, fv, sl, bf16), _rows(unit, sl)) / bs
             opt.zero_grad(set_to_none=True)
             loss.backward()
-        opt.step()
+            opt.step()
         last_loss = loss.detach()
     if last_loss is not None:
         require_finite("eq. (1) (map optimisation)", "loss, corner feature or F vector",
@@ -459,10 +510,10 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
 
     # 5. scatter the frame's parameters back; count the observation of each finest voxel
     with torch.no_grad():
-        base = 0
-        for lv, u in zip(tree.levels, tables.corner_rows, strict=True):
-            lv.features.data[torch.from_numpy(u).to(dev)] = corners[base: base + len(u)]
-            base += len(u)
+        for lv, u, here in zip(tree.levels, tables.corner_rows, tables.corner_local,
+                               strict=True):
+            lv.features.data[torch.from_numpy(u).to(dev)] = corners.index_select(
+                0, torch.from_numpy(here).to(dev))
         if fv is not None and len(tables.f_rows):
             tree.fvectors.data[torch.from_numpy(tables.f_rows).to(dev)] = fv.detach()
     seen = np.zeros(len(state.counts), bool)  # each finest voxel the frame saw, once
