@@ -122,18 +122,18 @@ def frame_tables(state: MapState, points: np.ndarray, vidx: np.ndarray) -> Frame
         uc, cinv = np.unique(lv.voxel_corners.data[uv].reshape(-1), return_inverse=True)
         c_first = np.full(len(uc), n, np.int64)
         np.minimum.at(c_first, cinv, np.repeat(v_first, 8))  # a corner: its voxels' first
-        levels.append((at, cinv.reshape(len(uv), 8) + base, vinv.reshape(-1)))
+        levels.append((at, cinv.reshape(len(uv), 8) + base, vinv.reshape(-1),
+                       slice(base, base + len(uc))))
         weights[at, li] = lv.trilinear_weights(points[at])
         rows_per_level.append(uc)
         firsts.append(c_first)
         parts.append(lv.features.data[torch.from_numpy(uc).to(dev)])
         base += len(uc)
-    first = np.concatenate(firsts) if firsts else np.zeros(0, np.int64)
+    first = np.concatenate(firsts)
     order, rank = _first_touch_order(first)
-    for li, (at, cinv, vinv) in enumerate(levels):
+    for li, (at, cinv, vinv, _) in enumerate(levels):
         local[at, li] = rank[cinv][vinv]
-    starts = np.cumsum([0, *(len(u) for u in rows_per_level)])
-    corner_local = [rank[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
+    corner_local = [rank[block] for *_, block in levels]
     corners = torch.cat(parts).index_select(0, torch.from_numpy(order).to(dev))
     fv = f_local = f_first = None
     f_rows = np.zeros(0, np.int64)
@@ -473,9 +473,10 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
         if fv is not None:
             fv.grad = torch.zeros_like(fv)
         bufs = IterationBuffers.empty(frame_decoder, head, tables, bs)
-    # Adam steps only the rows the batches have touched so far (a prefix of each table)
-    corner_rows = touched_rows(tables.corner_first, len(corners), bs, n_sample, iters)
-    f_rows = touched_rows(tables.f_first, 0 if fv is None else len(fv), bs, n_sample, iters)
+        # Adam steps only the rows the batches have touched so far (a prefix of each table)
+        corner_prefix = touched_rows(tables.corner_first, len(corners), bs, n_sample, iters)
+        f_prefix = touched_rows(tables.f_first, 0 if fv is None else len(fv), bs, n_sample,
+                                iters)
     scale = -(torch.ones((), device=dev) / bs)  # d loss / d cosine sum, as autograd has it
     last_loss: torch.Tensor | None = None
     for it in range(iters):
@@ -490,7 +491,7 @@ def map_frame(state: MapState, lpc: LanguagePointCloud,
                 cos_sum, ge, gf = frozen_cosine_grads(frame_decoder, head, e, f_b,
                                                       _rows(t_v, sl), _rows(t_c, sl), scale,
                                                       bufs.body, bufs.head)
-                nc, nf = corner_rows[it], f_rows[it]
+                nc, nf = corner_prefix[it], f_prefix[it]
                 scatter_sample_grads(tables, sl, ge, gf, corners.grad[:nc],
                                      None if fv is None else fv.grad[:nf], bufs)
                 loss = -cos_sum / bs
