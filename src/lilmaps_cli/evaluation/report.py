@@ -86,6 +86,8 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult],
     - the measurement update: LiLMaps_SEM >= LiLMaps*_SEM + 4 A, and better in mIoU;
     - LiLMaps beats VLMaps2D on A, mR, mP and mIoU, for every input;
     - the adaptive decoder >= every decoder pretrained on another vocabulary (A and mIoU);
+    - the full decoder >= the simple one at the same settings (LiLMaps_GT against
+      LiLMaps^simple_Adaptive, both GT input and the ema update: A and mIoU);
     - the tau sweep's shape: stored features never grow with tau, and GT input stores at
       most its classes;
     - the LiLMaps map needs >= 10x fewer bytes than Fusion3D's at comparable accuracy (at
@@ -124,7 +126,7 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult],
         for inp in ("GT", "SEM", "ENC"):
             ours, vl = f"LiLMaps_{inp}", f"VLMaps2D_{inp}"
             if ours in cell and vl in cell:
-                worse = [n for k, n in _KEYS if m(ours, k) <= m(vl, k)]
+                worse = [n for k, n in _KEYS if not m(ours, k) > m(vl, k)]  # NaN: worse
                 detail = ", ".join(f"{n} {_pct(m(ours, k))} vs {_pct(m(vl, k))}"
                                    for k, n in _KEYS)
                 checks.append(Check(f"{pre}{ours} beats {vl} on every metric", not worse,
@@ -133,13 +135,22 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult],
         others = [r.label for r in grid.rows_of("decoders") if r.scene == scene
                   and r.decoder_init not in ("adaptive", "pretrained") and r.label in cell]
         if adaptive in cell and others:
-            worse = [o for o in others for k in ("accuracy", "miou") if m(o, k) > m(adaptive, k)]
+            worse = [o for o in others for k in ("accuracy", "miou")
+                     if not m(adaptive, k) >= m(o, k)]
             detail = "; ".join(f"{o.split('_', 1)[1]} A {_pct(m(o, 'accuracy'))} mIoU "
                                f"{_pct(m(o, 'miou'))}" for o in others)
             checks.append(Check(
                 f"{pre}adaptive decoder >= decoders pretrained on other vocabularies",
                 not worse, f"Adaptive A {_pct(m(adaptive, 'accuracy'))} mIoU "
                            f"{_pct(m(adaptive, 'miou'))}; {detail}"))
+        if "LiLMaps_GT" in cell and adaptive in cell:  # two decimals: they lie close
+            pairs = [(n, m("LiLMaps_GT", k), m(adaptive, k))
+                     for k, n in (("accuracy", "A"), ("miou", "mIoU"))]
+            checks.append(Check(
+                f"{pre}full decoder >= simple decoder at the same settings (GT)",
+                all(full >= simple for _, full, simple in pairs),
+                ", ".join(f"{n} {100 * full:.2f} vs {100 * simple:.2f}"
+                          for n, full, simple in pairs)))
         checks += _tau_checks(grid, results, scene, pre)
         for inp in ("GT", "SEM", "ENC"):
             ours, fu = f"LiLMaps_{inp}", f"Fusion3D_{inp}"
