@@ -4,7 +4,8 @@ report, the query example) and the issue's expected results at that size.
 The expected results (issues 4 and 11) on the built-in apartment:
 LiLMaps_GT accuracy >= 95 %; the measurement update gives LiLMaps_SEM >= +4 A over
 LiLMaps*_SEM and a better mIoU; LiLMaps beats VLMaps2D on every metric for every input; the
-LiLMaps map needs at least 10x fewer bytes than Fusion3D at comparable accuracy. Each is
+LiLMaps map needs at least 10x fewer bytes than Fusion3D at comparable accuracy; the full
+decoder at least as good as the simple one at the same settings. Each is
 its own test so that a miss names itself with its numbers.
 
 At the ``--quick`` size some of the paper's claims are not reached (README, "Results":
@@ -106,6 +107,16 @@ def test_lilmaps_gt_accuracy_quality_threshold(demo: dict[str, Any]) -> None:
 
 def test_lilmaps_gt_accuracy_at_least_95(demo: dict[str, Any]) -> None:
     assert metric(demo["rows"]["LiLMaps_GT"], "accuracy") >= 0.95
+
+
+def test_full_decoder_at_least_the_simple_decoder(demo: dict[str, Any]) -> None:
+    # issue 11 §1: at the demo's iteration count, the full decoder (16-float corners and an
+    # F vector per coarse voxel) >= the simple one (96-float corners), same input and
+    # settings. At this size 97.7 / 95.1 against 97.5 / 94.9 (A / mIoU, fp32 and bf16 alike);
+    # the reduced demo's tie (0.03 mIoU behind) is reported in its expected results
+    full, simple = demo["rows"]["LiLMaps_GT"], demo["rows"]["LiLMaps^simple_Adaptive"]
+    for key in ("accuracy", "miou"):
+        assert metric(full, key) >= metric(simple, key), (key, full[key], simple[key])
 
 
 def test_measurement_update_close_to_none_on_sem(demo: dict[str, Any]) -> None:
