@@ -389,23 +389,30 @@ def test_decoding_in_chunks_gives_one_calls_features(scene, reference):
     assert inside.any() and not whole[~inside].any()
 
 
-def test_gram_form_maps_what_the_plain_decoder_maps(scene, tmp_path, monkeypatch):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_gram_form_maps_what_the_plain_decoder_maps(scene, tmp_path, monkeypatch, precision):
     """eq. (1) through its Gram form (:mod:`lilmaps_cli.mapping.gram`, what the built-in
     decoders run) and through the plain D-dim decoder with autograd (what a decoder
-    without a body gets) build the same map up to float32 rounding, which Adam amplifies
-    (it moves every parameter by about lr = 0.03 a step whatever its gradient's size, so a
-    gradient near 0 may flip its sign): after three iterations of one frame all but
-    0.1 % of the corner features' and F vectors' values within 1e-3 (a wrong gradient
-    would move most by a step), after three frames the same voxels and observation counts
-    and the same accuracy."""
+    without a body gets) build the same map up to rounding, which Adam amplifies (it moves
+    every parameter by about lr = 0.03 a step whatever its gradient's size, so a gradient
+    near 0 may flip its sign).
+
+    In fp32: after three iterations of one frame all but 0.1 % of the corner features' and
+    F vectors' values within 1e-3 (a wrong gradient would move most by a step). In bf16
+    the two forms round their products to 8 significant bits in different places, and
+    the small gradients of a first frame flip often (measured: 34-87 % of the values
+    beyond 1e-3, 5-14 % beyond a step): there only the bound of two steps an iteration
+    holds. In both, after three frames the same voxels and observation counts and the same
+    accuracy (the precision is pinned: ``auto`` would be fp32 on one machine and bf16 on
+    another)."""
     from lilmaps_cli.mapping import frame
 
     def both(name: str, **kw) -> tuple[MapState, MapState, list[float]]:
         gram, plain = tmp_path / f"gram_{name}.h5", tmp_path / f"plain_{name}.h5"
-        run_mapping(scene["path"], gram, _cfg(**kw))
+        run_mapping(scene["path"], gram, _cfg(precision=precision, **kw))
         with monkeypatch.context() as mp:
             mp.setattr(frame, "has_body", lambda decoder: False)
-            run_mapping(scene["path"], plain, _cfg(**kw))
+            run_mapping(scene["path"], plain, _cfg(precision=precision, **kw))
         acc = [_accuracy(load_map(p), scene)[0] for p in (gram, plain)]
         return MapState.load(gram)[0], MapState.load(plain)[0], acc
 
@@ -414,8 +421,9 @@ def test_gram_form_maps_what_the_plain_decoder_maps(scene, tmp_path, monkeypatch
              for la, lb in zip(sa.octree.levels, sb.octree.levels, strict=True)]
     pairs.append((sa.octree.fvectors.data, sb.octree.fvectors.data))
     for a, b in pairs:  # a gradient near 0 may flip its sign: up to a step apart, rarely
-        apart = (a - b).abs()  # (measured: at most 0.01 % of the values beyond 1e-3)
-        assert float((apart > 1e-3).float().mean()) < 1e-3
+        apart = (a - b).abs()  # (measured in fp32: at most 0.01 % of the values beyond 1e-3)
+        if precision == "fp32":
+            assert float((apart > 1e-3).float().mean()) < 1e-3
         assert float(apart.max()) < 2 * 3 * sa.cfg.lr_features
     sa, sb, acc = both("long", max_frames=3)
     np.testing.assert_array_equal(sa.counts.data, sb.counts.data)
