@@ -192,7 +192,7 @@ def main() -> None:
     if len(late_idx) < 5 and len(voxels) >= early.stop + 5:
         late_idx = np.arange(len(voxels) - 5, len(voxels))
     growth = float(voxels[late_idx].mean() / early_vox) if len(late_idx) else float("nan")
-    ratio = ratio_pp = ratio_machine = float("nan")
+    ratio = ratio_pp = ratio_machine = ratio_median = ratio_machine_median = float("nan")
     late_s = late_pp = float("nan")
     early_s = float(fs[early].mean())
     early_pp = float((fs[early] / points[early]).mean())
@@ -205,6 +205,11 @@ def main() -> None:
         # reads as a cost of the map's size
         in_probes = fs / probe
         ratio_machine = float(in_probes[late_idx].mean() / in_probes[early].mean())
+        # the same with medians, which one frame slowed by a neighbour's burst does not
+        # move (reported beside the mean, which the target reads)
+        ratio_median = float(np.median(fs[late_idx]) / np.median(fs[early]))
+        ratio_machine_median = float(np.median(in_probes[late_idx])
+                                     / np.median(in_probes[early]))
 
     # sanity: accuracy of the map on the ground truth it observed; bytes per mapped m^2
     m = load_lilmaps_map(map_path)
@@ -250,6 +255,8 @@ def main() -> None:
         "probe_ms_early": float(probe[early].mean()),
         "probe_ms_late": float(probe[late_idx].mean()) if len(late_idx) else None,
         "late_over_early_in_probe_units": ratio_machine,
+        "late_over_early_median": ratio_median,
+        "late_over_early_in_probe_units_median": ratio_machine_median,
         "map_bytes": summary.map_bytes, "mapped_m2": mapped_m2,
         "map_bytes_per_m2": summary.map_bytes / max(mapped_m2, 1e-9),
         "accuracy_on_observed_gt": accuracy, "coverage": float(inside.mean()),
@@ -260,14 +267,17 @@ def main() -> None:
         "load_average_1min": os.getloadavg()[0],
         "device": str(device),
         "gpu": torch.cuda.get_device_name(device) if on_gpu else None,
+        # every frame's numbers, so that a ratio can be read again from the run
+        "per_frame": {"seconds": fs.tolist(), "points": points.tolist(),
+                      "fine_voxels": voxels.tolist(), "probe_ms": probe.tolist()},
     }
     # the issue's targets: the 2-core CPU's, and a GPU's frames/s (one H100)
     fps_target = 30.0 if on_gpu else 2.0
     # on a GPU the CPU probe says little of the frame's speed: the ratio in seconds
     if on_gpu:
-        cost_ratio, cost_unit = ratio, "in seconds"
+        cost_ratio, cost_median, cost_unit = ratio, ratio_median, "in seconds"
     else:
-        cost_ratio = ratio_machine
+        cost_ratio, cost_median = ratio_machine, ratio_machine_median
         cost_unit = "in units of the machine probe taken after each frame"
     targets = [
         ("decoder optimisation (Algorithm 1, N_opt 100) >= 10 steps/s",
@@ -277,7 +287,8 @@ def main() -> None:
          f"640x480, stride 2) on {results['device']}",
          f"{summary.fps:.2f} frames/s", summary.fps >= fps_target),
         (f"per-frame time late (map >= 10x) / early <= 1.3, {cost_unit}",
-         (f"{cost_ratio:.2f} (in seconds {ratio:.2f}, per point {ratio_pp:.2f}; probe "
+         (f"{cost_ratio:.2f} (median {cost_median:.2f}; in seconds {ratio:.2f}, "
+          f"per point {ratio_pp:.2f}; probe "
           f"{results['probe_ms_early']:.2f} -> {results['probe_ms_late']:.2f} ms; the late "
           f"frames' map {growth:.2f}x the early one's {early_vox:.0f} fine voxels)")
          if len(late_idx) >= 5 else f"not measured: {len(voxels)} frames are too few",
