@@ -113,7 +113,7 @@ def test_full_decoder_at_least_the_simple_decoder(demo: dict[str, Any]) -> None:
     # issue 11 §1: at the demo's iteration count, the full decoder (16-float corners and an
     # F vector per coarse voxel) >= the simple one (96-float corners), same input and
     # settings. At this size 97.7 / 95.1 against 97.5 / 94.9 (A / mIoU, fp32 and bf16 alike);
-    # the reduced demo's tie (0.03 mIoU behind) is reported in its expected results
+    # the reduced demo's near tie (0.02-0.04 mIoU behind) is reported in its expected results
     full, simple = demo["rows"]["LiLMaps_GT"], demo["rows"]["LiLMaps^simple_Adaptive"]
     for key in ("accuracy", "miou"):
         assert metric(full, key) >= metric(simple, key), (key, full[key], simple[key])

@@ -72,6 +72,7 @@ COMPARABLE_ACCURACY = 0.05  # "comparable accuracy": within 5 points of Fusion3D
 GT_ACCURACY = 0.95  # LiLMaps_GT's accuracy (the paper: 95-98)
 UPDATE_GAIN = 0.04  # the measurement update's gain in A on SEM (the paper: +4 to +7)
 _KEYS = (("accuracy", "A"), ("mean_recall", "mR"), ("mean_precision", "mP"), ("miou", "mIoU"))
+_A_MIOU = (_KEYS[0], _KEYS[3])  # the decoder claims' two metrics
 
 
 def _pct(x: float) -> str:
@@ -135,8 +136,7 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult],
         others = [r.label for r in grid.rows_of("decoders") if r.scene == scene
                   and r.decoder_init not in ("adaptive", "pretrained") and r.label in cell]
         if adaptive in cell and others:
-            worse = [o for o in others for k in ("accuracy", "miou")
-                     if not m(adaptive, k) >= m(o, k)]
+            worse = [o for o in others for k, _ in _A_MIOU if not m(adaptive, k) >= m(o, k)]
             detail = "; ".join(f"{o.split('_', 1)[1]} A {_pct(m(o, 'accuracy'))} mIoU "
                                f"{_pct(m(o, 'miou'))}" for o in others)
             checks.append(Check(
@@ -144,8 +144,7 @@ def expected_checks(grid: Grid, results: Mapping[str, CellResult],
                 not worse, f"Adaptive A {_pct(m(adaptive, 'accuracy'))} mIoU "
                            f"{_pct(m(adaptive, 'miou'))}; {detail}"))
         if "LiLMaps_GT" in cell and adaptive in cell:  # two decimals: they lie close
-            pairs = [(n, m("LiLMaps_GT", k), m(adaptive, k))
-                     for k, n in (("accuracy", "A"), ("miou", "mIoU"))]
+            pairs = [(n, m("LiLMaps_GT", k), m(adaptive, k)) for k, n in _A_MIOU]
             checks.append(Check(
                 f"{pre}full decoder >= simple decoder at the same settings (GT)",
                 all(full >= simple for _, full, simple in pairs),
