@@ -7,7 +7,10 @@ with the error's ``exit_code``; a traceback is shown only with ``--debug``.
 Exit codes, the same in every command: 2 bad usage or option value (:class:`LilmapsError`),
 3 bad or missing input file (:class:`InputFormatError`), 4 missing dependency, model or
 device (:class:`DependencyError`), 5 the computation produced a NaN or infinity
-(:class:`NumericalError`), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).
+(:class:`NumericalError`), 6 an I/O error while reading or writing a file: disk full,
+quota, EIO (:class:`StorageError`), 7 an ablation grid finished with failed cells
+(:class:`CellsFailedError`), 8 the output is locked by another running lilmaps
+(:class:`OutputLockedError`), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).
 """
 
 from __future__ import annotations
@@ -49,3 +52,23 @@ class NumericalError(LilmapsError):
     optimisation: the run stops before anything non-finite is written."""
 
     exit_code = 5
+
+
+class StorageError(LilmapsError):
+    """The operating system failed a read or write (disk full, quota exceeded, EIO): the
+    file is named, and so is the space needed or left where it is known."""
+
+    exit_code = 6
+
+
+class CellsFailedError(LilmapsError):
+    """An ablation grid ran to its end but some of its cells failed (each named in the
+    report); the cells that succeeded are kept."""
+
+    exit_code = 7
+
+
+class OutputLockedError(LilmapsError):
+    """Another running lilmaps holds the lock of this output (its pid and host named)."""
+
+    exit_code = 8
