@@ -51,19 +51,22 @@ def describe_dataset(path: Path) -> dict[str, Any]:
     from ..validate.dataset import face_share_caution
 
     with Dataset(path) as ds:
-        faces = share_on_voxel_faces(ds.gt_points, OctreeConfig().leaf_size)
-        labels = ds.gt_labels
+        has_gt = ds.has_gt
+        points = ds.gt_points if has_gt else np.zeros((0, 3), np.float32)
+        labels = ds.gt_labels if has_gt else np.zeros(0, np.int32)
+        faces = share_on_voxel_faces(points, OctreeConfig().leaf_size) if has_gt else None
         counts = np.bincount(labels[labels >= 0], minlength=len(ds.label_names))
         k = ds.intrinsics
         return {
             "file": str(path), "type": "dataset", "source": ds.source,
             "frames": ds.n_frames, "width": ds.width, "height": ds.height,
             "hfov_deg": float(np.degrees(2 * np.arctan(ds.width / (2 * k[0, 0])))),
+            "has_gt": has_gt,
             "gt_points": int(labels.shape[0]), "gt_unlabelled": int((labels < 0).sum()),
             # reading the points checks them too (finite), as map and eval would
-            "gt_bounds": _bounds(ds.gt_points),
+            "gt_bounds": _bounds(points),
             "gt_on_voxel_faces": faces,
-            "cautions": [c for c in (face_share_caution(faces, path),) if c],
+            "cautions": [c for c in (face_share_caution(faces, path),) if c] if has_gt else [],
             "labels": {n: int(c) for n, c in zip(ds.label_names, counts, strict=True)},
             "label_set": ds.label_set,
             "text_encoder": ds.text_encoder, "prompt": ds.prompt,
@@ -121,14 +124,19 @@ def _print_dataset(d: dict[str, Any]) -> None:
     _row(t, "source", d["source"])
     _row(t, "frames", f"{d['frames']} at {d['width']} x {d['height']} "
               f"(hfov {d['hfov_deg']:.1f} deg)")
-    _row(t, "GT points", f"{d['gt_points']} ({d['gt_unlabelled']} unlabelled)")
+    if not d["has_gt"]:
+        _row(t, "ground truth", "none (an unlabelled recording)")
+    else:
+        _row(t, "GT points", f"{d['gt_points']} ({d['gt_unlabelled']} unlabelled)")
     if d["gt_bounds"] is not None:
         lo, hi = d["gt_bounds"]
         _row(t, "GT extent", " x ".join(f"{b - a:.2f}" for a, b in zip(lo, hi, strict=True))
              + " m")
-    _row(t, "GT on voxel faces", ", ".join(
-        f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", d["gt_on_voxel_faces"], strict=True)))
-    _row(t, "labels", str(len(d["labels"])))
+    if d["gt_on_voxel_faces"] is not None:
+        _row(t, "GT on voxel faces", ", ".join(
+            f"{ax} {100 * v:.1f} %" for ax, v in zip("xyz", d["gt_on_voxel_faces"],
+                                                      strict=True)))
+    _row(t, "labels" if d["has_gt"] else "vocabulary", str(len(d["labels"])))
     _row(t, "label set", d["label_set"] or "none (the source's own categories)")
     _row(t, "text encoder", f"{d['text_encoder']} (dim {d['embedding_dim']}, "
               f"prompt {d['prompt']!r})")
@@ -142,14 +150,16 @@ def _print_dataset(d: dict[str, Any]) -> None:
         _row(t, "SEM views", describe(ViewStats(**d["sem_views"]), coverage=True))
     _row(t, "file size", _mb(d["file_bytes"]))
     out.print(t)
-    lt = Table(title="labels", title_justify="left")
+    lt = Table(title="labels" if d["has_gt"] else "vocabulary (no GT)", title_justify="left")
     lt.add_column("#", justify="right")
     lt.add_column("label")
-    lt.add_column("GT points", justify="right")
-    lt.add_column("%", justify="right")
+    if d["has_gt"]:
+        lt.add_column("GT points", justify="right")
+        lt.add_column("%", justify="right")
     total = max(1, sum(d["labels"].values()))
     for i, (name, n) in enumerate(d["labels"].items()):
-        lt.add_row(str(i), escape(name), str(n), f"{100 * n / total:.1f}")
+        lt.add_row(str(i), escape(name), *((str(n), f"{100 * n / total:.1f}") if d["has_gt"]
+                                           else ()))
     out.print(lt)
     for caution in d["cautions"]:
         out.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)

@@ -223,6 +223,8 @@ def map_command(
                    "--encoder's features file": features, "--decoder-track": decoder_track})
     with open_dataset(dataset) as ds:  # a missing or malformed dataset fails here, too
         n_frames = ds.n_frames
+        if cfg.inputs.variant in ("gt", "sem"):
+            ds.require_gt(f"--input {cfg.inputs.variant}")
         if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it
             check_pixel_encoder(cfg.inputs.encoder, ds)
     if point is not None:

@@ -3,11 +3,12 @@
 Layout (DESIGN.md)::
 
     attrs: format ("lilmaps-dataset"), version, source, text_encoder, prompt,
-           label_set ("" = the source's own categories; else e.g. "matterport21")
+           label_set ("" = the source's own categories; else e.g. "matterport21"),
+           has_gt (absent = true; false: an unlabelled recording without gt/)
     labels/names        (K,) utf-8 strings
     labels/embeddings   (K, D) float32, L2-normalised
-    gt/points           (N, 3) float32, world
-    gt/labels           (N,) int32 index into labels/names, -1 = unlabelled
+    gt/points           (N, 3) float32, world                    (absent when has_gt false)
+    gt/labels           (N,) int32 index into labels/names, -1 = unlabelled     (idem)
     camera/intrinsics   (3, 3) float64; attrs width, height
     frames/pose         (T, 4, 4) float64 camera-to-world
     frames/depth        (T, H, W) float32 metres, 0 = invalid   (chunked, compressed)
@@ -64,6 +65,7 @@ class DatasetHeader:
     prompt: str = "{}"
     extra: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable provenance
     label_set: str = ""  # the label set the source's categories were mapped onto ("" = none)
+    has_gt: bool = True  # False: an unlabelled recording (no gt/ arrays; labels = a vocabulary)
 
 
 class DatasetWriter:
@@ -104,15 +106,17 @@ class DatasetWriter:
         f.attrs["prompt"] = h.prompt
         f.attrs["label_set"] = h.label_set
         f.attrs["extra"] = json.dumps(h.extra)
+        f.attrs["has_gt"] = bool(h.has_gt)
         emb = normalize_rows(h.label_embeddings)
         if emb.shape[0] != len(h.label_names):
             raise ValueError("label_embeddings and label_names disagree in length")
         f.create_dataset("labels/names", data=np.array(h.label_names, dtype=h5py.string_dtype()))
         f.create_dataset("labels/embeddings", data=emb)
-        f.create_dataset("gt/points", data=np.asarray(h.gt_points, np.float32),
-                         compression="gzip", compression_opts=1)
-        f.create_dataset("gt/labels", data=np.asarray(h.gt_labels, np.int32),
-                         compression="gzip", compression_opts=1)
+        if h.has_gt:
+            f.create_dataset("gt/points", data=np.asarray(h.gt_points, np.float32),
+                             compression="gzip", compression_opts=1)
+            f.create_dataset("gt/labels", data=np.asarray(h.gt_labels, np.int32),
+                             compression="gzip", compression_opts=1)
         cam = f.create_dataset("camera/intrinsics", data=np.asarray(h.intrinsics, np.float64))
         cam.attrs["width"] = int(h.width)
         cam.attrs["height"] = int(h.height)
@@ -202,6 +206,7 @@ class Dataset:
         self.height = int(chk.dims["H"])
         self.has_semantic = chk.has("frames/semantic")
         self.has_rgb = chk.has("frames/rgb")
+        self.has_gt = bool(chk.value("has_gt", default=True))
         self._gt_points: np.ndarray | None = None
         self._gt_labels: np.ndarray | None = None
 
@@ -214,25 +219,37 @@ class Dataset:
     def embedding_dim(self) -> int:
         return int(self.label_embeddings.shape[1])
 
+    def require_gt(self, needed_by: str) -> None:
+        """A one-line error when this dataset has no ground truth and ``needed_by`` needs it
+        (:func:`lilmaps_cli.validate.dataset.require_gt`)."""
+        from ..validate.dataset import require_gt
+
+        require_gt(self.has_gt, self.path, needed_by)
+
     @property
     def gt_points(self) -> np.ndarray:
+        self.require_gt("reading gt/points")
         if self._gt_points is None:
             self._gt_points = self._chk.read("gt/points").astype(np.float32)
         return self._gt_points
 
     @property
     def gt_labels(self) -> np.ndarray:
+        self.require_gt("reading gt/labels")
         if self._gt_labels is None:
             self._gt_labels = self._chk.read("gt/labels").astype(np.int32)
         return self._gt_labels
 
     def header(self) -> DatasetHeader:
+        no_points, no_labels = np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
         return DatasetHeader(
             source=self.source, label_names=list(self.label_names),
-            label_embeddings=self.label_embeddings, gt_points=self.gt_points,
-            gt_labels=self.gt_labels, intrinsics=self.intrinsics, width=self.width,
+            label_embeddings=self.label_embeddings,
+            gt_points=self.gt_points if self.has_gt else no_points,
+            gt_labels=self.gt_labels if self.has_gt else no_labels,
+            intrinsics=self.intrinsics, width=self.width,
             height=self.height, text_encoder=self.text_encoder, prompt=self.prompt,
-            extra=dict(self.extra), label_set=self.label_set)
+            extra=dict(self.extra), label_set=self.label_set, has_gt=self.has_gt)
 
     def content_digest(self) -> str:
         """A short SHA-256 of what every evaluation of this dataset rests on: the label
@@ -245,8 +262,8 @@ class Dataset:
         h = hashlib.sha256()
         h.update("\n".join(self.label_names).encode())
         h.update(np.asarray([self.width, self.height], np.int64).tobytes())
-        for a in (self.label_embeddings, self.intrinsics, self.poses, self.gt_points,
-                  self.gt_labels):
+        gt = (self.gt_points, self.gt_labels) if self.has_gt else ()
+        for a in (self.label_embeddings, self.intrinsics, self.poses, *gt):
             h.update(str(a.shape).encode())
             h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()[:16]

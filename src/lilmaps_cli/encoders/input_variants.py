@@ -41,6 +41,7 @@ class GTInput:
     name: str = "gt"
 
     def __post_init__(self) -> None:
+        self.dataset.require_gt("--input gt")
         labelled = self.dataset.gt_labels >= 0
         self._tree = cKDTree(self.dataset.gt_points[labelled])
         self._labels = self.dataset.gt_labels[labelled].astype(np.int64)
@@ -62,6 +63,7 @@ class SemanticInput:
     name: str = "sem"
 
     def __post_init__(self) -> None:
+        self.dataset.require_gt("--input sem")
         if not self.dataset.has_semantic:
             raise InputFormatError("dataset has no semantic images; --input sem needs them",
                                    path=self.dataset.path, field="frames/semantic")

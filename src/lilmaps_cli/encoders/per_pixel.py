@@ -63,6 +63,7 @@ PIXEL_ENCODERS.register(PixelEncoderSpec(
     "simulated", "simulated[:key=value,...]",
     "an LSeg-like encoder simulated from the scene's ground truth",
     build="lilmaps_cli.encoders.simulated:from_spec",
+    check="lilmaps_cli.encoders.simulated:check_spec",
     revision=2))  # 2: the default cell follows the image size (80 cells across)
 PIXEL_ENCODERS.register(PixelEncoderSpec(
     "maskclip", "maskclip:ARCH:WEIGHTS[,key=value,...]",

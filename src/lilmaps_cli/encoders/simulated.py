@@ -459,10 +459,17 @@ class SimulatedEncoder:
         return self.features(self.read(frame), frame.index)
 
 
+def check_spec(rest: str, spec: str, dataset: Dataset) -> None:
+    """Before any work: the options parse and the dataset has the GT to simulate from."""
+    dataset.require_gt(f"--encoder {spec}")
+    options_to_config(SimulatedConfig, parse_options(rest, spec), spec)
+
+
 def from_spec(rest: str, spec: str, dataset: Dataset | None, seed: int = 0
               ) -> SimulatedEncoder:
     """``simulated[:key=value,...]`` (the keys are :class:`SimulatedConfig`'s fields)."""
     if dataset is None:
         raise LilmapsError(f"encoder {spec!r} simulates from a dataset's ground truth")
+    dataset.require_gt(f"--encoder {spec}")
     cfg = options_to_config(SimulatedConfig, parse_options(rest, spec), spec)
     return SimulatedEncoder(dataset, cfg, seed=seed)

@@ -290,6 +290,7 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
     for name, (path, size, mtime) in zip(names, fingerprints, strict=True):
         grid.scenes[name] = path
         with open_dataset(path) as ds:
+            ds.require_gt("eval --ablation")
             has_sem = ds.has_semantic
             text_encoder = ds.text_encoder
             grid.n_classes[name] = int(np.unique(ds.gt_labels[ds.gt_labels >= 0]).size)

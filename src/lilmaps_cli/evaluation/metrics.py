@@ -327,6 +327,7 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
     m = load_map(map_or_path) if isinstance(map_or_path, str | Path) else map_or_path
     dpath = Path(dataset_path)
     with Dataset(dpath) as ds:
+        ds.require_gt("eval")
         if not allow_other_dataset:
             check_same_dataset(m.header, ds)
         names = list(ds.label_names)

@@ -8,6 +8,10 @@ size = the intrinsics' ``width`` x ``height``; JSON attributes that parse. The s
 non-zero, intrinsics positive, every pose rigid. GT points (finite) and labels (in range)
 are checked when first read; each frame's depth (finite, >= 0) and semantic labels (in
 range) when that frame is read, so no frame is read twice.
+
+A dataset without ground truth (an unlabelled recording: ``attrs["has_gt"]`` false) holds
+no ``gt/`` arrays; :func:`require_gt` is the one check that the commands needing GT
+(``eval``, ``map --input gt`` / ``sem``, the ablation) make before any work.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..errors import LilmapsError
 from . import rules as r
 from .core import Array, Attr, Checked, Spec
 
@@ -31,6 +36,7 @@ DATASET = Spec(
         Attr("prompt", "str", optional=True),
         Attr("label_set", "str", optional=True),
         Attr("extra", "json", optional=True),
+        Attr("has_gt", "bool", optional=True),  # absent = true
         Attr("width", "int", on="camera/intrinsics", dim="W", rules=(r.at_least(1),)),
         Attr("height", "int", on="camera/intrinsics", dim="H", rules=(r.at_least(1),)),
     ),
@@ -45,8 +51,10 @@ DATASET = Spec(
         Array("frames/semantic", ("T", "H", "W"), "int", optional=True, frames=True,
               rules=(r.index_range("K", "semantic label", low=-1),)),
         Array("frames/rgb", ("T", "H", "W", 3), "uint8", optional=True, frames=True),
-        Array("gt/points", ("N", 3), "float", rules=(r.finite("GT point coordinate"),)),
-        Array("gt/labels", ("N",), "int", rules=(r.index_range("K", "GT label", low=-1),)),
+        Array("gt/points", ("N", 3), "float", optional=True,
+              rules=(r.finite("GT point coordinate"),)),
+        Array("gt/labels", ("N",), "int", optional=True,
+              rules=(r.index_range("K", "GT label", low=-1),)),
     ),
 )
 
@@ -64,7 +72,26 @@ def validate_dataset(f: Any, path: str | Path) -> Checked:
         chk.fail("the dataset has no labels", field="labels/names")
     if chk.dims["D"] == 0:
         chk.fail("label embeddings have no dimensions", field="labels/embeddings")
+    has_gt = bool(chk.value("has_gt", default=True))
+    for key in GT_ARRAYS:
+        if has_gt and not chk.has(key):
+            chk.fail("missing dataset array", field=key)
+        if not has_gt and chk.has(key):
+            chk.fail("attrs[has_gt] is false, yet the array is present", field=key)
     return chk
+
+
+#: the ground truth's arrays: both present, or both absent with ``attrs["has_gt"]`` false
+GT_ARRAYS = ("gt/points", "gt/labels")
+
+
+def require_gt(has_gt: bool, path: str | Path, needed_by: str) -> None:
+    """A one-line error (exit 2) when the dataset at ``path`` has no ground truth and
+    ``needed_by`` (``"eval"``, ``"--input gt"``, ...) needs it."""
+    if not has_gt:
+        raise LilmapsError(f"the dataset has no ground truth (an unlabelled recording): "
+                           f"{needed_by} needs GT points and labels; map it with --input "
+                           "encoder and query it instead", path=path, field="gt")
 
 
 #: a share of a dataset's GT points on the voxel faces of one axis worth a caution
