@@ -4,6 +4,7 @@ The ScanNet20 subset is a label set: tests/test_label_sets.py."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import cv2
@@ -194,8 +195,10 @@ def _break(kind: str, root: Path):
     if kind == "empty mesh":
         write_scannet_labels_ply(ply, verts[:3], np.zeros((0, 3), int), np.ones(3))
         return ply, None, "face"
-    if kind == "no mesh":
+    if kind == "no mesh, no frames":  # without the labels ply, frames make a dataset w/o GT
         ply.unlink()
+        for d in ("color", "depth", "pose"):
+            shutil.rmtree(root / d)
         return root, None, "mesh"
     raise AssertionError(kind)
 
@@ -203,7 +206,7 @@ def _break(kind: str, root: Path):
 @pytest.mark.parametrize("kind", ["missing depth folder", "missing intrinsics",
                                   "frame counts differ", "non-rigid pose", "8-bit depth",
                                   "depth size differs", "unknown label id", "empty mesh",
-                                  "no mesh"])
+                                  "no mesh, no frames"])
 def test_bad_input_names_file_frame_field(tmp_path, kind):
     root, *_ = write_scene(tmp_path)
     where, frame, field = _break(kind, root)

@@ -187,6 +187,9 @@ class PrepareOptions:
     # None: the source's own categories; else a built-in label set (matterport21, scannet20,
     # mpcat40, nyu40) or a TSV file that maps them (datasets/label_sets.py)
     label_set: str | None = None
+    # the vocabulary of a recording without GT (``--labels a,b,c``); None: the label set's
+    # classes, or matterport21's (datasets/label_sets.recording_vocabulary)
+    labels: tuple[str, ...] | None = None
     # fx, fy, cx, cy of the frames (``--intrinsics``); None: square pixels at ``hfov_deg``
     intrinsics: tuple[float, float, float, float] | None = None
     # metres added to every pose and GT point (``--world-offset``): a scene whose floor or

@@ -40,11 +40,15 @@ def _numbers(text: str, n: int) -> tuple[float, ...] | None:
 
 
 def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
-    """``"540,540,540,360"`` -> ``(fx, fy, cx, cy)``."""
+    """``"540,540,540,360"`` -> ``(fx, fy, cx, cy)``; ``"fr1"`` -> TUM's fr1 camera."""
+    from ..datasets.source_options import TUM_INTRINSICS
+
+    if text.strip().lower() in TUM_INTRINSICS:
+        return TUM_INTRINSICS[text.strip().lower()]
     vals = _numbers(text, 4)
     if vals is None or vals[0] <= 0 or vals[1] <= 0:
-        raise LilmapsError(f"--intrinsics must be fx,fy,cx,cy with fx, fy > 0, got {text!r}",
-                           field="intrinsics")
+        raise LilmapsError(f"--intrinsics must be fx,fy,cx,cy with fx, fy > 0 (or "
+                           f"{'|'.join(TUM_INTRINSICS)}), got {text!r}", field="intrinsics")
     return vals  # type: ignore[return-value]
 
 
@@ -67,8 +71,12 @@ def _summary_table(summary: Any) -> Any:
     t.add_row("source", escape(summary.source))
     t.add_row("frames", f"{summary.frames} at {summary.width}x{summary.height}")
     t.add_row("frames/s", f"{summary.fps:.2f}")
-    t.add_row("GT points", f"{summary.n_gt_points:,}")
-    t.add_row("labels", escape(f"{len(summary.labels)}: {', '.join(summary.labels)}"))
+    t.add_row("GT points", f"{summary.n_gt_points:,}" if summary.has_gt
+              else "none (an unlabelled recording)")
+    t.add_row("labels" if summary.has_gt else "vocabulary",
+              escape(f"{len(summary.labels)}: {', '.join(summary.labels)}"))
+    for what, text in summary.notes.items():
+        t.add_row(escape(what), escape(text))
     if summary.label_set:
         t.add_row("label set", escape(summary.label_set))
     t.add_row("text encoder", escape(f"{summary.text_encoder} ({summary.embedding_dim}-D)"))
@@ -116,7 +124,14 @@ def prepare_command(
                                                  help="vlmaps: Matterport3D "
                                                  "category_mapping.tsv."),
     intrinsics: str | None = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy "
-                                          "(overrides --hfov)."),
+                                          "(overrides --hfov), or TUM's fr1|fr2|fr3."),
+    depth_scale: float | None = typer.Option(None, "--depth-scale", help="tum, replica: "
+                                             "depth PNG units per metre [5000, 6553.5]."),
+    max_dt: float | None = typer.Option(None, "--max-dt", metavar="SECONDS",
+                                        help="tum: colour/pose time match [0.02]."),
+    labels: str | None = typer.Option(None, "--labels", metavar="A,B,C",
+                                      help="Vocabulary of a recording without GT "
+                                      "[--label-set's classes, or matterport21's]."),
     world_offset: str | None = typer.Option(
         None, "--world-offset", metavar="X,Y,Z",
         help="Metres added to every pose and GT point: moves a scene whose floor or walls "
@@ -146,8 +161,9 @@ def prepare_command(
 
     width, height = parse_resolution(resolution)
     entry, arg = parse_source_spec(source)  # a bad SOURCE fails before the progress bar appears
-    flags = {"mesh": mesh, "category_mapping": category_mapping, "label_names": label_names}
-    src_opts = source_options(entry, {k: None if v is None else str(v) for k, v in flags.items()},
+    flags: dict[str, Any] = {k: None if v is None else str(v) for k, v in (
+        ("mesh", mesh), ("category_mapping", category_mapping), ("label_names", label_names))}
+    src_opts = source_options(entry, {**flags, "depth_scale": depth_scale, "max_dt": max_dt},
                               source_option)
     if scannet20:
         if label_set not in (None, "scannet20"):
@@ -159,6 +175,7 @@ def prepare_command(
                           sem_noise=sem_noise, sem_segment_noise=sem_segment_noise,
                           render=render, with_rgb=not no_rgb, gt_region=gt_region, gt_tol=gt_tol,
                           label_set=label_set,
+                          labels=None if labels is None else tuple(labels.split(",")),
                           intrinsics=None if intrinsics is None else parse_intrinsics(intrinsics),
                           world_offset=((0.0, 0.0, 0.0) if world_offset is None
                                         else parse_world_offset(world_offset)),

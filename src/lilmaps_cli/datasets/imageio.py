@@ -128,16 +128,24 @@ def read_rgb(path: Path, frame: int, field: str = "rgb",
 
 def read_depth_png_mm(path: Path, frame: int, field: str = "depth") -> np.ndarray:
     """(H, W) float32 metres from a 16-bit png in millimetres (0 = invalid)."""
+    return read_depth_png(path, frame, 1000.0, field)
+
+
+def read_depth_png(path: Path, frame: int, scale: float, field: str = "depth") -> np.ndarray:
+    """(H, W) float32 metres from a 16-bit png of ``scale`` units per metre (1000: millimetres;
+    TUM 5000, Replica 6553.5; 0 = invalid)."""
     import cv2
 
     arr = _decode(path, cv2.IMREAD_UNCHANGED, frame, field, "depth image")
+    unit = "millimetres" if scale == 1000.0 else f"1/{scale:g} m"
     if arr.dtype != np.uint16:
-        raise InputFormatError("depth png must be 16-bit millimetres, got "
-                               f"{8 * arr.dtype.itemsize}-bit pixels", path=path, frame=frame, field=field)
+        raise InputFormatError(f"depth png must be 16-bit {unit}, got "
+                               f"{8 * arr.dtype.itemsize}-bit pixels", path=path, frame=frame,
+                               field=field)
     if arr.ndim != 2:
         raise InputFormatError(f"depth image must be single-channel, got shape {arr.shape}",
                                path=path, frame=frame, field=field)
-    return (arr.astype(np.float32) / 1000.0).astype(np.float32)
+    return (arr.astype(np.float64) / float(scale)).astype(np.float32)
 
 
 def npy_shape(path: Path, frame: int, field: str) -> tuple[int, ...]:

@@ -191,3 +191,26 @@ def apply_label_set(src: SceneSource, label_set: LabelSet) -> SceneSource:
                                   for n, i in zip(src.label_names, lut.tolist(), strict=True)}
     return replace(src, label_names=classes, gt_labels=remap(src.gt_labels, "gt/labels").astype(np.int32),
                    frames=mapped_frames, extra=extra)
+
+
+#: the vocabulary of a recording without GT when neither ``--labels`` nor ``--label-set``
+#: names one: OpenScene's 21 classes, which the built-in CLIP tables cover
+DEFAULT_RECORDING_VOCABULARY = "matterport21"
+
+
+def recording_vocabulary(labels: tuple[str, ...] | None, label_set: LabelSet | None
+                         ) -> tuple[list[str], str]:
+    """``(label names, label set name)`` of a recording without GT: ``labels`` as given
+    (``--labels``), else ``label_set``'s classes, else those of
+    :data:`DEFAULT_RECORDING_VOCABULARY` (the name is "" for ``labels``)."""
+    if labels is not None:
+        if label_set is not None:
+            raise LilmapsError("--labels and --label-set both name the vocabulary; give one",
+                               field="labels")
+        names = [natural_name(n.strip()) for n in labels if n.strip()]
+        if not names:
+            raise LilmapsError("--labels names no label", field="labels")
+        return names, ""
+    chosen = label_set if label_set is not None else load_label_set(
+        DEFAULT_RECORDING_VOCABULARY)
+    return list(chosen.classes), chosen.name

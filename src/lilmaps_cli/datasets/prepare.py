@@ -16,12 +16,17 @@ first (:mod:`.label_sets`); its name goes into the dataset's ``label_set`` attri
 Label names are stored in natural text form (``"tv monitor"``, not ``tv_monitor``) so that
 queries by name find them; the names a reader gave, when different, are kept in
 ``extra["source_label_names"]``.
+
+A recording without ground truth (the source's ``has_gt`` false) gets a vocabulary instead
+of labels: ``opts.labels`` (``--labels``), the classes of ``opts.label_set``, or
+matterport21's (:func:`.label_sets.recording_vocabulary`); the dataset holds no ``gt/``
+arrays and its ``has_gt`` attribute is false.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +36,7 @@ from ..errors import InputFormatError, LilmapsError
 from ..labels import natural_name
 from ..progress import ProgressCallback, report
 from ..validate.options import check_prepare_options
-from .label_sets import apply_label_set, load_label_set
+from .label_sets import apply_label_set, load_label_set, recording_vocabulary
 from .observed import frame_observes, observed_record
 from .source import SceneSource, moved_world
 from .sources import load_source, parse_source_spec
@@ -52,6 +57,8 @@ class PrepareSummary:
     embedding_dim: int = 0
     fps: float = 0.0  # frames per second of rendering/reading + writing
     label_set: str = ""  # the label set the categories were mapped onto ("" = none)
+    has_gt: bool = True
+    notes: dict[str, str] = field(default_factory=dict)  # the source's summary rows
 
 
 def make_encoder(spec: str, prompt: str):
@@ -62,6 +69,10 @@ def make_encoder(spec: str, prompt: str):
 
 
 def _check_source(src: SceneSource) -> None:
+    if src.n_frames <= 0:
+        raise InputFormatError("the source has no frames", path=src.spec, field="frames")
+    if not src.has_gt:
+        return
     k = len(src.label_names)
     if k == 0:
         raise InputFormatError("the source has no labels", path=src.spec, field="labels")
@@ -74,8 +85,27 @@ def _check_source(src: SceneSource) -> None:
     if len(src.gt_labels) and int(np.max(src.gt_labels)) >= k:
         raise InputFormatError(f"ground-truth label {int(np.max(src.gt_labels))} is out of "
                                f"range for {k} labels", path=src.spec, field="gt/labels")
-    if src.n_frames <= 0:
-        raise InputFormatError("the source has no frames", path=src.spec, field="frames")
+
+
+def _with_vocabulary(src: SceneSource, opts: PrepareOptions, label_set) -> tuple[SceneSource,
+                                                                                 str]:
+    """``src`` with its labels and the label set's name: a recording without GT takes its
+    vocabulary (module docstring); a labelled source its categories, mapped onto the label
+    set if one is given."""
+    if not src.has_gt:
+        if opts.gt_region != "all":
+            raise LilmapsError(f"--gt-region {opts.gt_region} needs ground truth; "
+                               f"{src.spec} has none (an unlabelled recording)",
+                               field="gt_region")
+        names, set_name = recording_vocabulary(opts.labels, label_set)
+        return replace(src, label_names=names), set_name
+    if opts.labels is not None:
+        raise LilmapsError(f"--labels names the vocabulary of a recording without GT; "
+                           f"{src.spec} has its own labels (map them with --label-set)",
+                           field="labels")
+    if label_set is not None:
+        return apply_label_set(src, label_set), label_set.name
+    return src, ""
 
 
 def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions,
@@ -90,8 +120,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
     src = load_source(source_spec, opts)
     _check_source(src)
     src = moved_world(src, opts.world_offset)
-    if label_set is not None:
-        src = apply_label_set(src, label_set)
+    src, label_set_name = _with_vocabulary(src, opts, label_set)
     names = [natural_name(n) for n in src.label_names]
     if len(set(names)) != len(names):
         raise InputFormatError("label names are not unique after normalisation: "
@@ -109,8 +138,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         source=src.spec, label_names=names, label_embeddings=emb, gt_points=src.gt_points,
         gt_labels=src.gt_labels, intrinsics=np.asarray(src.intrinsics, np.float64),
         width=int(src.width), height=int(src.height), text_encoder=encoder.spec,
-        prompt=encoder.prompt, extra=extra,
-        label_set=label_set.name if label_set is not None else "")
+        prompt=encoder.prompt, extra=extra, label_set=label_set_name, has_gt=src.has_gt)
     with_rgb = bool(src.has_rgb and opts.with_rgb)
     if opts.gt_region not in ("all", "observed"):
         raise LilmapsError(f"--gt-region must be 'all' or 'observed', got {opts.gt_region!r}",
@@ -142,7 +170,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         n_gt_points=int(len(src.gt_points) if seen is None else seen.sum()), labels=names,
         seconds=seconds, text_encoder=encoder.spec, embedding_dim=int(encoder.dim),
         fps=count / max(time.perf_counter() - t_frames, 1e-9),
-        label_set=header.label_set)
+        label_set=header.label_set, has_gt=src.has_gt, notes=dict(src.notes))
 
 
 def _check_frame(frame, src: SceneSource, k: int) -> None:

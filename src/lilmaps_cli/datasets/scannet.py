@@ -16,6 +16,9 @@ scannet20`` (alias ``--scannet20``) maps them onto the ScanNet benchmark's 20 cl
 (:mod:`.label_sets`). Vertex labels become face labels by majority of the three corners
 (the first corner's when all three differ).
 
+Without the labels ply (and without ``--mesh``), exported frames still make a dataset: one
+without ground truth (``has_gt`` false, no semantic images), noted in the prepare summary.
+
 Semantic images of real frames are rendered from the labelled mesh at each pose
 (:class:`~lilmaps_cli.scenes.render.MeshRenderer`) unless the ``render_semantic`` option
 (:class:`~.source_options.ScannetOptions`) is false. Without exported frames, ``opts.render`` (``--render``) renders a generated
@@ -45,14 +48,16 @@ from .imageio import (
     read_rgb,
 )
 from .meshsource import rendered_source, vertex_to_face_labels
-from .source import SceneSource
+from .source import SceneSource, no_gt
 from .source_options import ScannetOptions
 from .store import Frame
 
 MESH_SUFFIX = "_vh_clean_2.labels.ply"
 
 
-def find_scannet_mesh(root: Path, opts: PrepareOptions) -> Path:
+def find_scannet_mesh(root: Path, opts: PrepareOptions) -> Path | None:
+    """The labelled mesh: ``--mesh``, else the folder's one ``*_vh_clean_2.labels.ply``, else
+    None (a scene exported without its labels)."""
     given = opts.source_options(ScannetOptions).mesh
     if given:
         mesh = Path(given)
@@ -63,8 +68,7 @@ def find_scannet_mesh(root: Path, opts: PrepareOptions) -> Path:
         raise InputFormatError("no such folder", path=root)
     found = sorted(root.glob(f"*{MESH_SUFFIX}"))
     if not found:
-        raise InputFormatError(f"no *{MESH_SUFFIX} in the scene folder", path=root,
-                               field="mesh")
+        return None
     if len(found) > 1:
         raise InputFormatError(f"several *{MESH_SUFFIX}: {', '.join(p.name for p in found)}; "
                                "pass --mesh", path=root, field="mesh")
@@ -115,12 +119,22 @@ def load_scannet_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
 
     root = Path(dir)
     mesh_path = find_scannet_mesh(root, opts)
-    mesh = load_scannet_mesh(mesh_path)
-    extra: dict = {"reader": "scannet", "scene": mesh_path.name[:-len(MESH_SUFFIX)]
-                   if mesh_path.name.endswith(MESH_SUFFIX) else mesh_path.stem,
-                   "mesh": str(mesh_path), "label_source": "nyu40"}
     frame_dirs = [root / d for d in ("color", "depth", "pose")]
-    if not any(d.is_dir() for d in frame_dirs):
+    exported = any(d.is_dir() for d in frame_dirs)
+    if mesh_path is None:
+        if not exported or opts.render:
+            raise InputFormatError(f"no *{MESH_SUFFIX} in the scene folder"
+                                   + (" (--render renders from it)" if exported else
+                                      " and no exported frames (color/, depth/, pose/)"),
+                                   path=root, field="mesh")
+        extra: dict = {"reader": "scannet", "scene": root.name, "mesh": None,
+                       "label_source": None}
+    else:
+        mesh = load_scannet_mesh(mesh_path)
+        extra = {"reader": "scannet", "scene": mesh_path.name[:-len(MESH_SUFFIX)]
+                 if mesh_path.name.endswith(MESH_SUFFIX) else mesh_path.stem,
+                 "mesh": str(mesh_path), "label_source": "nyu40"}
+    if not exported:
         if not opts.render:
             raise InputFormatError("no exported frames (color/, depth/, pose/): export them with "
                                    "ScanNet's SensReader or pass --render to render a "
@@ -167,7 +181,8 @@ def load_scannet_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
             raise InputFormatError(f"depth image size differs from the first frame's "
                                    f"{width}x{height}", path=p, frame=i, field="depth")
     pose_arr = np.stack(poses)
-    render_sem = opts.source_options(ScannetOptions).render_semantic
+    has_gt = mesh_path is not None
+    render_sem = has_gt and opts.source_options(ScannetOptions).render_semantic
     with_rgb = colors is not None
 
     def frames() -> Iterator[Frame]:
@@ -186,11 +201,15 @@ def load_scannet_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
                                  np.int32)
             yield Frame(index=k, pose=pose_arr[k], depth=depth, semantic=sem, rgb=rgb)
 
-    points, labels = sample_surface_points(mesh, opts.density, opts.seed)
+    points, labels = (sample_surface_points(mesh, opts.density, opts.seed) if has_gt
+                      else no_gt())
     extra.update({"skipped_invalid_poses": skipped, "semantic": "rendered from the mesh"
                   if render_sem else "none", "frame_indices": [int(indices[0]), int(indices[-1])]})
+    notes = {} if has_gt else {"ground truth": f"none: no *{MESH_SUFFIX} in the folder"}
+    if skipped:
+        notes["skipped"] = f"{skipped} with an invalid pose (tracking lost)"
     return SceneSource(
-        spec=f"scannet:{root}", label_names=list(mesh.label_names),
+        spec=f"scannet:{root}", label_names=list(mesh.label_names) if has_gt else [],
         gt_points=np.asarray(points, np.float32), gt_labels=np.asarray(labels, np.int32),
         intrinsics=intr, width=width, height=height, n_frames=len(indices), frames=frames,
-        has_semantic=render_sem, has_rgb=with_rgb, extra=extra)
+        has_semantic=render_sem, has_rgb=with_rgb, extra=extra, has_gt=has_gt, notes=notes)

@@ -3,6 +3,10 @@
 Each source (synthetic, vlmaps, scannet, mesh) returns a :class:`SceneSource`; ``prepare``
 embeds the labels with the chosen text encoder and streams the frames into the store.
 Frame ``semantic`` images are already indices into ``label_names`` (-1 = none).
+
+A recording without ground truth (``has_gt`` false: TUM, Replica, ScanNet without its labels
+ply) has empty ``gt_points`` / ``gt_labels`` and no ``label_names``: ``prepare`` gives it a
+vocabulary (:func:`.label_sets.recording_vocabulary`).
 """
 
 from __future__ import annotations
@@ -30,6 +34,14 @@ class SceneSource:
     has_semantic: bool = True
     has_rgb: bool = True
     extra: dict[str, Any] = field(default_factory=dict)  # provenance stored in the dataset
+    has_gt: bool = True  # False: an unlabelled recording (gt_points, gt_labels empty)
+    #: rows of the prepare summary ("skipped": "3 without colour within 20 ms", ...)
+    notes: dict[str, str] = field(default_factory=dict)
+
+
+def no_gt() -> tuple[np.ndarray, np.ndarray]:
+    """The empty ``gt_points``, ``gt_labels`` of a recording without ground truth."""
+    return np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
 
 
 def moved_world(src: SceneSource, offset: Any) -> SceneSource:

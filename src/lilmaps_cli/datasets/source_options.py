@@ -42,3 +42,23 @@ class MeshOptions:
     label_property: str | None = None  # PLY property holding the label ids (None: found)
     y_up: bool = False  # the mesh is y up (glTF, most tools): rotate it to z up
     camera_height: float = CAMERA_HEIGHT  # metres above the floor of rendered views
+
+
+#: ``--intrinsics fr1|fr2|fr3``: the colour cameras of the TUM RGB-D benchmark's sensors
+#: (fx, fy, cx, cy as the benchmark publishes them)
+TUM_INTRINSICS: dict[str, tuple[float, float, float, float]] = {
+    "fr1": (517.3, 516.5, 318.6, 255.3),
+    "fr2": (520.9, 521.0, 325.1, 249.7),
+    "fr3": (535.4, 539.2, 320.1, 247.6),
+}
+
+
+@dataclass
+class TumOptions:
+    depth_scale: float = 5000.0  # depth png units per metre
+    max_dt: float = 0.02  # seconds: colour / pose farther from a depth frame's time -> skipped
+
+
+@dataclass
+class ReplicaOptions:
+    depth_scale: float = 6553.5  # depth png units per metre

@@ -1,7 +1,7 @@
 """The dataset sources of ``lilmaps prepare SOURCE`` and their registry :data:`SOURCES`.
 
 A spec is ``NAME`` or ``NAME:ARG`` (``synthetic[:NAME]``, ``vlmaps:DIR``, ``scannet:DIR``,
-``mesh:PATH``). Each :class:`SourceSpec` names its typed options dataclass
+``mesh:PATH``, ``tum:DIR``, ``replica:DIR``). Each :class:`SourceSpec` names its typed options dataclass
 (:mod:`.source_options`) and its reader ``load(arg, opts) -> SceneSource``, which finds its
 options in ``opts.source``. The CLI's SOURCE help, the spec parser and the reader flags'
 checks derive from the registry. This module is light (readers are imported on use).
@@ -21,7 +21,14 @@ from ..config import PrepareOptions
 from ..errors import LilmapsError
 from ..options import options_to_config, parse_options
 from ..registry import Ref, Registry, load_ref
-from .source_options import MeshOptions, ScannetOptions, SyntheticOptions, VlmapsOptions
+from .source_options import (
+    MeshOptions,
+    ReplicaOptions,
+    ScannetOptions,
+    SyntheticOptions,
+    TumOptions,
+    VlmapsOptions,
+)
 
 if TYPE_CHECKING:  # light: the CLI reads the registry
     from .source import SceneSource
@@ -56,6 +63,12 @@ SOURCES.register(SourceSpec(
 SOURCES.register(SourceSpec(
     "mesh", "PATH", True, "any labelled triangle mesh (PLY, OBJ, glTF), frames rendered",
     MeshOptions, load="lilmaps_cli.datasets.meshsource:load_mesh_source"))
+SOURCES.register(SourceSpec(
+    "tum", "DIR", True, "a TUM RGB-D recording (no GT; needs --intrinsics)", TumOptions,
+    load="lilmaps_cli.datasets.tum:load_tum_source"))
+SOURCES.register(SourceSpec(
+    "replica", "DIR", True, "a Replica sequence in NICE-SLAM's layout (no GT)",
+    ReplicaOptions, load="lilmaps_cli.datasets.replica:load_replica_source"))
 
 
 def source_usages(last_sep: str = ", ") -> str:
