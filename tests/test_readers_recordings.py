@@ -103,13 +103,19 @@ def test_tum_max_dt_and_depth_scale(scene: Scene, tmp_path: Path) -> None:
 
 def test_vocabulary_of_a_recording(scene: Scene, tmp_path: Path) -> None:
     rec = write_tum(tmp_path / "tum", scene)
+    scannet20 = list(load_label_set("scannet20").classes)
     s = prepare_dataset(f"tum:{rec.root}", tmp_path / "a.h5",
-                        replace(_opts(scene), text_encoder="clip:scannet20-vitb32",
-                                label_set="scannet20"))
-    assert s.labels == list(load_label_set("scannet20").classes)
+                        replace(_opts(scene), text_encoder="clip:scannet20-vitb32"))
+    assert s.labels == scannet20 and s.label_set == "scannet20"  # the table's labels
+    s = prepare_dataset(f"tum:{rec.root}", tmp_path / "a.h5",
+                        replace(_opts(scene), label_set="scannet20"))
+    assert s.labels == scannet20 and s.label_set == "scannet20"  # the label set's classes
     s = prepare_dataset(f"tum:{rec.root}", tmp_path / "b.h5", replace(
         _opts(scene), labels=("sofa", " bed", "shower_curtain")))
     assert s.labels == ["sofa", "bed", "shower curtain"] and s.label_set == ""
+    with pytest.raises(LilmapsError, match="Bed twice"):
+        prepare_dataset(f"tum:{rec.root}", tmp_path / "b.h5",
+                        replace(_opts(scene), labels=("bed", "Bed ")))
     with pytest.raises(LilmapsError, match="own labels"):
         prepare_dataset("synthetic:studio", tmp_path / "c.h5",
                         PrepareOptions(frames=2, width=32, height=24, density=50.0, text_encoder=TABLE,

@@ -193,16 +193,17 @@ def apply_label_set(src: SceneSource, label_set: LabelSet) -> SceneSource:
                    frames=mapped_frames, extra=extra)
 
 
-#: the vocabulary of a recording without GT when neither ``--labels`` nor ``--label-set``
-#: names one: OpenScene's 21 classes, which the built-in CLIP tables cover
+#: the vocabulary of a recording without GT when neither ``--labels``, ``--label-set`` nor
+#: a label table names one: OpenScene's 21 classes, which the built-in CLIP tables cover
 DEFAULT_RECORDING_VOCABULARY = "matterport21"
 
 
-def recording_vocabulary(labels: tuple[str, ...] | None, label_set: LabelSet | None
-                         ) -> tuple[list[str], str]:
-    """``(label names, label set name)`` of a recording without GT: ``labels`` as given
-    (``--labels``), else ``label_set``'s classes, else those of
-    :data:`DEFAULT_RECORDING_VOCABULARY` (the name is "" for ``labels``)."""
+def recording_vocabulary(labels: tuple[str, ...] | None, label_set: LabelSet | None,
+                         table_labels: list[str] | None = None) -> tuple[list[str], str]:
+    """``(label names, label set name)`` of a recording without GT, the first that is
+    given of: ``labels`` (``--labels``), ``label_set``'s classes, the labels of the text
+    encoder's table (``table:PATH`` / ``clip:NAME``), :data:`DEFAULT_RECORDING_VOCABULARY`'s
+    classes. The name is a label set's whose classes the names are, else ""."""
     if labels is not None:
         if label_set is not None:
             raise LilmapsError("--labels and --label-set both name the vocabulary; give one",
@@ -210,7 +211,17 @@ def recording_vocabulary(labels: tuple[str, ...] | None, label_set: LabelSet | N
         names = [natural_name(n.strip()) for n in labels if n.strip()]
         if not names:
             raise LilmapsError("--labels names no label", field="labels")
+        keys = [label_key(n) for n in names]
+        twice = [n for i, n in enumerate(names) if keys[i] in keys[:i]]
+        if twice:  # case, spaces and _ - are ignored, as in queries
+            raise LilmapsError(f"--labels names {', '.join(twice)} twice", field="labels")
         return names, ""
-    chosen = label_set if label_set is not None else load_label_set(
-        DEFAULT_RECORDING_VOCABULARY)
+    if label_set is not None:
+        return list(label_set.classes), label_set.name
+    if table_labels:
+        names = [natural_name(str(n)) for n in table_labels]
+        named = [n for n in ("matterport21", "scannet20")
+                 if list(load_label_set(n).classes) == names]
+        return names, (named[0] if named else "")
+    chosen = load_label_set(DEFAULT_RECORDING_VOCABULARY)
     return list(chosen.classes), chosen.name

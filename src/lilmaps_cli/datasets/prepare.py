@@ -18,9 +18,9 @@ queries by name find them; the names a reader gave, when different, are kept in
 ``extra["source_label_names"]``.
 
 A recording without ground truth (the source's ``has_gt`` false) gets a vocabulary instead
-of labels: ``opts.labels`` (``--labels``), the classes of ``opts.label_set``, or
-matterport21's (:func:`.label_sets.recording_vocabulary`); the dataset holds no ``gt/``
-arrays and its ``has_gt`` attribute is false.
+of labels: ``opts.labels`` (``--labels``), the classes of ``opts.label_set``, the labels of
+a table text encoder, or matterport21's (:func:`.label_sets.recording_vocabulary`); the
+dataset holds no ``gt/`` arrays and its ``has_gt`` attribute is false.
 """
 
 from __future__ import annotations
@@ -87,8 +87,8 @@ def _check_source(src: SceneSource) -> None:
                                f"range for {k} labels", path=src.spec, field="gt/labels")
 
 
-def _with_vocabulary(src: SceneSource, opts: PrepareOptions, label_set) -> tuple[SceneSource,
-                                                                                 str]:
+def _with_vocabulary(src: SceneSource, opts: PrepareOptions, label_set, encoder
+                     ) -> tuple[SceneSource, str]:
     """``src`` with its labels and the label set's name: a recording without GT takes its
     vocabulary (module docstring); a labelled source its categories, mapped onto the label
     set if one is given."""
@@ -97,7 +97,8 @@ def _with_vocabulary(src: SceneSource, opts: PrepareOptions, label_set) -> tuple
             raise LilmapsError(f"--gt-region {opts.gt_region} needs ground truth; "
                                f"{src.spec} has none (an unlabelled recording)",
                                field="gt_region")
-        names, set_name = recording_vocabulary(opts.labels, label_set)
+        names, set_name = recording_vocabulary(opts.labels, label_set,
+                                               getattr(encoder, "labels", None))
         return replace(src, label_names=names), set_name
     if opts.labels is not None:
         raise LilmapsError(f"--labels names the vocabulary of a recording without GT; "
@@ -120,7 +121,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
     src = load_source(source_spec, opts)
     _check_source(src)
     src = moved_world(src, opts.world_offset)
-    src, label_set_name = _with_vocabulary(src, opts, label_set)
+    src, label_set_name = _with_vocabulary(src, opts, label_set, encoder)
     names = [natural_name(n) for n in src.label_names]
     if len(set(names)) != len(names):
         raise InputFormatError("label names are not unique after normalisation: "

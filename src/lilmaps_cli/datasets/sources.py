@@ -1,9 +1,9 @@
 """The dataset sources of ``lilmaps prepare SOURCE`` and their registry :data:`SOURCES`.
 
 A spec is ``NAME`` or ``NAME:ARG`` (``synthetic[:NAME]``, ``vlmaps:DIR``, ``scannet:DIR``,
-``mesh:PATH``, ``tum:DIR``, ``replica:DIR``). Each :class:`SourceSpec` names its typed options dataclass
-(:mod:`.source_options`) and its reader ``load(arg, opts) -> SceneSource``, which finds its
-options in ``opts.source``. The CLI's SOURCE help, the spec parser and the reader flags'
+``mesh:PATH``, ``tum:DIR``, ``replica:DIR``). Each :class:`SourceSpec` names its typed
+options dataclass (:mod:`.source_options`) and its reader ``load(arg, opts) -> SceneSource``,
+which finds its options in ``opts.source``. The CLI's SOURCE help, the spec parser and the reader flags'
 checks derive from the registry. This module is light (readers are imported on use).
 
 Adding a source: a reader module with ``load_x_source(arg, opts: PrepareOptions) ->

@@ -14,7 +14,8 @@ nearest in time, each within ``max_dt`` seconds (20 ms); a depth frame without o
 is skipped and counted (``notes["skipped"]``, ``extra["association"]``). The camera is
 ``--intrinsics`` (``opts.intrinsics``): TUM publishes one per sensor, offered as the presets
 ``fr1``, ``fr2``, ``fr3`` (:data:`~.source_options.TUM_INTRINSICS`). Colour images of another
-size than the depth are resized to it. There is no ground truth (``has_gt`` false).
+size than the depth are resized to it; without colour (``--no-rgb``) ``rgb.txt`` is not
+read and only the pose is associated. There is no ground truth (``has_gt`` false).
 """
 
 from __future__ import annotations
@@ -184,7 +185,7 @@ def load_tum_source(dir: str | Path, opts: PrepareOptions) -> SceneSource:
         for listed, i in ((depth, k), *(((colour, rgb_at[k]),) if colour is not None else ())):
             if not listed.files[i].is_file():
                 raise InputFormatError(f"line {listed.lines[i]} of {listed.path.name} names a "
-                                       "missing file", path=listed.files[i], frame=int(k),
+                                       "missing file", path=listed.files[i],
                                        field="rgb" if listed is colour else "depth")
     width, height = image_size(depth.files[keep[0]], 0, "depth")
     poses = gt_poses[pose_at[keep]]
