@@ -4,6 +4,7 @@ without GT they prepare, and their bad inputs (one error line, exit 3)."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -85,6 +86,10 @@ def test_tum_frames_skips_and_camera(scene: Scene, tmp_path: Path) -> None:
         assert info.value.exit_code == 2
     with h5py.File(out) as f:
         assert "gt" not in f and not f.attrs["has_gt"]
+    res = CliRunner().invoke(app, ["info", str(out), "--json"])
+    info_json = json.loads(res.output)
+    assert res.exit_code == 0 and info_json["has_gt"] is False
+    assert info_json["gt_points"] == 0 and info_json["cautions"] == []
 
 
 def test_tum_max_dt_and_depth_scale(scene: Scene, tmp_path: Path) -> None:
@@ -169,6 +174,13 @@ def test_scannet_export_without_labels_ply(scene: Scene, tmp_path: Path) -> None
         assert not ds.has_gt and not ds.has_semantic
         _assert_frames(ds, scene, list(range(len(scene.depth))), 1 / 1000)
         assert np.allclose(ds.intrinsics, scene.intrinsics, atol=1e-6)
+
+
+def test_scannet_without_labels_ply_cannot_render(scene: Scene, tmp_path: Path) -> None:
+    root = write_scannet_export(tmp_path / "scene0000_00", scene)
+    _one_error_line(["prepare", f"scannet:{root}", "--render", "--text-encoder", TABLE, "-o",
+                     str(tmp_path / "ds.h5")], 3, ("scene0000_00", "_vh_clean_2.labels.ply",
+                                                   "--render"))
 
 
 def test_the_validator_ties_gt_to_has_gt(scene: Scene, tmp_path: Path) -> None:
