@@ -92,8 +92,8 @@ def prepare_command(
     output: Path = typer.Option(..., "-o", "--out", help="Dataset file (.h5) to write."),
     seed: int = typer.Option(0, help="Random seed (trajectory, GT sampling, semantic noise; "
                              "the layout of synthetic:random)."),
-    frames: int | None = typer.Option(None, help="Number of frames [synthetic: 300; real "
-                                      "datasets: all]."),
+    frames: int | None = typer.Option(None, help="Number of frames (synthetic: 300; real "
+                                      "datasets: all)."),
     resolution: str = typer.Option("640x480", help="Rendered image size WIDTHxHEIGHT."),
     hfov: float = typer.Option(90.0, help="Horizontal field of view of rendered frames (deg)."),
     text_encoder: str = typer.Option(
@@ -152,7 +152,8 @@ def prepare_command(
              "semantic_ids=instance (vlmaps), render_semantic=false (scannet), "
              "camera_height=1.2."),
 ) -> None:
-    """Prepare a scene: ground-truth points, RGB-D(-S) frames and label embeddings."""
+    """Prepare a scene or a recording: RGB-D(-S) frames, ground-truth points (none for
+    tum: and replica: recordings) and label embeddings."""
     from ..config import PrepareOptions
     from ..datasets.prepare import prepare_dataset
     from ..datasets.sources import parse_source_spec, source_options
