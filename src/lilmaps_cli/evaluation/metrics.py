@@ -28,7 +28,13 @@ the confusion matrix ``cm`` (K GT classes x K predicted classes + 1 "unmapped" c
   excluded from a mean or counts as 0 there, as follows.
 - ``mean_recall``, ``mean_precision``, ``miou`` (and ``mean_f1``): means over the classes
   PRESENT IN THE GT (support > 0). A present class that is never predicted contributes
-  precision 0.
+  precision 0. ``fmiou`` (frequency-weighted IoU) = sum over the same classes of
+  ``support_c / total * IoU_c``, ``total`` their summed support.
+- ``excluded`` classes (``--exclude``) are left out of every class mean (and of ``fmiou``'s
+  weights); their GT points still count in ``accuracy`` and ``coverage``, and they stay
+  possible predictions. The ``ignore_label``'s GT points are dropped entirely (like
+  unlabelled points); the label stays a possible prediction (a point predicted as it is
+  wrong) and is out of every mean.
 - ``*_all`` (the variant averaging over the whole label set, as OpenScene reports):
   means over every class of the label set except those absent from the GT AND never
   predicted (their IoU is 0/0, undefined, so they are excluded); a class absent from the
@@ -107,13 +113,16 @@ def class_metrics(cm: np.ndarray) -> ClassMetrics:
         iou=_ratio(tp, support + predicted - tp), f1=_ratio(2 * tp, support + predicted))
 
 
-def summary_metrics(cm: np.ndarray) -> dict[str, float]:
-    """Accuracy and the class means (module docstring) of a confusion matrix."""
+def summary_metrics(cm: np.ndarray, excluded: np.ndarray | None = None) -> dict[str, float]:
+    """Accuracy and the class means (module docstring) of a confusion matrix; ``excluded``
+    (K,) bool: classes left out of every mean (not of the accuracy)."""
     cm = np.asarray(cm, dtype=np.int64)
     c = class_metrics(cm)
     total = int(cm.sum())
-    present = c.support > 0
-    in_all = present | (c.predicted > 0)
+    kept = np.ones(cm.shape[0], bool) if excluded is None else ~np.asarray(excluded, bool)
+    present = (c.support > 0) & kept
+    in_all = (present | (c.predicted > 0)) & kept
+    weight = np.where(present, c.support, 0) / max(int(c.support[present].sum()), 1)
 
     def mean(x: np.ndarray, sel: np.ndarray) -> float:
         return float(x[sel].mean()) if sel.any() else 0.0
@@ -124,6 +133,7 @@ def summary_metrics(cm: np.ndarray) -> dict[str, float]:
         "mean_precision": mean(c.precision, present),
         "miou": mean(c.iou, present),
         "mean_f1": mean(c.f1, present),
+        "fmiou": float((weight * c.iou).sum()),
         # recall of an absent class is 0/0 -> 0 by _ratio, which is the rule for *_all
         "mean_recall_all": mean(c.recall, in_all),
         "mean_precision_all": mean(c.precision, in_all),
@@ -230,9 +240,14 @@ class EvalResult:
     points: PointResults | None = None  # per-point results (keep_points=True)
     # what the metrics may not mean elsewhere (validate.dataset.voxel_face_caution)
     cautions: list[str] = field(default_factory=list)
+    excluded: list[str] = field(default_factory=list)  # out of the class means
+    protocol: dict[str, Any] | None = None  # Protocol.to_dict()
+
+    def excluded_mask(self) -> np.ndarray:
+        return np.isin(np.asarray(self.label_names, dtype=object), list(self.excluded))
 
     def summary(self) -> dict[str, float]:
-        return summary_metrics(self.confusion)
+        return summary_metrics(self.confusion, self.excluded_mask())
 
     @property
     def accuracy(self) -> float:
@@ -250,9 +265,10 @@ class EvalResult:
                 for i, name in enumerate(self.label_names)}
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: accuracy, mean_recall, mean_precision, miou, mean_f1, coverage,
-        the *_all means, per_class, n_points, n_unmapped, labels, map_kind, map_config,
-        map_stats, map_bytes, dataset_source, region; common and cautions when there are."""
+        """JSON-ready: accuracy, mean_recall, mean_precision, miou, mean_f1, fmiou,
+        coverage, the *_all means, per_class, n_points, n_unmapped, labels, map_kind,
+        map_config, map_stats, map_bytes, dataset_source, region, excluded; common,
+        cautions and protocol when there are."""
         d: dict[str, Any] = dict(self.summary())
         d["coverage"] = float(self.coverage)
         d["per_class"] = self.per_class()
@@ -269,6 +285,9 @@ class EvalResult:
             d["common"] = dict(self.common)
         if self.cautions:
             d["cautions"] = list(self.cautions)
+        d["excluded"] = list(self.excluded)
+        if self.protocol is not None:
+            d["protocol"] = dict(self.protocol)
         return d
 
 
@@ -305,11 +324,118 @@ def check_same_dataset(header: Any, ds: Dataset) -> None:
                            path=ds.path, field="labels/names")
 
 
+@dataclass
+class GroundTruth:
+    """The evaluated GT of a dataset: labelled points (less the ignored label's) and their
+    class index into ``label_names`` (the evaluated label set, ``embeddings`` its rows)."""
+
+    points: np.ndarray  # (N, 3) float32, the dataset's world frame
+    labels: np.ndarray  # (N,) int64 in [0, K)
+    label_names: list[str]
+    embeddings: np.ndarray  # (K, D) float32
+    dataset_labels: list[str]  # every label of the dataset, in its order
+    selected: np.ndarray  # (K,) index of each evaluated class among dataset_labels
+    source: str
+    extra: dict[str, Any]
+    cautions: list[str]
+
+
+def load_ground_truth(dataset_path: str | Path, *, labels: Sequence[str] | None = None,
+                      ignore_label: str | None = None,
+                      header: Any = None) -> GroundTruth:
+    """The labelled GT points of a dataset in the chosen ``labels`` (None: all), without
+    those of ``ignore_label``; ``header``: a map header checked against the dataset
+    (:func:`check_same_dataset`) before anything else is read."""
+    dpath = Path(dataset_path)
+    with Dataset(dpath) as ds:
+        if header is not None:
+            check_same_dataset(header, ds)
+        names = list(ds.label_names)
+        sel = _select_labels(names, labels, dpath)
+        emb = ds.label_embeddings[sel]
+        # dataset label index -> evaluated class index (-1: ignored)
+        remap = np.full(len(names), -1, dtype=np.int64)
+        remap[sel] = np.arange(sel.shape[0])
+        keep_remap = remap.copy()
+        if ignore_label is not None:
+            if ignore_label not in names:
+                raise LilmapsError(f"--ignore-label {ignore_label!r} is not a label of the "
+                                   "dataset", path=dpath, field="labels/names")
+            keep_remap[names.index(ignore_label)] = -1
+        gt_all = ds.gt_labels.astype(np.int64)
+        keep = gt_all >= 0
+        keep[keep] = keep_remap[gt_all[keep]] >= 0
+        if not keep.any():
+            if (labels is not None or ignore_label is not None) and (gt_all >= 0).any():
+                raise LilmapsError("no GT point has one of the chosen --labels (less "
+                                   "--ignore-label): nothing to evaluate", path=dpath,
+                                   field="gt/labels")
+            raise InputFormatError("the dataset has no labelled GT point (every gt/labels "
+                                   "entry is -1): nothing to evaluate", path=dpath,
+                                   field="gt/labels")
+        points = ds.gt_points[keep]
+        gt = remap[gt_all[keep]]
+        source, extra = ds.source, dict(ds.extra)
+    cautions = [c for c in (voxel_face_caution(points, dpath),) if c]
+    return GroundTruth(points=points, labels=gt, label_names=[names[i] for i in sel],
+                       embeddings=emb, dataset_labels=names, selected=sel, source=source,
+                       extra=extra, cautions=cautions)
+
+
+def check_excluded(names: Sequence[str], excluded: Sequence[str], path: Path | None = None
+                   ) -> list[str]:
+    """``excluded`` as a list, each one a name of ``names`` (else a LilmapsError)."""
+    unknown = [n for n in excluded if n not in names]
+    if unknown:
+        raise LilmapsError(f"--exclude: not among the evaluated labels: "
+                           f"{', '.join(map(repr, unknown))}", path=path, field="labels/names")
+    return list(dict.fromkeys(excluded))
+
+
+def evaluate_predictions(gt: GroundTruth, pred: np.ndarray, inside: np.ndarray, *,
+                         observed: np.ndarray | None = None, region: str = "support",
+                         common_mask: np.ndarray | None = None,
+                         excluded: Sequence[str] = (), ignore_label: str | None = None,
+                         keep_points: bool = False, protocol: dict[str, Any] | None = None,
+                         **fields: Any) -> EvalResult:
+    """Score per-GT-point predictions the same way whatever made them (a map decoded at the
+    GT points, an external prediction associated to them): ``pred`` (N,) class index or -1,
+    ``inside`` / ``observed`` (N,) bool (the ``support`` and ``fine`` regions; a point
+    outside the chosen one counts as unmapped); ``common_mask``: the other maps' region,
+    for ``EvalResult.common``; ``fields``: the rest of :class:`EvalResult`."""
+    if region not in REGIONS:
+        raise LilmapsError(f"region must be one of {', '.join(REGIONS)}, got {region!r}")
+    k = len(gt.label_names)
+    n = int(gt.labels.shape[0])
+    pred = np.asarray(pred, np.int64)
+    inside = np.asarray(inside, bool)
+    observed = inside if observed is None else np.asarray(observed, bool) & inside
+    answered = inside if region == "support" else observed
+    pred_region = np.where(answered, pred, UNMAPPED)
+    cm = confusion_matrix(gt.labels, pred_region, k)
+    common = None
+    if common_mask is not None:
+        common = subset_summary(gt.labels, pred_region, k, answered & common_mask)
+    kept = None
+    if keep_points:
+        kept = PointResults(gt=gt.labels.astype(np.int16), pred=pred.astype(np.int16),
+                            inside=inside, observed=observed)
+    out_of_means = list(excluded) + ([ignore_label] if ignore_label is not None
+                                     and ignore_label in gt.label_names
+                                     and ignore_label not in excluded else [])
+    return EvalResult(label_names=list(gt.label_names), confusion=cm,
+                      coverage=float(answered.mean()) if n else 0.0, n_points=n,
+                      dataset_source=gt.source, region=region, common=common, points=kept,
+                      cautions=list(gt.cautions), excluded=out_of_means, protocol=protocol,
+                      **fields)
+
+
 def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path, *,
                  labels: Sequence[str] | None = None, batch_size: int = 65536,
                  allow_other_dataset: bool = False, region: str = "support",
                  common_with: Sequence[SemanticMap | str | Path] = (),
-                 keep_points: bool = False) -> EvalResult:
+                 keep_points: bool = False, excluded: Sequence[str] = (),
+                 ignore_label: str | None = None) -> EvalResult:
     """Evaluate a map (a file any kind, or a SemanticMap object) on a prepared dataset.
 
     ``labels``: evaluate on this subset of the dataset's label names only (classification
@@ -320,42 +446,25 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
     ``region``: ``support`` or ``fine`` (what counts as inside); ``common_with``: other
     maps whose region, with this map's, makes the common support of
     ``EvalResult.common``; ``keep_points``: keep the per-point results
-    (``EvalResult.points``).
+    (``EvalResult.points``); ``excluded``: classes out of the means; ``ignore_label``: a
+    label whose GT points are dropped (module docstring).
     """
+    from .protocol import DECODED, Protocol
+
     if region not in REGIONS:
         raise LilmapsError(f"region must be one of {', '.join(REGIONS)}, got {region!r}")
     m = load_map(map_or_path) if isinstance(map_or_path, str | Path) else map_or_path
     dpath = Path(dataset_path)
-    with Dataset(dpath) as ds:
-        if not allow_other_dataset:
-            check_same_dataset(m.header, ds)
-        names = list(ds.label_names)
-        sel = _select_labels(names, labels, dpath)
-        emb = ds.label_embeddings[sel]
-        if emb.shape[1] != m.embedding_dim:
-            raise InputFormatError(
-                f"the map's features have dimension {m.embedding_dim}, the dataset's label "
-                f"embeddings {emb.shape[1]} (was the map built from another dataset?)",
-                path=dpath, field="labels/embeddings")
-        # dataset label index -> evaluated class index (-1: ignored)
-        remap = np.full(len(names), -1, dtype=np.int64)
-        remap[sel] = np.arange(sel.shape[0])
-        gt_all = ds.gt_labels.astype(np.int64)
-        keep = gt_all >= 0
-        keep[keep] = remap[gt_all[keep]] >= 0
-        if not keep.any():
-            if labels is not None and (gt_all >= 0).any():
-                raise LilmapsError("no GT point has one of the chosen --labels: nothing to "
-                                   "evaluate", path=dpath, field="gt/labels")
-            raise InputFormatError("the dataset has no labelled GT point (every gt/labels "
-                                   "entry is -1): nothing to evaluate", path=dpath,
-                                   field="gt/labels")
-        points = ds.gt_points[keep]
-        gt = remap[gt_all[keep]]
-        source = ds.source
-    cautions = [c for c in (voxel_face_caution(points, dpath),) if c]
-
-    k = sel.shape[0]
+    gt = load_ground_truth(dpath, labels=labels, ignore_label=ignore_label,
+                           header=None if allow_other_dataset else m.header)
+    excluded = check_excluded(gt.label_names, excluded, dpath)
+    emb = gt.embeddings
+    if emb.shape[1] != m.embedding_dim:
+        raise InputFormatError(
+            f"the map's features have dimension {m.embedding_dim}, the dataset's label "
+            f"embeddings {emb.shape[1]} (was the map built from another dataset?)",
+            path=dpath, field="labels/embeddings")
+    points = gt.points
     n = int(points.shape[0])
     pred_all = np.full(n, UNMAPPED, np.int64)
     inside_all = np.zeros(n, bool)
@@ -369,24 +478,18 @@ def evaluate_map(map_or_path: SemanticMap | str | Path, dataset_path: str | Path
         pred_all[s:s + step] = pred
         inside_all[s:s + step] = inside
         observed_all[s:s + step] = map_region(m, p, "fine") & inside
-    answered = inside_all if region == "support" else observed_all
-    pred_region = np.where(answered, pred_all, UNMAPPED)
-    cm = confusion_matrix(gt, pred_region, k)
-    common = None
+    common_mask = None
     if common_with:
-        mask = answered.copy()
+        common_mask = np.ones(n, bool)
         for other in common_with:
             om = load_map(other) if isinstance(other, str | Path) else other
-            mask &= map_region(om, points, region)
-        common = subset_summary(gt, pred_region, k, mask)
+            common_mask &= map_region(om, points, region)
     header = m.header
-    kept = None
-    if keep_points:
-        kept = PointResults(gt=gt.astype(np.int16), pred=pred_all.astype(np.int16),
-                            inside=inside_all, observed=observed_all)
-    return EvalResult(
-        label_names=[names[i] for i in sel], confusion=cm,
-        coverage=float(answered.mean()) if n else 0.0, n_points=n, map_kind=header.kind,
+    protocol = Protocol(classes=tuple(gt.label_names), excluded=tuple(excluded),
+                        ignore_label=ignore_label, region=region, association=DECODED)
+    return evaluate_predictions(
+        gt, pred_all, inside_all, observed=observed_all, region=region,
+        common_mask=common_mask, excluded=excluded, ignore_label=ignore_label,
+        keep_points=keep_points, protocol=protocol.to_dict(), map_kind=header.kind,
         map_config=dict(header.config), map_stats=dict(header.stats),
-        dataset_source=source, map_bytes=int(m.nbytes()), region=region, common=common,
-        points=kept, cautions=cautions)
+        map_bytes=int(m.nbytes()))
