@@ -1,0 +1,274 @@
+"""External predictions scored as maps are: planted predictions with a known accuracy in
+every format (PLY labels / features, NPZ labels / features, an OpenScene .pt/.pth pair
+written the way OpenScene writes it), the association distance, label names, the world
+offset, and the protocol's metrics (mF1, fmIoU, --exclude, --ignore-label) by hand."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from lilmaps_cli.cli import app
+from lilmaps_cli.datasets.store import DatasetHeader, Frame, write_dataset
+from lilmaps_cli.errors import InputFormatError, LilmapsError
+from lilmaps_cli.evaluation.external import associate, evaluate_external
+from lilmaps_cli.evaluation.metrics import (
+    confusion_matrix,
+    evaluate_map,
+    summary_metrics,
+)
+from lilmaps_cli.plyio import write_ply
+
+NAMES = ["wall", "floor", "chair", "table"]
+K, D = len(NAMES), 8
+OFFSET = np.array([0.013, -0.021, 2.0])  # the dataset's frame = the source's + this
+N = 500  # a 10 x 10 x 5 grid, 10 cm apart
+
+
+def _gt() -> tuple[np.ndarray, np.ndarray]:
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(10), np.arange(5), indexing="ij"),
+                 axis=-1).reshape(-1, 3) * 0.1
+    labels = (np.arange(N) % K).astype(np.int32)
+    return g.astype(np.float64), labels
+
+
+def _embeddings() -> np.ndarray:
+    e = np.zeros((K, D), np.float32)
+    e[np.arange(K), np.arange(K)] = 1.0
+    return e
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("ext") / "scene.h5"
+    pts, labels = _gt()
+    header = DatasetHeader(source="test:external", label_names=NAMES,
+                           label_embeddings=_embeddings(),
+                           gt_points=(pts + OFFSET).astype(np.float32), gt_labels=labels,
+                           intrinsics=np.eye(3), width=4, height=3,
+                           extra={"world_offset": OFFSET.tolist()})
+    write_dataset(path, header, [Frame(0, np.eye(4), np.ones((3, 4), np.float32))])
+    return path
+
+
+def planted() -> tuple[np.ndarray, np.ndarray]:
+    """GT points in the source frame and labels with exactly 20 % flipped to another
+    class (fixed seed)."""
+    pts, labels = _gt()
+    rng = np.random.default_rng(7)
+    flip = rng.choice(N, N // 5, replace=False)
+    pred = labels.astype(np.int64).copy()
+    pred[flip] = (pred[flip] + rng.integers(1, K, flip.size)) % K
+    return pts, pred
+
+
+def features_of(labels: np.ndarray) -> np.ndarray:
+    """A feature per point whose cosine argmax is its label (scaled, not unit)."""
+    return (_embeddings()[labels] * 2.5 + 0.01).astype(np.float32)
+
+
+def write_ply_labels(path: Path, pts: np.ndarray, labels: np.ndarray) -> Path:
+    write_ply(path, pts, None, vertex_properties={"label": labels.astype(np.int32)})
+    return path
+
+
+def write_ply_features(path: Path, pts: np.ndarray, feats: np.ndarray) -> Path:
+    write_ply(path, pts, None, vertex_properties={f"f_{i}": feats[:, i]
+                                                  for i in range(feats.shape[1])})
+    return path
+
+
+def write_openscene(folder: Path, pts: np.ndarray, labels: np.ndarray) -> tuple[Path, Path]:
+    """As OpenScene writes them: its preprocessing ``torch.save((coords, colors, labels))``
+    of numpy arrays, its fusion ``torch.save({"feat": half tensor, "mask_full": bool
+    tensor})``; 50 extra points (far from the GT) without features."""
+    extra = np.full((50, 3), 9.0) + np.arange(50)[:, None] * 0.2
+    coords = np.concatenate([pts, extra]).astype(np.float32)
+    colors = np.zeros_like(coords)
+    gt_ids = np.zeros(len(coords), np.int64)
+    pth = folder / "scene0000_00.pth"
+    torch.save((coords, colors, gt_ids), pth)
+    mask = torch.zeros(len(coords), dtype=torch.bool)
+    mask[:len(pts)] = True
+    feat = torch.from_numpy(features_of(labels)).half()
+    pt = folder / "scene0000_00_0.pt"
+    torch.save({"feat": feat, "mask_full": mask}, pt)
+    return pt, pth
+
+
+FORMATS = ("ply-labels", "ply-features", "npz-labels", "npz-features", "openscene")
+
+
+def write_format(kind: str, folder: Path, pts: np.ndarray, labels: np.ndarray
+                 ) -> tuple[Path, Path | None]:
+    if kind == "ply-labels":
+        return write_ply_labels(folder / "p.ply", pts, labels), None
+    if kind == "ply-features":
+        return write_ply_features(folder / "p.ply", pts, features_of(labels)), None
+    if kind == "npz-labels":
+        np.savez(folder / "p.npz", points=pts, labels=labels)
+        return folder / "p.npz", None
+    if kind == "npz-features":
+        np.savez(folder / "p.npz", points=pts.astype(np.float32), features=features_of(labels))
+        return folder / "p.npz", None
+    return write_openscene(folder, pts, labels)
+
+
+@pytest.mark.parametrize("kind", FORMATS)
+def test_planted_accuracy_in_every_format(kind: str, scene: Path, tmp_path: Path) -> None:
+    pts, pred = planted()
+    path, points = write_format(kind, tmp_path, pts, pred)
+    res = evaluate_external(path, scene, points=points)
+    d = res.to_dict()
+    assert d["accuracy"] == pytest.approx(0.8, abs=1e-12)
+    assert d["coverage"] == 1.0 and d["n_points"] == N and d["n_unmapped"] == 0
+    gt = _gt()[1]
+    np.testing.assert_array_equal(res.confusion, confusion_matrix(gt, pred, K))
+    assert d["protocol"]["association"] == "nearest predicted point within d"
+    assert d["protocol"]["max_distance"] == 0.05
+
+
+def test_the_cli_scores_a_ply_and_writes_the_protocol(scene: Path, tmp_path: Path) -> None:
+    pts, pred = planted()
+    ply = write_ply_labels(tmp_path / "p.ply", pts, pred)
+    out = tmp_path / "m.json"
+    res = CliRunner().invoke(app, ["eval", str(ply), "--dataset", str(scene), "--json",
+                                   str(out), "--exclude", "wall"],
+                             env={"COLUMNS": "80", "LILMAPS_PROGRESS": "0"})
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["accuracy"] == pytest.approx(0.8)
+    assert d["protocol"]["excluded"] == ["wall"] and d["excluded"] == ["wall"]
+    assert "nearest predicted point within 5 cm" in res.output
+    assert max(len(line) for line in res.output.splitlines()) <= 80
+
+
+def test_max_distance_moves_points_out(scene: Path, tmp_path: Path) -> None:
+    pts, labels = _gt()
+    moved = pts + np.array([0.03, 0.0, 0.0])
+    ply = write_ply_labels(tmp_path / "p.ply", moved, labels.astype(np.int64))
+    at5 = evaluate_external(ply, scene).to_dict()
+    assert at5["accuracy"] == 1.0 and at5["coverage"] == 1.0
+    at2 = evaluate_external(ply, scene, max_distance=0.02).to_dict()
+    assert at2["coverage"] == 0.0 and at2["accuracy"] == 0.0 and at2["n_unmapped"] == N
+
+
+def test_associate_is_inclusive_and_nearest() -> None:
+    gt = np.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0]])
+    pred = np.array([[0.05, 0, 0], [0.9, 0, 0], [1.02, 0, 0]])
+    index, covered = associate(gt, pred, 0.05)
+    np.testing.assert_array_equal(covered, [True, True, False])
+    np.testing.assert_array_equal(index[:2], [0, 2])
+
+
+def test_label_names_map_the_predictions_ids(scene: Path, tmp_path: Path) -> None:
+    pts, pred = planted()
+    own = ["table", "chair", "floor", "wall", "sofa"]  # the prediction's own order
+    to_own = {n: i for i, n in enumerate(own)}
+    ids = np.array([to_own[NAMES[c]] for c in pred], np.int64)
+    ids[:5] = 4  # "sofa": not in the dataset: answers, but no class (wrong)
+    ply = write_ply_labels(tmp_path / "p.ply", pts, ids)
+    names = tmp_path / "names.txt"
+    names.write_text("\n".join(own) + "\n")
+    res = evaluate_external(ply, scene, label_names=names)
+    gt = _gt()[1]
+    right = (pred == gt)
+    right[:5] = False
+    assert res.accuracy == pytest.approx(right.mean())
+    assert res.coverage == 1.0  # the sofa points answered
+    assert any("sofa" in c for c in res.cautions)
+    with pytest.raises(InputFormatError, match="out of range"):
+        evaluate_external(write_ply_labels(tmp_path / "q.ply", pts, np.full(N, 5)), scene,
+                          label_names=names)
+
+
+def test_world_offset_is_applied_to_source_frame_points(scene: Path, tmp_path: Path) -> None:
+    pts, labels = _gt()
+    in_dataset = write_ply_labels(tmp_path / "d.ply", pts + OFFSET, labels.astype(np.int64))
+    assert evaluate_external(in_dataset, scene, frame="dataset").accuracy == 1.0
+    # read as source-frame points they are moved by the offset again: nothing is covered
+    assert evaluate_external(in_dataset, scene).coverage == 0.0
+    with pytest.raises(LilmapsError, match="--frame"):
+        evaluate_external(in_dataset, scene, frame="world")
+
+
+def test_labels_of_no_prediction_are_dropped(scene: Path, tmp_path: Path) -> None:
+    pts, labels = _gt()
+    lab = labels.astype(np.int64).copy()
+    lab[:100] = -1  # no prediction there: those GT points are uncovered (10 cm apart)
+    res = evaluate_external(write_ply_labels(tmp_path / "p.ply", pts, lab), scene).to_dict()
+    assert res["coverage"] == pytest.approx(0.8) and res["accuracy"] == pytest.approx(0.8)
+
+
+def test_a_ply_and_a_map_holding_the_same_predictions_score_the_same(tmp_path: Path) -> None:
+    from fuzz_fixtures import make_dataset, make_lilmaps_map
+    from lilmaps_cli.datasets.store import Dataset
+    from lilmaps_cli.maps import load_map
+
+    ds = make_dataset(tmp_path / "ds.h5")
+    m = make_lilmaps_map(ds, tmp_path / "map.h5")
+    with Dataset(ds) as d:
+        pts = d.gt_points
+    sm = load_map(m)
+    inside = np.asarray(sm.inside(pts), bool)
+    feats = sm.decode(pts[inside])
+    assert 0 < inside.sum() < len(pts)  # some GT points lie outside the map
+    ply = write_ply_features(tmp_path / "p.ply", pts[inside].astype(np.float64), feats)
+    np.savez(tmp_path / "p.npz", points=pts[inside], features=feats)
+    of_map = evaluate_map(m, ds)
+    for path in (ply, tmp_path / "p.npz"):
+        ext = evaluate_external(path, ds, frame="dataset")
+        np.testing.assert_array_equal(ext.confusion, of_map.confusion)
+        a, b = ext.to_dict(), of_map.to_dict()
+        for key in ("accuracy", "mean_recall", "mean_precision", "miou", "mean_f1", "fmiou",
+                    "coverage", "miou_all"):
+            assert a[key] == b[key], key
+
+
+# -- the protocol's metrics, by hand -------------------------------------------------------
+
+# 3 classes, 10 points; -1 = unmapped
+GT = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 2])
+PRED = np.array([0, 0, 1, -1, 1, 1, 0, 2, -1, 1])
+
+
+def test_mf1_and_fmiou_by_hand() -> None:
+    # cm: gt0 [2 1 0 | 1], gt1 [1 2 0 | 0], gt2 [0 1 1 | 1]
+    s = summary_metrics(confusion_matrix(GT, PRED, 3))
+    # F1 = 2 tp / (support + predicted): 4/7, 4/7, 2/4
+    assert s["mean_f1"] == pytest.approx((4 / 7 + 4 / 7 + 2 / 4) / 3)
+    # IoU 2/5, 2/5, 1/3 weighted by support 4, 3, 3 of 10
+    assert s["fmiou"] == pytest.approx(0.4 * 2 / 5 + 0.3 * 2 / 5 + 0.3 * 1 / 3)
+
+
+def test_exclude_leaves_the_accuracy_and_drops_the_class_from_the_means() -> None:
+    cm = confusion_matrix(GT, PRED, 3)
+    s = summary_metrics(cm, excluded=np.array([True, False, False]))
+    assert s["accuracy"] == pytest.approx(5 / 10)  # class 0's points still count
+    assert s["miou"] == pytest.approx((2 / 5 + 1 / 3) / 2)
+    assert s["mean_recall"] == pytest.approx((2 / 3 + 1 / 3) / 2)
+    assert s["mean_precision"] == pytest.approx((2 / 4 + 1 / 1) / 2)
+    assert s["fmiou"] == pytest.approx(0.5 * 2 / 5 + 0.5 * 1 / 3)  # weights 3/6, 3/6
+    assert s["n_classes_present"] == 2
+
+
+def test_ignore_label_drops_its_gt_points(scene: Path, tmp_path: Path) -> None:
+    pts, pred = planted()
+    ply = write_ply_labels(tmp_path / "p.ply", pts, pred)
+    gt = _gt()[1]
+    res = evaluate_external(ply, scene, ignore_label="floor")
+    keep = gt != 1
+    assert res.n_points == int(keep.sum())
+    assert res.accuracy == pytest.approx((pred[keep] == gt[keep]).mean())
+    # floor stays a possible prediction: a point predicted floor is wrong, floor is no mean
+    np.testing.assert_array_equal(res.confusion, confusion_matrix(gt[keep], pred[keep], K))
+    d = res.to_dict()
+    assert d["protocol"]["ignore_label"] == "floor" and "floor" in d["excluded"]
+    assert d["n_classes_present"] == 3
+    by_hand = summary_metrics(res.confusion, np.array([False, True, False, False]))
+    assert d["miou"] == by_hand["miou"]
