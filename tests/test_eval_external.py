@@ -26,7 +26,7 @@ from lilmaps_cli.plyio import write_ply
 
 NAMES = ["wall", "floor", "chair", "table"]
 K, D = len(NAMES), 8
-OFFSET = np.array([0.013, -0.021, 2.0])  # the dataset's frame = the source's + this
+OFFSET = np.array([0.013, -0.021, 2.0037])  # the dataset's frame = the source's + this
 N = 500  # a 10 x 10 x 5 grid, 10 cm apart
 
 
@@ -144,7 +144,7 @@ def test_the_cli_scores_a_ply_and_writes_the_protocol(scene: Path, tmp_path: Pat
     d = json.loads(out.read_text())
     assert d["accuracy"] == pytest.approx(0.8)
     assert d["protocol"]["excluded"] == ["wall"] and d["excluded"] == ["wall"]
-    assert "nearest predicted point within 5 cm" in res.output
+    assert "nearest predicted point within 5 cm" in " ".join(res.output.split())
     assert max(len(line) for line in res.output.splitlines()) <= 80
 
 

@@ -27,14 +27,18 @@ _ABLATION_ONLY = (("outdir", "-o/--out"), ("quick", "--quick"), ("jobs", "--jobs
                   ("map_iters", "--map-iters"), ("decoder_iters", "--decoder-iters"),
                   ("device", "--device"), ("seed", "--seed"), ("other_labels", "--other-labels"),
                   ("encoder", "--encoder"), ("sweep_counts_only", "--sweep-counts-only"),
-                  ("storage", "--storage"))
+                  ("storage", "--storage"), ("externals", "--external"))
+# options of an external prediction (PLY, NPZ, OpenScene), refused with a map
+_EXTERNAL_ONLY = (("points", "--points"), ("label_names", "--label-names"),
+                  ("max_distance", "--max-distance"), ("frame", "--frame"))
 
 
 @guarded
 def eval_command(
     paths: list[Path] | None = typer.Argument(
-        None, help="MAP.h5 to evaluate; with --ablation: the prepared scenes SCENE.h5 ...",
-        show_default=False),
+        None, help="MAP.h5 to evaluate, or another method's prediction (PRED.ply, PRED.npz, "
+        "OpenScene's SCENE.pt with --points); with --ablation: the prepared scenes "
+        "SCENE.h5 ...", show_default=False),
     dataset: Path | None = typer.Option(None, "--dataset", "-d",
                                         help="Prepared dataset the map was built from."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
@@ -56,6 +60,29 @@ def eval_command(
         None, "--common-with",
         help="Also report A / mIoU on the GT points inside the map AND this map "
         "(repeatable): the common support."),
+    points: Path | None = typer.Option(
+        None, "--points", help="OpenScene's SCENE.pth (its (coords, colors, labels)) for the "
+        "points of a SCENE.pt prediction."),
+    label_names: Path | None = typer.Option(
+        None, "--label-names", help="The prediction's own label names, one per line (line i "
+        "= label id i), matched to the dataset's labels by name."),
+    max_distance: float | None = typer.Option(
+        None, "--max-distance", help="A GT point takes the prediction of its nearest "
+        "predicted point within this many metres, else it is uncovered [0.05]."),
+    frame: str | None = typer.Option(
+        None, "--frame", help="Frame of the prediction's points: source (the frame the "
+        "dataset was prepared from; its recorded world offset is applied) | dataset "
+        "[source]."),
+    exclude: str | None = typer.Option(
+        None, "--exclude", help="Classes left out of the class means (comma-separated, "
+        "e.g. wall,floor,ceiling); their GT points still count in A."),
+    ignore_label: str | None = typer.Option(
+        None, "--ignore-label", help="A label (name or index) whose GT points are ignored "
+        "entirely, like unlabelled points."),
+    externals: list[str] | None = typer.Option(
+        None, "--external", metavar="[SCENE/]NAME=PRED[:POINTS]",
+        help="[--ablation] Add another method's prediction as a row NAME of the quality "
+        "table (repeatable; SCENE/ names the scene when there are several)."),
     ablation: bool = typer.Option(False, "--ablation",
                                   help="Run the paper's ablation grid on the given scenes."),
     outdir: Path | None = typer.Option(None, "-o", "--out",
@@ -109,17 +136,45 @@ def eval_command(
                                if paths else "missing MAP.h5 argument")
         if dataset is None:
             raise LilmapsError("--dataset SCENE.h5 is required to evaluate a map")
+        label_list = [s.strip() for s in labels.split(",") if s.strip()] if labels else None
+        from ..evaluation.protocol import parse_class_list
+        from ..validate.external import prediction_kind
+
+        if prediction_kind(paths[0]) is not None:
+            for name, flag in (("allow_other_dataset", "--allow-other-dataset"),
+                               ("common_with", "--common-with")):
+                if _given(args[name]):
+                    raise LilmapsError(f"{flag} applies to maps, not to a prediction file")
+            if region != "support":
+                raise LilmapsError("--region applies to maps; a prediction answers where its "
+                                   "points are (--max-distance)")
+            if frame is not None:
+                choice("--frame", frame, ("source", "dataset"))
+            number("--max-distance", max_distance, low=0, low_open=True)
+            check_outputs({"--json": json_out}, {"the prediction": paths[0],
+                                                 "--dataset": dataset,
+                                                 **({"--points": points} if points else {})})
+            evaluate_prediction_one(
+                paths[0], dataset, json_out=json_out, labels=label_list, points=points,
+                label_names=label_names, max_distance=max_distance, frame=frame or "source",
+                exclude=parse_class_list(exclude), ignore_label=ignore_label)
+            return
+        given = [flag for name, flag in _EXTERNAL_ONLY if _given(args[name])]
+        if given:
+            raise LilmapsError(f"{', '.join(given)} only apply to a prediction file (PLY, "
+                               "NPZ, OpenScene .pt), not to a map")
         check_outputs({"--json": json_out}, {"the map": paths[0], "--dataset": dataset})
-        evaluate_one(paths[0], dataset, json_out=json_out,
-                     labels=[s.strip() for s in labels.split(",") if s.strip()]
-                     if labels else None, allow_other_dataset=allow_other_dataset,
-                     region=region, common_with=list(common_with or []))
+        evaluate_one(paths[0], dataset, json_out=json_out, labels=label_list,
+                     allow_other_dataset=allow_other_dataset, region=region,
+                     common_with=list(common_with or []), exclude=parse_class_list(exclude),
+                     ignore_label=ignore_label)
         return
     if common_with:
         raise LilmapsError("--common-with does not apply with --ablation (the ablation "
                            "computes the common support of each input's maps itself)")
     for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
-                       ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset")):
+                       ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset"),
+                       *_EXTERNAL_ONLY):
         if _given(args[name]):
             raise LilmapsError(f"{flag} does not apply with --ablation (the scenes are the "
                                "positional arguments; results go to -o OUTDIR)")
@@ -157,6 +212,14 @@ def eval_command(
             overrides[name] = value
     if other_labels:
         overrides["other_vocabularies"] = tuple(other_labels)
+    if externals:
+        overrides["externals"] = parse_externals(externals, paths)
+    from ..evaluation.protocol import parse_class_list
+
+    if exclude:
+        overrides["exclude"] = parse_class_list(exclude)
+    if ignore_label is not None:
+        overrides["ignore_label"] = ignore_label.strip()
     overrides["region"] = region
     if storage is not None:
         choice("--storage", storage, ("fp32", "fp16"))
@@ -175,6 +238,36 @@ def _given(value: Any) -> bool:
                                                      and not value))
 
 
+def parse_externals(entries: list[str], scenes: list[Path]) -> tuple[dict[str, Any], ...]:
+    """``[SCENE/]NAME=PRED[:POINTS]`` entries -> the grid's external specs ``{"scene",
+    "name", "prediction", "points"}`` (absolute paths; ``scene`` the scene file's stem).
+    Without ``SCENE/`` an entry applies to the only scene; with several it must name one."""
+    stems = [p.stem for p in scenes]
+    out: list[dict[str, Any]] = []
+    for entry in entries:
+        head, eq, tail = entry.partition("=")
+        if not eq or not head.strip() or not tail.strip():
+            raise LilmapsError(f"--external must be [SCENE/]NAME=PRED[:POINTS], got {entry!r}")
+        scene, slash, name = head.rpartition("/")
+        if not slash:
+            if len(set(stems)) != 1:
+                raise LilmapsError(f"--external {entry!r}: with several scenes say which: "
+                                   f"SCENE/NAME=PRED, SCENE one of {', '.join(stems)}")
+            scene = stems[0]
+        elif scene not in stems:
+            raise LilmapsError(f"--external {entry!r}: no scene {scene!r} among the "
+                               f"positional scenes ({', '.join(stems)})")
+        pred, colon, pts = tail.partition(":")
+        if not name.strip() or any(e["scene"] == scene and e["name"] == name.strip()
+                                   for e in out):
+            raise LilmapsError(f"--external {entry!r}: NAME must be given and unique per "
+                               "scene")
+        out.append({"scene": scene, "name": name.strip(),
+                    "prediction": str(Path(pred).expanduser().resolve()),
+                    "points": str(Path(pts).expanduser().resolve()) if colon and pts else None})
+    return tuple(out)
+
+
 def parse_taus(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(t) for t in text.split(",") if t.strip())
@@ -187,56 +280,116 @@ def parse_taus(text: str) -> tuple[float, ...]:
 
 # -- one map ------------------------------------------------------------------------------
 
-def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
-    """(summary table, per-class table) of an ``EvalResult.to_dict()``."""
+def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any, Any]:
+    """(summary table, label-set table, per-class table) of an ``EvalResult.to_dict()``,
+    each narrow enough for 80 columns; the first's caption states the protocol."""
     from rich.table import Table
 
-    summary = Table(title=title, title_justify="left")
-    for col in ("A", "mR", "mP", "mIoU", "coverage", "mR (all)", "mP (all)", "mIoU (all)",
-                "points"):
+    from ..evaluation.protocol import Protocol
+
+    protocol = result.get("protocol")
+    caption = None
+    if protocol:
+        caption = f"protocol: {Protocol.from_dict(protocol).describe()}"
+    summary = Table(title=title, title_justify="left", caption=caption,
+                    caption_justify="left")
+    for col in ("A", "mR", "mP", "mIoU", "mF1", "fmIoU", "coverage", "points"):
         summary.add_column(col, justify="right")
-    summary.add_row(*(f"{100 * result[k]:.1f}" for k in (
-        "accuracy", "mean_recall", "mean_precision", "miou", "coverage", "mean_recall_all",
-        "mean_precision_all", "miou_all")), str(result.get("n_points", "")))
+    summary.add_row(*(f"{100 * result.get(k, 0.0):.1f}" for k in (
+        "accuracy", "mean_recall", "mean_precision", "miou", "mean_f1", "fmiou", "coverage")),
+        str(result.get("n_points", "")))
+    over_all = Table(title="means over the label set (absent classes that are predicted "
+                           "count 0)", title_justify="left")
+    for col in ("mR (all)", "mP (all)", "mIoU (all)", "classes"):
+        over_all.add_column(col, justify="right")
+    over_all.add_row(*(f"{100 * result[k]:.1f}" for k in (
+        "mean_recall_all", "mean_precision_all", "miou_all")),
+        f"{result.get('n_classes_present', '')} / {result.get('n_classes_all', '')}")
     per = Table(title="per class (%)", title_justify="left")
     for col in ("class", "recall", "precision", "IoU", "F1", "support"):
         per.add_column(col, justify="left" if col == "class" else "right")
+    excluded = set(result.get("excluded", []))
     for name, m in result["per_class"].items():
         if int(m.get("support", 0)) == 0 and int(m.get("predicted", 0)) == 0:
             continue
-        per.add_row(escape(name), *(f"{100 * m[k]:.1f}" for k in ("recall", "precision", "iou", "f1")),
+        per.add_row(escape(name) + (" (excl.)" if name in excluded else ""),
+                    *(f"{100 * m[k]:.1f}" for k in ("recall", "precision", "iou", "f1")),
                     str(int(m["support"])))
-    return summary, per
+    return summary, over_all, per
 
 
-def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
-                 labels: list[str] | None, allow_other_dataset: bool = False,
-                 region: str = "support", common_with: list[Path] | None = None
-                 ) -> dict[str, Any]:
-    from ..evaluation.metrics import evaluate_map
+def _resolve_ignore(dataset: Path, ignore_label: str | None) -> str | None:
+    """``--ignore-label`` given by name or index -> the dataset's label name."""
+    if ignore_label is None:
+        return None
+    from ..datasets.store import Dataset
+    from ..evaluation.protocol import resolve_label
+
+    with Dataset(dataset) as ds:
+        names = list(ds.label_names)
+    return resolve_label(names, ignore_label.strip(), "--ignore-label")
+
+
+def _print_result(result: dict[str, Any], title: str, *, json_out: Path | None,
+                  common_note: str | None = None) -> None:
     from ..fileio import write_text_atomic
 
-    with console.status(f"evaluating {map_path.name} on {dataset.name}"):
-        result = evaluate_map(map_path, dataset, labels=labels,
-                              allow_other_dataset=allow_other_dataset, region=region,
-                              common_with=list(common_with or [])).to_dict()
-    where = "" if region == "support" else ", inside = observed finest voxels"
-    summary, per = metrics_tables(result, f"{map_path.name} ({result.get('map_kind', '')}) "
-                                          f"on {dataset.name}{where}, in %")
+    summary, over_all, per = metrics_tables(result, title)
     out.print(summary)
-    if "common" in result:
-        c = result["common"]
-        out.print(escape(
-            f"common support with {', '.join(p.name for p in common_with or [])}: "
-            f"{100 * c['common_coverage']:.1f} % of the GT points; there A "
-            f"{100 * c['accuracy']:.1f}, mR {100 * c['mean_recall']:.1f}, mP "
-            f"{100 * c['mean_precision']:.1f}, mIoU {100 * c['miou']:.1f}"))
+    out.print(over_all)
+    if common_note:
+        out.print(escape(common_note))
     out.print(per)
     for caution in result.get("cautions", []):
         console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1, sort_keys=True) + "\n")
         console.print(escape(f"wrote {json_out}"), highlight=False)
+
+
+def evaluate_prediction_one(pred_path: Path, dataset: Path, *, json_out: Path | None,
+                            labels: list[str] | None, points: Path | None,
+                            label_names: Path | None, max_distance: float | None,
+                            frame: str, exclude: tuple[str, ...] = (),
+                            ignore_label: str | None = None) -> dict[str, Any]:
+    """Score another method's prediction file on the dataset, print and optionally save."""
+    from ..evaluation.external import evaluate_external
+    from ..evaluation.protocol import DEFAULT_MAX_DISTANCE
+
+    ignore = _resolve_ignore(dataset, ignore_label)
+    with console.status(f"evaluating {pred_path.name} on {dataset.name}"):
+        result = evaluate_external(
+            pred_path, dataset, points=points, label_names=label_names,
+            max_distance=DEFAULT_MAX_DISTANCE if max_distance is None else max_distance,
+            frame=frame, labels=labels, excluded=exclude, ignore_label=ignore).to_dict()
+    _print_result(result, f"{pred_path.name} ({result.get('map_kind', '')}) on "
+                          f"{dataset.name}, in %", json_out=json_out)
+    return result
+
+
+def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
+                 labels: list[str] | None, allow_other_dataset: bool = False,
+                 region: str = "support", common_with: list[Path] | None = None,
+                 exclude: tuple[str, ...] = (), ignore_label: str | None = None
+                 ) -> dict[str, Any]:
+    from ..evaluation.metrics import evaluate_map
+
+    ignore = _resolve_ignore(dataset, ignore_label)
+    with console.status(f"evaluating {map_path.name} on {dataset.name}"):
+        result = evaluate_map(map_path, dataset, labels=labels,
+                              allow_other_dataset=allow_other_dataset, region=region,
+                              common_with=list(common_with or []), excluded=exclude,
+                              ignore_label=ignore).to_dict()
+    where = "" if region == "support" else ", inside = observed finest voxels"
+    note = None
+    if "common" in result:
+        c = result["common"]
+        note = (f"common support with {', '.join(p.name for p in common_with or [])}: "
+                f"{100 * c['common_coverage']:.1f} % of the GT points; there A "
+                f"{100 * c['accuracy']:.1f}, mR {100 * c['mean_recall']:.1f}, mP "
+                f"{100 * c['mean_precision']:.1f}, mIoU {100 * c['miou']:.1f}")
+    _print_result(result, f"{map_path.name} ({result.get('map_kind', '')}) on "
+                          f"{dataset.name}{where}, in %", json_out=json_out, common_note=note)
     return result
 
 

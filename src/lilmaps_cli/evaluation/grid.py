@@ -21,6 +21,9 @@ Per scene the grid holds (``build_grid``):
   exactly the map it gave when it ran the encoder itself); every ENC cell (LiLMaps,
   baselines, tau sweep) reads them (``features:PATH``) instead of encoding again.
 - **cost**: every cell's wall time, frames/s, peak memory and map bytes.
+- **external predictions** (``externals``, ``eval --ablation --external``): another
+  method's prediction of a scene, scored as an ``external`` cell (input ``EXT``) and shown
+  as a row of the quality table (:mod:`.external`).
 
 Cells that coincide (LiLMaps_GT is also the tau sweep's GT cell at the default tau) have the
 same id and run once. Results live in ``OUTDIR/cells/<id>.json`` next to the map file; a
@@ -118,6 +121,11 @@ class GridOptions:
     storage: str | None = None  # "fp32" | "fp16" for every map (None: the bases' own)
     decoders: bool = True
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")  # names or file paths
+    # other methods' predictions: {"scene" (file stem), "name", "prediction", "points"}
+    externals: tuple[dict[str, Any], ...] = ()
+    external_max_distance: float = 0.05  # metres (protocol.DEFAULT_MAX_DISTANCE)
+    exclude: tuple[str, ...] = ()  # classes out of the class means (protocol.py)
+    ignore_label: str | None = None  # a label (name or index) whose GT points are dropped
     base: MappingConfig = field(default_factory=MappingConfig)
     baseline_base: BaselineConfig = field(default_factory=BaselineConfig)
 
@@ -264,6 +272,47 @@ def _vocab_specs(entries: Sequence[str], text_encoder: str, notes: list[str], sc
     return out
 
 
+def _latex_text(text: str) -> str:
+    return "".join("\\" + c if c in "&%$#_{}" else c for c in text)
+
+
+def _external_cells(opts: GridOptions, scene: str, scene_path: str, names: list[str],
+                    dim: int) -> list[tuple[str, dict[str, Any]]]:
+    """(name, config) of each external prediction of ``scene``, its files checked now (a
+    bad file fails before any cell runs)."""
+    from ..validate.external import read_prediction
+
+    out = []
+    for e in opts.externals:
+        if e.get("scene") != scene:
+            continue
+        pred = Path(e["prediction"])
+        points = e.get("points")
+        read_prediction(pred, points=points, n_labels=len(names), dim=dim)
+        cfg = {"name": str(e["name"]), "prediction": str(pred), "points": points,
+               "label_names": None, "max_distance": float(opts.external_max_distance),
+               "frame": "source"}
+        for key, path in (("prediction", pred), ("points", points)):
+            if path is not None:  # a changed file gives a new cell id, as a scene does
+                _, size, mtime = scene_fingerprint(path)
+                cfg[f"{key}_size"], cfg[f"{key}_mtime_ns"] = size, mtime
+        out.append((str(e["name"]), cfg))
+    return out
+
+
+def _evaluation(opts: GridOptions, names: list[str], path: str) -> dict[str, Any] | None:
+    """The cells' protocol options on a scene (None: the default protocol)."""
+    from .metrics import check_excluded
+    from .protocol import resolve_label
+
+    if not opts.exclude and opts.ignore_label is None:
+        return None
+    ev: dict[str, Any] = {"exclude": check_excluded(names, opts.exclude, Path(path))}
+    if opts.ignore_label is not None:
+        ev["ignore_label"] = resolve_label(names, str(opts.ignore_label), "--ignore-label")
+    return ev
+
+
 def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
     """Every cell and table row of the ablation on ``scenes`` (prepared dataset files)."""
     import numpy as np
@@ -294,18 +343,23 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             text_encoder = ds.text_encoder
             grid.n_classes[name] = int(np.unique(ds.gt_labels[ds.gt_labels >= 0]).size)
             caution = voxel_face_caution(ds.gt_points, path)
+            label_names, dim = list(ds.label_names), ds.embedding_dim
         if caution is not None:
             grid.notes.append(caution)
+        evaluation = _evaluation(opts, label_names, path)
 
         def spec(method: str, cfg: Any, requires: dict[str, str] | None = None,
                  vocab: dict[str, Any] | None = None, *, evaluate: bool = True,
                  record_track: bool = False,
-                 _p: str = path, _s: int = size, _m: int = mtime) -> CellSpec:
+                 _p: str = path, _s: int = size, _m: int = mtime,
+                 _ev: dict[str, Any] | None = evaluation) -> CellSpec:
             return CellSpec(scene=_p, scene_size=_s, scene_mtime_ns=_m, method=method,
                             config=cfg if isinstance(cfg, dict) else to_dict(cfg),
                             requires=dict(requires or {}), vocab=vocab,
                             seed=int(opts.seed), evaluate=evaluate,
-                            record_track=record_track)
+                            record_track=record_track,
+                            evaluation=_ev if evaluate and method != "vocab-decoder"
+                            and method != "encode" else None)
 
         def usable(variant: str, _name: str = name, _has_sem: bool = has_sem) -> bool:
             if variant == "sem" and not _has_sem:
@@ -368,6 +422,12 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                 grid.rows.append(RowRef("quality", name, text, latex, cid,
                                         text.split("_")[0], INPUT_NAMES[variant]))
 
+        # other methods' predictions: rows of Table 1, scored where their points are
+        for ename, ecfg in _external_cells(opts, name, path, label_names, dim):
+            cid = add(replace(spec("external", ecfg), seed=0))  # no seed: a fixed file
+            grid.rows.append(RowRef("quality", name, ename, _latex_text(ename), cid,
+                                    "external", "EXT"))
+
         # Table 2: decoders (simple decoder, GT input, ema update)
         if opts.decoders:
             inits: list[tuple[str, dict[str, str]]] = [("adaptive", {}), ("pretrained", {})]
@@ -405,6 +465,10 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
                                         "LiLMaps", INPUT_NAMES[variant], update="ema",
                                         tau=float(tau), decoder="full",
                                         decoder_init="adaptive"))
+    unknown = sorted({str(e.get("scene")) for e in opts.externals} - set(grid.scenes))
+    if unknown:
+        raise LilmapsError(f"external predictions for no given scene: {', '.join(unknown)} "
+                           f"(scenes: {', '.join(grid.scenes)})")
     # prerequisites first
     order = sorted(grid.cells, key=lambda c: grid.cells[c].method not in PREREQUISITES)
     grid.cells = {c: grid.cells[c] for c in order}

@@ -56,6 +56,12 @@ class Protocol:
             parts.append(f"seeds {','.join(str(s) for s in self.seeds)}")
         return ", ".join(parts)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Protocol:
+        """The protocol of a :meth:`to_dict` (e.g. a cell's or an eval JSON's)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+                      if k in cls.__dataclass_fields__})
+
     def to_dict(self) -> dict[str, Any]:
         return {"classes": list(self.classes), "excluded": list(self.excluded),
                 "ignore_label": self.ignore_label, "region": self.region,

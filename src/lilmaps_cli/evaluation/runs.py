@@ -39,8 +39,8 @@ from ..vectors import normalize_rows
 
 def methods() -> tuple[str, ...]:
     """What a cell may build: a LiLMaps map, any registered baseline, a vocabulary decoder,
-    a scene's encoder features."""
-    return ("lilmaps", *BASELINES.names(), "vocab-decoder", "encode")
+    a scene's encoder features; or score another method's prediction (``external``)."""
+    return ("lilmaps", *BASELINES.names(), "vocab-decoder", "encode", "external")
 
 
 @dataclass(frozen=True)
@@ -70,9 +70,15 @@ class CellSpec:
     # also write Algorithm 1's decoder track (mapping/track.py) for the cells that require
     # it as "decoder_track": the same input's other measurement updates
     record_track: bool = False
+    # the protocol's options of the evaluation ({"exclude": [...], "ignore_label": name});
+    # None (the default protocol) leaves it out of the id, so earlier cells keep theirs
+    evaluation: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True))
+        d = json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True))
+        if d.get("evaluation") is None:
+            d.pop("evaluation", None)
+        return d
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> CellSpec:
@@ -81,7 +87,8 @@ class CellSpec:
                    config=dict(data["config"]), requires=dict(data.get("requires") or {}),
                    vocab=data.get("vocab"), seed=int(data.get("seed", 0)),
                    evaluate=bool(data.get("evaluate", True)),
-                   record_track=bool(data.get("record_track", False)))
+                   record_track=bool(data.get("record_track", False)),
+                   evaluation=data.get("evaluation"))
 
 
 def scene_fingerprint(path: str | Path) -> tuple[str, int, int]:
@@ -108,6 +115,8 @@ def _slug(spec: CellSpec) -> str:
     if spec.method == "encode":
         scheme = str(cfg.get("encoder", "")).partition(":")[0]
         return f"encode-{''.join(c if c.isalnum() else '_' for c in scheme)}"
+    if spec.method == "external":
+        return f"external-{''.join(c if c.isalnum() else '_' for c in str(cfg.get('name')))}"
     return f"{spec.method}-{variant}"
 
 
@@ -318,10 +327,46 @@ def run_cell(cell: CellSpec, workdir: str | Path, *, on_progress: ProgressCallba
         torch.set_num_threads(before)
 
 
+def _evaluation_options(cell: CellSpec) -> dict[str, Any]:
+    ev = cell.evaluation or {}
+    return {"excluded": tuple(ev.get("exclude") or ()), "ignore_label": ev.get("ignore_label")}
+
+
+def external_cell(cell: CellSpec, workdir: str | Path) -> CellResult:
+    """Score another method's prediction (``config``: ``name``, ``prediction``, ``points``,
+    ``label_names``, ``max_distance``, ``frame``) like a map cell: its metrics, per-point
+    results for the common support, its evaluation time; no map is built."""
+    import torch
+
+    from .common_support import points_path, save_points
+    from .external import evaluate_external
+
+    cid = cell_id(cell)
+    cfg = cell.config
+    t0 = time.perf_counter()
+    evaluated = evaluate_external(
+        cfg["prediction"], cell.scene, points=cfg.get("points"),
+        label_names=cfg.get("label_names"), max_distance=float(cfg["max_distance"]),
+        frame=str(cfg.get("frame", "source")), keep_points=True, **_evaluation_options(cell))
+    if evaluated.points is not None:
+        save_points(points_path(workdir, cid), evaluated.points)
+    seconds = time.perf_counter() - t0
+    size = int(Path(cfg["prediction"]).stat().st_size)
+    return CellResult(
+        cell_id=cid, spec=cell.to_dict(), map_file="", metrics=evaluated.to_dict(),
+        summary={"prediction": cfg["prediction"]}, seconds=0.0, eval_seconds=seconds,
+        frames=0, fps=0.0, peak_rss_mb=0.0, rss_method="", map_bytes=size, file_bytes=size,
+        known_features=None, host=platform.node(), threads=int(torch.get_num_threads()),
+        finished_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+
+
 def _run_cell(cell: CellSpec, workdir: str | Path, on_progress: ProgressCallback | None
               ) -> CellResult:
     from ..config import BaselineConfig, MappingConfig, from_dict
 
+    if cell.method == "external":
+        Path(workdir, "cells").mkdir(parents=True, exist_ok=True)
+        return external_cell(cell, workdir)
     cid = cell_id(cell)
     out = map_path(workdir, cid)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -363,7 +408,8 @@ def _run_cell(cell: CellSpec, workdir: str | Path, on_progress: ProgressCallback
         if cell.method != "vocab-decoder" and cell.evaluate:
             from .metrics import evaluate_map
 
-            evaluated = evaluate_map(semantic_map, cell.scene, keep_points=True)
+            evaluated = evaluate_map(semantic_map, cell.scene, keep_points=True,
+                                     **_evaluation_options(cell))
             metrics = evaluated.to_dict()
             if evaluated.points is not None:
                 from .common_support import points_path, save_points

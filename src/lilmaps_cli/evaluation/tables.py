@@ -266,11 +266,28 @@ def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> 
     breaks = [i for i, inp in enumerate(inputs) if i == 0 or inp != inputs[i - 1]]
     notes = (["(common): on the GT points every map of the same input answers for; the "
               "plain A also counts each map's coverage."] if len(metrics) > 5 else [])
+    notes += protocol_notes(results[c] for c in dict.fromkeys(q["cell_id"]) if c in results)
     return Table(name="map_quality", title="Map quality (A / mR / mP / mIoU / coverage in %)",
                  notes=notes,
                  frame=wide.reset_index(drop=True),
                  formats=["str"] + ["pct"] * (wide.shape[1] - 1),
                  latex_columns={0: list(first.loc[labels, "latex"])}, breaks=breaks)
+
+
+def protocol_notes(results: Any) -> list[str]:
+    """One "Protocol: ..." line per distinct protocol among the cells' metrics (maps are
+    decoded at the GT points, external predictions associated by distance)."""
+    from .protocol import Protocol
+
+    lines: list[str] = []
+    for res in results:
+        p = (res.metrics or {}).get("protocol")
+        if not p:
+            continue
+        line = f"Protocol: {Protocol.from_dict(p).describe()}."
+        if line not in lines:
+            lines.append(line)
+    return lines
 
 
 def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
