@@ -272,3 +272,50 @@ def test_ignore_label_drops_its_gt_points(scene: Path, tmp_path: Path) -> None:
     assert d["n_classes_present"] == 3
     by_hand = summary_metrics(res.confusion, np.array([False, True, False, False]))
     assert d["miou"] == by_hand["miou"]
+
+
+# -- in the ablation ------------------------------------------------------------------------
+
+def test_external_rows_in_a_tiny_ablation(scene: Path, tmp_path: Path) -> None:
+    """A grid of external cells only: each is scored, cached in the output folder, a row
+    of the quality table and of results.csv; a rerun reuses it."""
+    import pandas as pd
+
+    from lilmaps_cli.commands.evaluate import parse_externals, run_ablation_cli
+    from lilmaps_cli.evaluation.grid import GridOptions
+
+    pts, pred = planted()
+    ply = write_ply_labels(tmp_path / "p.ply", pts, pred)
+    pt, pth = write_openscene(tmp_path, pts, pred)
+    externals = parse_externals([f"Flipped={ply}", f"scene/OpenScene={pt}:{pth}"], [scene])
+    opts = GridOptions(inputs=(), baselines=(), sweep_inputs=(), decoders=False,
+                       externals=externals)
+    out = tmp_path / "out"
+    grid, outcome, report = run_ablation_cli([scene], out, opts, print_tables=False)
+    assert not outcome.failed and len(grid.cells) == 2
+    csv = pd.read_csv(out / "results.csv")
+    assert sorted(csv["label"]) == ["Flipped", "OpenScene"]
+    assert set(csv["method"]) == {"external"} and set(csv["input"]) == {"EXT"}
+    assert csv["accuracy"].tolist() == pytest.approx([0.8, 0.8])
+    quality = next(t for t in report.tables if t.name == "map_quality")
+    assert list(quality.frame[("", "Method")]) == ["Flipped", "OpenScene"]
+    assert any("nearest predicted point within 5 cm" in n for n in quality.notes)
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")}
+    run_ablation_cli([scene], out, opts, print_tables=False)
+    assert {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")} == stamps
+
+
+def test_external_entries_name_their_scene(tmp_path: Path) -> None:
+    from lilmaps_cli.commands.evaluate import parse_externals
+
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    (e,) = parse_externals(["X=p.ply"], [a])
+    assert e["scene"] == "a" and e["name"] == "X" and e["points"] is None
+    (e,) = parse_externals(["b/X=s.pt:s.pth"], [a, b])
+    assert e["scene"] == "b" and e["points"].endswith("s.pth")
+    for bad, match in (("X=p.ply", "say which"), ("c/X=p.ply", "no scene"),
+                       ("p.ply", "NAME=PRED"), ("a/=p.ply", "NAME")):
+        with pytest.raises(LilmapsError, match=match):
+            parse_externals([bad], [a, b])
+    with pytest.raises(LilmapsError, match="unique"):
+        parse_externals(["X=p.ply", "X=q.ply"], [a])
