@@ -18,6 +18,7 @@ tensors: a file that needs any other object is refused, never executed. Every fa
 from __future__ import annotations
 
 import re
+import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -57,6 +58,11 @@ def _fail(message: str, path: Path, field: str) -> InputFormatError:
     return InputFormatError(message, path=path, field=field)
 
 
+def _count(bad: np.ndarray, noun: str) -> str:
+    n = int(bad.sum())
+    return f"{n} {noun}{'s' if n != 1 else ''}"
+
+
 def check_points(data: Any, path: Path, field: str) -> np.ndarray:
     """(N, 3) finite real numbers, N >= 1 -> float64."""
     a = np.asarray(data)
@@ -69,7 +75,7 @@ def check_points(data: Any, path: Path, field: str) -> np.ndarray:
     pts = a.astype(np.float64)
     bad = ~np.isfinite(pts).all(axis=1)
     if bad.any():
-        raise _fail(f"non-finite coordinate (NaN or inf): {int(bad.sum())} points, first "
+        raise _fail(f"non-finite coordinate (NaN or inf): {_count(bad, 'point')}, first "
                     f"row {int(np.flatnonzero(bad)[0])}", path, field)
     return pts
 
@@ -86,8 +92,8 @@ def check_labels(data: Any, n: int, n_labels: int, path: Path, field: str) -> np
     bad = (lab < -1) | (lab >= n_labels)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise _fail(f"label {int(lab[i])} out of range -1..{n_labels - 1}: {int(bad.sum())} "
-                    f"points, first row {i}", path, field)
+        raise _fail(f"label {int(lab[i])} out of range -1..{n_labels - 1}: "
+                    f"{_count(bad, 'point')}, first row {i}", path, field)
     return lab
 
 
@@ -106,7 +112,7 @@ def check_features(data: Any, n: int, dim: int | None, path: Path, field: str) -
     feats = a.astype(np.float32)
     bad = ~np.isfinite(feats).all(axis=1)
     if bad.any():
-        raise _fail(f"non-finite feature (NaN or inf): {int(bad.sum())} rows, first row "
+        raise _fail(f"non-finite feature (NaN or inf): {_count(bad, 'row')}, first row "
                     f"{int(np.flatnonzero(bad)[0])}", path, field)
     return feats
 
@@ -218,7 +224,9 @@ def load_torch_file(path: Path, what: str) -> Any:
     except ImportError:  # pragma: no cover - torch is a dependency
         raise DependencyError("reading OpenScene's files needs torch") from None
     try:
-        with torch.serialization.safe_globals(_numpy_safe_globals()):
+        with torch.serialization.safe_globals(_numpy_safe_globals()), \
+                warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's notes on pickle protocols: not ours
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch wraps every unpickling failure differently
         text = str(e)
@@ -229,6 +237,11 @@ def load_torch_file(path: Path, what: str) -> Any:
                 f"refused: the file needs {shown(wanted.group(1), 60)} unpickled, which "
                 "weights-only loading does not allow (only tensors and numpy arrays)",
                 path=path) from None
+        refused = re.search(r"WeightsUnpickler error: *\n*\s*([^\n]+)", text)
+        if refused:
+            raise InputFormatError(
+                f"refused: weights-only loading failed ({shown(refused.group(1), 80)[1:-1]}); "
+                "save it with torch.save (tensors and numpy arrays only)", path=path) from None
         raise InputFormatError(f"not a readable torch file ({_reason(e)})", path=path) from None
 
 
