@@ -319,3 +319,61 @@ def test_external_entries_name_their_scene(tmp_path: Path) -> None:
             parse_externals([bad], [a, b])
     with pytest.raises(LilmapsError, match="unique"):
         parse_externals(["X=p.ply", "X=q.ply"], [a])
+
+
+# -- the options on the command line --------------------------------------------------------
+
+def _eval(*args: object) -> object:
+    return CliRunner().invoke(app, ["eval", *map(str, args)],
+                              env={"COLUMNS": "80", "LILMAPS_PROGRESS": "0"})
+
+
+def test_ignore_label_by_index_and_bad_protocol_options(scene: Path, tmp_path: Path) -> None:
+    pts, pred = planted()
+    ply = write_ply_labels(tmp_path / "p.ply", pts, pred)
+    by_index, by_name = tmp_path / "i.json", tmp_path / "n.json"
+    assert _eval(ply, "--dataset", scene, "--ignore-label", "1", "--json", by_index
+                 ).exit_code == 0
+    assert _eval(ply, "--dataset", scene, "--ignore-label", "floor", "--json", by_name
+                 ).exit_code == 0
+    a, b = json.loads(by_index.read_text()), json.loads(by_name.read_text())
+    assert a["protocol"]["ignore_label"] == "floor" and a["accuracy"] == b["accuracy"]
+    assert a["n_points"] == N - N // K
+    for args, match in ((("--exclude", "sofa"), "sofa"), (("--ignore-label", "7"), "range"),
+                        (("--max-distance", "0"), "--max-distance"),
+                        (("--frame", "world"), "--frame"), (("--region", "fine"), "--region"),
+                        (("--points", ply), "--points")):
+        res = _eval(ply, "--dataset", scene, *args)
+        assert res.exit_code == 2, res.output
+        assert match in res.output
+    assert not list(tmp_path.glob("*.json"))[2:]  # only the two written above
+
+
+def test_a_map_states_its_protocol(tmp_path: Path) -> None:
+    from fuzz_fixtures import make_dataset, make_lilmaps_map
+
+    ds = make_dataset(tmp_path / "ds.h5")
+    m = make_lilmaps_map(ds, tmp_path / "map.h5")
+    out = tmp_path / "m.json"
+    res = _eval(m, "--dataset", ds, "--json", out, "--exclude", "wall")
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["protocol"]["association"] == "decoded at GT points"
+    assert d["protocol"]["excluded"] == ["wall"] and d["protocol"]["region"] == "support"
+    assert "decoded at GT points" in " ".join(res.output.split())
+    tables = [ln for ln in res.output.splitlines() if not ln.startswith("caution:")]
+    assert max(len(line) for line in tables) <= 80
+    res = _eval(m, "--dataset", ds, "--max-distance", "0.1")
+    assert res.exit_code == 2 and "prediction file" in res.output
+
+
+def test_a_bad_external_file_stops_the_ablation_before_anything_is_written(
+        scene: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, points=np.zeros((3, 2)), labels=np.zeros(3, np.int64))
+    out = tmp_path / "out"
+    res = _eval("--ablation", scene, "-o", out, "--quick", "--external", f"X={bad}")
+    assert res.exit_code == 3, res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "bad.npz" in errors[0] and "points" in errors[0]
+    assert not out.exists()

@@ -411,6 +411,8 @@ def _run_cell(cell: CellSpec, workdir: str | Path, on_progress: ProgressCallback
             evaluated = evaluate_map(semantic_map, cell.scene, keep_points=True,
                                      **_evaluation_options(cell))
             metrics = evaluated.to_dict()
+            if metrics.get("protocol") is not None:  # the seed this map was built with
+                metrics["protocol"]["seeds"] = [int(cell.config.get("seed", cell.seed))]
             if evaluated.points is not None:
                 from .common_support import points_path, save_points
 

@@ -276,18 +276,20 @@ def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> 
 
 def protocol_notes(results: Any) -> list[str]:
     """One "Protocol: ..." line per distinct protocol among the cells' metrics (maps are
-    decoded at the GT points, external predictions associated by distance)."""
+    decoded at the GT points, external predictions associated by distance), the seeds of
+    the cells sharing it gathered into one list."""
+    from dataclasses import replace
+
     from .protocol import Protocol
 
-    lines: list[str] = []
+    seeds: dict[Protocol, set[int]] = {}
     for res in results:
         p = (res.metrics or {}).get("protocol")
-        if not p:
-            continue
-        line = f"Protocol: {Protocol.from_dict(p).describe()}."
-        if line not in lines:
-            lines.append(line)
-    return lines
+        if p:
+            proto = Protocol.from_dict(p)
+            seeds.setdefault(replace(proto, seeds=()), set()).update(proto.seeds)
+    return [f"Protocol: {replace(p, seeds=tuple(sorted(s))).describe()}."
+            for p, s in seeds.items()]
 
 
 def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
