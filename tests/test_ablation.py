@@ -420,10 +420,10 @@ def test_tau_and_cost_tables_and_results_csv() -> None:
     assert lines[0] == ("scene,method,input,update,accuracy,mean_recall,mean_precision,miou,"
                         "coverage,seconds,map_bytes,label,accuracy_mapped,tables,decoder,"
                         "decoder_init,tau,known_features,frames,fps,peak_rss_mb,eval_seconds,"
-                        "cell_id,accuracy_common,miou_common,common_coverage")
+                        "cell_id,accuracy_common,miou_common,common_coverage,mean_f1,fmiou")
     assert lines[2] == ("apt,LiLMaps,GT,ema,0.955000,0.905000,0.855000,0.901200,0.990000,"
                         "10.000,2048,LiLMaps_GT,0.964646,quality;tau,,,0.02,12,20,2.000,512.4,"
-                        "1.000,b,,,")  # no common support computed here
+                        "1.000,b,,,,,")  # no common support, no mF1/fmIoU in the stand-in
     assert len(lines) == 1 + 4  # a, b, c, e: one line per finished cell
     assert human_bytes(1023) == "1023 B" and human_bytes(1536) == "1.5 KiB"
 

@@ -300,9 +300,16 @@ def test_external_rows_in_a_tiny_ablation(scene: Path, tmp_path: Path) -> None:
     quality = next(t for t in report.tables if t.name == "map_quality")
     assert list(quality.frame[("", "Method")]) == ["Flipped", "OpenScene"]
     assert any("nearest predicted point within 5 cm" in n for n in quality.notes)
+    assert csv["fmiou"].notna().all() and csv["mean_f1"].notna().all()
     stamps = {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")}
     run_ablation_cli([scene], out, opts, print_tables=False)
     assert {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")} == stamps
+    (out / "results.csv").unlink()  # read back from the cells alone
+    from lilmaps_cli.evaluation import load_results
+
+    again = load_results(out)
+    assert sorted(again["label"]) == ["Flipped", "OpenScene"]
+    assert set(again["input"]) == {"EXT"}
 
 
 def test_external_entries_name_their_scene(tmp_path: Path) -> None:

@@ -82,7 +82,8 @@ def eval_command(
     externals: list[str] | None = typer.Option(
         None, "--external", metavar="[SCENE/]NAME=PRED[:POINTS]",
         help="[--ablation] Add another method's prediction as a row NAME of the quality "
-        "table (repeatable; SCENE/ names the scene when there are several)."),
+        "table (repeatable; SCENE/ names the scene when there are several; --max-distance "
+        "and --frame apply to it)."),
     ablation: bool = typer.Option(False, "--ablation",
                                   help="Run the paper's ablation grid on the given scenes."),
     outdir: Path | None = typer.Option(None, "-o", "--out",
@@ -174,7 +175,7 @@ def eval_command(
                            "computes the common support of each input's maps itself)")
     for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
                        ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset"),
-                       *_EXTERNAL_ONLY):
+                       ("points", "--points"), ("label_names", "--label-names")):
         if _given(args[name]):
             raise LilmapsError(f"{flag} does not apply with --ablation (the scenes are the "
                                "positional arguments; results go to -o OUTDIR)")
@@ -214,6 +215,15 @@ def eval_command(
         overrides["other_vocabularies"] = tuple(other_labels)
     if externals:
         overrides["externals"] = parse_externals(externals, paths)
+    elif max_distance is not None or frame is not None:
+        raise LilmapsError("--max-distance / --frame apply with --ablation to the --external "
+                           "predictions only")
+    if frame is not None:
+        choice("--frame", frame, ("source", "dataset"))
+        overrides["external_frame"] = frame
+    if max_distance is not None:
+        number("--max-distance", max_distance, low=0, low_open=True)
+        overrides["external_max_distance"] = float(max_distance)
     from ..evaluation.protocol import parse_class_list
 
     if exclude:

@@ -124,6 +124,7 @@ class GridOptions:
     # other methods' predictions: {"scene" (file stem), "name", "prediction", "points"}
     externals: tuple[dict[str, Any], ...] = ()
     external_max_distance: float = 0.05  # metres (protocol.DEFAULT_MAX_DISTANCE)
+    external_frame: str = "source"  # the externals' points: "source" | "dataset" frame
     exclude: tuple[str, ...] = ()  # classes out of the class means (protocol.py)
     ignore_label: str | None = None  # a label (name or index) whose GT points are dropped
     base: MappingConfig = field(default_factory=MappingConfig)
@@ -291,7 +292,7 @@ def _external_cells(opts: GridOptions, scene: str, scene_path: str, names: list[
         read_prediction(pred, points=points, n_labels=len(names), dim=dim)
         cfg = {"name": str(e["name"]), "prediction": str(pred), "points": points,
                "label_names": None, "max_distance": float(opts.external_max_distance),
-               "frame": "source"}
+               "frame": str(opts.external_frame)}
         for key, path in (("prediction", pred), ("points", points)):
             if path is not None:  # a changed file gives a new cell id, as a scene does
                 _, size, mtime = scene_fingerprint(path)

@@ -34,18 +34,22 @@ QUALITY_KEYS = ("accuracy", "mean_recall", "mean_precision", "miou", "coverage")
 #: on the common support of the scene's and input's compared maps (.common_support); NaN
 #: where not computed
 COMMON_KEYS = ("accuracy_common", "miou_common", "common_coverage")
+#: the protocol's other means (docs/protocol.md), kept in results.csv beside Table 1's
+PROTOCOL_KEYS = ("mean_f1", "fmiou")
 
 RESULT_COLUMNS = ("scene", "method", "input", "update", "accuracy", "mean_recall",
                   "mean_precision", "miou", "coverage", "seconds", "map_bytes", "label",
                   "accuracy_mapped",
                   "tables", "decoder", "decoder_init", "tau", "known_features", "frames",
-                  "fps", "peak_rss_mb", "eval_seconds", "cell_id", *COMMON_KEYS)
+                  "fps", "peak_rss_mb", "eval_seconds", "cell_id", *COMMON_KEYS,
+                  *PROTOCOL_KEYS)
 
 #: column -> pandas dtype of :func:`results_frame` / :func:`load_results`
 RESULT_DTYPES: dict[str, str] = {
     **{c: "string" for c in ("scene", "method", "input", "update", "label", "tables",
                              "decoder", "decoder_init", "cell_id")},
-    **{c: "float64" for c in (*QUALITY_KEYS, *COMMON_KEYS, "seconds", "accuracy_mapped",
+    **{c: "float64" for c in (*QUALITY_KEYS, *COMMON_KEYS, *PROTOCOL_KEYS, "seconds",
+                              "accuracy_mapped",
                               "tau", "fps",
                               "peak_rss_mb", "eval_seconds")},
     "map_bytes": "int64", "frames": "int64", "known_features": "Int64",
@@ -53,12 +57,13 @@ RESULT_DTYPES: dict[str, str] = {
 
 #: how results.csv writes each numeric column (missing values: empty)
 _CSV_FORMATS: dict[str, str] = {
-    **{c: "{:.6f}" for c in (*QUALITY_KEYS, *COMMON_KEYS, "accuracy_mapped")},
+    **{c: "{:.6f}" for c in (*QUALITY_KEYS, *COMMON_KEYS, *PROTOCOL_KEYS, "accuracy_mapped")},
     "seconds": "{:.3f}", "fps": "{:.3f}", "eval_seconds": "{:.3f}", "peak_rss_mb": "{:.1f}",
     "tau": "{:g}", "map_bytes": "{:d}", "frames": "{:d}", "known_features": "{:d}",
 }
 
-_CELL_COLUMNS = ("cell_id", *QUALITY_KEYS, *COMMON_KEYS, "accuracy_mapped", "per_class", "seconds",
+_CELL_COLUMNS = ("cell_id", *QUALITY_KEYS, *COMMON_KEYS, *PROTOCOL_KEYS, "accuracy_mapped",
+                 "per_class", "seconds",
                  "map_bytes", "known_features", "frames", "fps", "peak_rss_mb", "eval_seconds")
 
 
@@ -79,7 +84,8 @@ def cells_frame(results: Mapping[str, CellResult]) -> pd.DataFrame:
         m = res.metrics or {}
         lines.append({
             "cell_id": cid,
-            **{k: float(m[k]) if k in m else np.nan for k in (*QUALITY_KEYS, *COMMON_KEYS)},
+            **{k: float(m[k]) if k in m else np.nan
+               for k in (*QUALITY_KEYS, *COMMON_KEYS, *PROTOCOL_KEYS)},
             "accuracy_mapped": _mapped_accuracy(m),
             "per_class": m.get("per_class") if res.metrics else None,
             "seconds": float(res.seconds), "map_bytes": int(res.map_bytes),
@@ -161,6 +167,9 @@ def load_results(outdir: str | Path) -> pd.DataFrame:
                 dtype={c: str for c, t in RESULT_DTYPES.items() if t == "string"})
         except (ValueError, pd.errors.ParserError) as e:
             raise InputFormatError(f"cannot read results.csv ({e})", path=csv_path) from e
+        for c in PROTOCOL_KEYS:  # a results.csv written before these columns
+            if c not in frame.columns:
+                frame[c] = np.nan
         missing = [c for c in RESULT_COLUMNS if c not in frame.columns]
         if missing:
             raise InputFormatError(f"results.csv lacks columns {', '.join(missing)}",
@@ -208,6 +217,9 @@ def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef |
         label = f"decoder pretraining [{name}]"
         return RowRef("", scene, label, label, res.cell_id, "LiLMaps", inp, decoder=decoder,
                       decoder_init=name)
+    if method == "external":
+        name = str(cfg.get("name", "?"))
+        return RowRef("", scene, name, name, res.cell_id, "external", "EXT")
     if method == "encode":
         label = f"encoder features [{str(cfg.get('encoder', '?')).partition(':')[0]}]"
         return RowRef("", scene, label, label, res.cell_id, "encoder", "")

@@ -7,6 +7,7 @@ with one line naming the file, the path inside it and the frame)::
     frame_depth = chk.read("frames/depth", i)   # frame i, its rules applied as it is read
     chk = validate_map(h5file, path)       # any map file: header, kind's arrays, values
     chk = validate_features(h5file, path, frames=T, dim=D)  # a features file, every frame
+    pred = read_prediction(path, n_labels=K, dim=D)  # another method's PLY / NPZ / .pt
 
 How to add a rule or a file kind (nothing else changes):
 
@@ -28,8 +29,10 @@ from __future__ import annotations
 
 from .core import Array, Attr, Checked, Spec, shown
 from .dataset import DATASET, validate_dataset
+from .external import read_prediction
 from .features import FEATURES, validate_features
 from .mapfile import MAP_HEADER, kind_rules, validate_map
 
 __all__ = ["DATASET", "FEATURES", "MAP_HEADER", "kind_rules", "Array", "Attr", "Checked", "Spec",
-           "shown", "validate_dataset", "validate_features", "validate_map"]
+           "read_prediction", "shown", "validate_dataset", "validate_features",
+           "validate_map"]
