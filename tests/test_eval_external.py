@@ -384,3 +384,17 @@ def test_a_bad_external_file_stops_the_ablation_before_anything_is_written(
     errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "bad.npz" in errors[0] and "points" in errors[0]
     assert not out.exists()
+
+
+def test_exclude_applies_to_the_common_support_too(tmp_path: Path) -> None:
+    from test_eval_metrics import FakeMap, NarrowMap, _write
+
+    ds = tmp_path / "scene.h5"
+    _write(ds)
+    res = evaluate_map(FakeMap(), ds, common_with=[NarrowMap()], excluded=["wall"]).to_dict()
+    # common support: one wall point (wrong) and two chair points (right); wall is out of
+    # the means, so only chair's IoU (tp 2, support 2, predicted 3) is averaged
+    assert res["common"]["accuracy"] == pytest.approx(2 / 3)
+    assert res["common"]["miou"] == pytest.approx(2 / 3)
+    assert res["accuracy"] == pytest.approx(4 / 8)  # A keeps the wall points
+    assert res["miou"] == pytest.approx((2 / 4 + 2 / 4) / 2)  # floor and chair

@@ -72,12 +72,17 @@ def common_support(grid: Grid, results: Mapping[str, CellResult], workdir: str |
                for p in pts.values()):
             continue  # not the same GT points (should not happen within one scene)
         mask = np.logical_and.reduce([p.region(region) for p in pts.values()])
-        labels = (results[ids[0]].metrics or {}).get("labels") or []
+        first_metrics = results[ids[0]].metrics or {}
+        labels = first_metrics.get("labels") or []
+        # the protocol's classes out of the means (--exclude, --ignore-label)
+        excluded = np.isin(np.asarray(labels, object), first_metrics.get("excluded") or [])
         n_classes = max([len(labels)] + [int(p.gt.max(initial=-1)) + 1 for p in pts.values()]
                         + [int(p.pred.max(initial=-1)) + 1 for p in pts.values()])
         for cid, p in pts.items():
             pred = np.where(p.region(region), p.pred.astype(np.int64), -1)
-            s = subset_summary(p.gt.astype(np.int64), pred, n_classes, mask)
+            out_of_means = np.zeros(n_classes, bool)
+            out_of_means[:len(excluded)] = excluded
+            s = subset_summary(p.gt.astype(np.int64), pred, n_classes, mask, out_of_means)
             out[cid] = {"accuracy_common": s["accuracy"],
                         "mean_recall_common": s["mean_recall"],
                         "mean_precision_common": s["mean_precision"],

@@ -193,12 +193,12 @@ def map_region(m: SemanticMap, points: np.ndarray, region: str = "support") -> n
     return np.asarray(m.inside(points), dtype=bool)
 
 
-def subset_summary(gt: np.ndarray, pred: np.ndarray, n_classes: int, mask: np.ndarray
-                   ) -> dict[str, float]:
-    """Accuracy, mR, mP, mIoU of the points in ``mask`` (classes present there), and the
-    fraction of the points ``mask`` holds (``common_coverage``)."""
+def subset_summary(gt: np.ndarray, pred: np.ndarray, n_classes: int, mask: np.ndarray,
+                   excluded: np.ndarray | None = None) -> dict[str, float]:
+    """Accuracy, mR, mP, mIoU of the points in ``mask`` (classes present there, less the
+    ``excluded``), and the fraction of the points ``mask`` holds (``common_coverage``)."""
     cm = confusion_matrix(gt[mask], pred[mask], n_classes)
-    s = summary_metrics(cm)
+    s = summary_metrics(cm, excluded)
     out = {k: s[k] for k in ("accuracy", "mean_recall", "mean_precision", "miou")}
     out["common_coverage"] = float(mask.mean()) if len(mask) else 0.0
     out["n_points"] = int(mask.sum())
@@ -413,16 +413,17 @@ def evaluate_predictions(gt: GroundTruth, pred: np.ndarray, inside: np.ndarray, 
     answered = inside if region == "support" else observed
     pred_region = np.where(answered, pred, UNMAPPED)
     cm = confusion_matrix(gt.labels, pred_region, k)
+    out_of_means = list(excluded) + ([ignore_label] if ignore_label is not None
+                                     and ignore_label in gt.label_names
+                                     and ignore_label not in excluded else [])
     common = None
     if common_mask is not None:
-        common = subset_summary(gt.labels, pred_region, k, answered & common_mask)
+        common = subset_summary(gt.labels, pred_region, k, answered & common_mask,
+                                np.isin(np.asarray(gt.label_names, object), out_of_means))
     kept = None
     if keep_points:
         kept = PointResults(gt=gt.labels.astype(np.int16), pred=pred.astype(np.int16),
                             inside=inside, observed=observed)
-    out_of_means = list(excluded) + ([ignore_label] if ignore_label is not None
-                                     and ignore_label in gt.label_names
-                                     and ignore_label not in excluded else [])
     return EvalResult(label_names=list(gt.label_names), confusion=cm,
                       coverage=float(answered.mean()) if n else 0.0, n_points=n,
                       dataset_source=gt.source, region=region, common=common, points=kept,
