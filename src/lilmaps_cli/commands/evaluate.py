@@ -80,10 +80,10 @@ def eval_command(
         None, "--ignore-label", help="A label (name or index) whose GT points are ignored "
         "entirely, like unlabelled points."),
     externals: list[str] | None = typer.Option(
-        None, "--external", metavar="[SCENE/]NAME=PRED[:POINTS]",
-        help="[--ablation] Add another method's prediction as a row NAME of the quality "
-        "table (repeatable; SCENE/ names the scene when there are several; --max-distance "
-        "and --frame apply to it)."),
+        None, "--external", metavar="NAME=PRED",
+        help="[--ablation] [SCENE/]NAME=PRED[:POINTS]: another method's prediction as row "
+        "NAME of the quality table (repeatable; SCENE/ names the scene when there are "
+        "several; --max-distance and --frame apply to it)."),
     ablation: bool = typer.Option(False, "--ablation",
                                   help="Run the paper's ablation grid on the given scenes."),
     outdir: Path | None = typer.Option(None, "-o", "--out",
@@ -123,8 +123,10 @@ def eval_command(
         "name (scannet20, nuscenes16, matterport21), a table PATH.npz or a SCENE.h5; "
         "repeatable [scannet20, nuscenes16]."),
 ) -> None:
-    """Evaluate MAP.h5 on its dataset (A, mR, mP, mIoU, coverage, per-class metrics), or
-    with --ablation run the paper's tables, the tau sweep and the cost table."""
+    """Evaluate MAP.h5, or another method's prediction (PRED.ply, PRED.npz, OpenScene's
+    SCENE.pt), on a dataset (A, mR, mP, mIoU, mF1, fmIoU, coverage, per-class metrics;
+    docs/protocol.md), or with --ablation run the paper's tables, the tau sweep and the
+    cost table."""
     args = dict(locals())
     choice("--region", region, ("support", "fine"))
     paths = list(paths or [])
@@ -133,8 +135,8 @@ def eval_command(
         if given:
             raise LilmapsError(f"{', '.join(given)} only apply with --ablation")
         if len(paths) != 1:
-            raise LilmapsError("give exactly one MAP.h5 (or use --ablation SCENE.h5 ...)"
-                               if paths else "missing MAP.h5 argument")
+            raise LilmapsError("give exactly one MAP.h5 or PRED (or use --ablation "
+                               "SCENE.h5 ...)" if paths else "missing MAP.h5 (or PRED) argument")
         if dataset is None:
             raise LilmapsError("--dataset SCENE.h5 is required to evaluate a map")
         label_list = [s.strip() for s in labels.split(",") if s.strip()] if labels else None
