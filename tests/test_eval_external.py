@@ -398,3 +398,21 @@ def test_exclude_applies_to_the_common_support_too(tmp_path: Path) -> None:
     assert res["common"]["miou"] == pytest.approx(2 / 3)
     assert res["accuracy"] == pytest.approx(4 / 8)  # A keeps the wall points
     assert res["miou"] == pytest.approx((2 / 4 + 2 / 4) / 2)  # floor and chair
+
+
+def test_openscene_points_pickled_by_numpy_1_load(scene: Path, tmp_path: Path) -> None:
+    """OpenScene's files were written with numpy 1, whose pickles name the array
+    constructor numpy.core.multiarray._reconstruct (numpy 2: numpy._core...)."""
+    import zipfile
+
+    pts, pred = planted()
+    pt, pth = write_openscene(tmp_path, pts, pred)
+    old = tmp_path / "old.pth"
+    with zipfile.ZipFile(pth) as zin, zipfile.ZipFile(old, "w") as zout:
+        for name in zin.namelist():
+            data = zin.read(name)
+            if name.endswith("data.pkl"):
+                assert b"numpy._core.multiarray" in data or b"numpy.core.multiarray" in data
+                data = data.replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+            zout.writestr(name, data)
+    assert evaluate_external(pt, scene, points=old).accuracy == pytest.approx(0.8)

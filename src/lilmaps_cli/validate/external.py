@@ -205,12 +205,15 @@ def read_npz_prediction(path: Path, *, n_labels: int, dim: int | None) -> Predic
 
 def _numpy_safe_globals() -> list[Any]:
     """numpy's plain array types, the only globals a torch file may need besides tensors
-    (OpenScene saves its point tuples as numpy arrays): no object arrays."""
+    (OpenScene saves its point tuples as numpy arrays): no object arrays. numpy 1 wrote
+    its array constructor as ``numpy.core.multiarray._reconstruct``, numpy 2 as
+    ``numpy._core...``: both names are allowed, for the same function."""
     core = getattr(np, "_core", None) or np.core
     kinds = (np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32,
              np.uint64, np.float16, np.float32, np.float64)
-    return [core.multiarray._reconstruct, np.ndarray, np.dtype,
-            *(type(np.dtype(k)) for k in kinds)]
+    reconstruct = core.multiarray._reconstruct
+    return [reconstruct, (reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray,
+            np.dtype, *(type(np.dtype(k)) for k in kinds)]
 
 
 def load_torch_file(path: Path, what: str) -> Any:
