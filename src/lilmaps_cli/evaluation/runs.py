@@ -132,7 +132,7 @@ class CellResult:
 
     cell_id: str
     spec: dict[str, Any]
-    map_file: str  # relative to the work directory
+    map_file: str  # relative to the work directory ("" for an external cell: no map)
     metrics: dict[str, Any] | None  # EvalResult.to_dict(); None for vocab-decoder cells
     summary: dict[str, Any]  # MappingSummary / BaselineSummary fields
     seconds: float  # wall time of building the map

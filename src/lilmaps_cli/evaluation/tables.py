@@ -321,7 +321,9 @@ def decoders_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) ->
                  frame=frame, formats=["str"] * frame.shape[1],
                  latex_columns={1: list(d["latex"])},
                  notes=["Simple decoder (corner features only), GT input. Pretrained[X]: "
-                        "decoder pretrained on vocabulary X and frozen during mapping."])
+                        "decoder pretrained on vocabulary X and frozen during mapping.",
+                        *protocol_notes(results[c] for c in dict.fromkeys(d["cell_id"])
+                                        if c in results)])
 
 
 def tau_table(rows: Sequence[RowRef], results: Mapping[str, CellResult],
