@@ -321,10 +321,12 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any, Any]:
     for col in ("class", "recall", "precision", "IoU", "F1", "support"):
         per.add_column(col, justify="left" if col == "class" else "right")
     excluded = set(result.get("excluded", []))
+    ignored = (protocol or {}).get("ignore_label")
     for name, m in result["per_class"].items():
         if int(m.get("support", 0)) == 0 and int(m.get("predicted", 0)) == 0:
             continue
-        per.add_row(escape(name) + (" (excl.)" if name in excluded else ""),
+        mark = " (ignored)" if name == ignored else " (excl.)" if name in excluded else ""
+        per.add_row(escape(name) + mark,
                     *(f"{100 * m[k]:.1f}" for k in ("recall", "precision", "iou", "f1")),
                     str(int(m["support"])))
     return summary, over_all, per
