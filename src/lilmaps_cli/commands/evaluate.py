@@ -201,7 +201,13 @@ def eval_command(
     opt_seed("--seed", seed)
     number("--ray-num-cpus", ray_num_cpus, low=0, low_open=True)
     number("--ray-num-gpus", ray_num_gpus, low=0)
-    check_outputs({"-o": outdir}, {f"scene {p}": p for p in paths}, folders=["-o"])
+    parsed_externals = parse_externals(externals, paths) if externals else ()
+    inputs: dict[str, Path] = {f"scene {p}": p for p in paths}
+    for e in parsed_externals:
+        inputs[f"--external {e['name']}"] = Path(e["prediction"])
+        if e["points"]:
+            inputs[f"--external {e['name']} points"] = Path(e["points"])
+    check_outputs({"-o": outdir}, inputs, folders=["-o"])
     from ..evaluation.grid import GridOptions
 
     opts = GridOptions.quick() if quick else GridOptions()
@@ -215,8 +221,8 @@ def eval_command(
             overrides[name] = value
     if other_labels:
         overrides["other_vocabularies"] = tuple(other_labels)
-    if externals:
-        overrides["externals"] = parse_externals(externals, paths)
+    if parsed_externals:
+        overrides["externals"] = parsed_externals
     elif max_distance is not None or frame is not None:
         raise LilmapsError("--max-distance / --frame apply with --ablation to the --external "
                            "predictions only")
