@@ -65,7 +65,9 @@ def associate(gt_points: np.ndarray, pred_points: np.ndarray, max_distance: floa
     covered = np.zeros(n, bool)
     if len(pred_points) == 0 or n == 0:
         return index, covered
-    tree = cKDTree(np.asarray(pred_points, np.float64))
+    # the median-split build is 2x slower here and buys nothing for 1-NN lookups
+    tree = cKDTree(np.asarray(pred_points, np.float64), balanced_tree=False,
+                   compact_nodes=False)
     bound = float(np.nextafter(max_distance, np.inf))
     for s in range(0, n, batch_size):
         dist, idx = tree.query(np.asarray(gt_points[s:s + batch_size], np.float64), k=1,
