@@ -65,7 +65,7 @@ def associate(gt_points: np.ndarray, pred_points: np.ndarray, max_distance: floa
     covered = np.zeros(n, bool)
     if len(pred_points) == 0 or n == 0:
         return index, covered
-    # the median-split build is 2x slower here and buys nothing for 1-NN lookups
+    # sliding-midpoint splits build faster; 1-NN lookups gain nothing from median splits
     tree = cKDTree(np.asarray(pred_points, np.float64), balanced_tree=False,
                    compact_nodes=False)
     bound = float(np.nextafter(max_distance, np.inf))
