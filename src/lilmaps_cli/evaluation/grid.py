@@ -53,6 +53,7 @@ from .method_labels import (
     decoder_label,
     lilmaps_label,
 )
+from .protocol import DEFAULT_MAX_DISTANCE
 from .runs import CellSpec, cell_id, scene_fingerprint
 
 #: built-in label vocabularies for the "decoder pretrained on another vocabulary" rows,
@@ -123,7 +124,7 @@ class GridOptions:
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")  # names or file paths
     # other methods' predictions: {"scene" (file stem), "name", "prediction", "points"}
     externals: tuple[dict[str, Any], ...] = ()
-    external_max_distance: float = 0.05  # metres (protocol.DEFAULT_MAX_DISTANCE)
+    external_max_distance: float = DEFAULT_MAX_DISTANCE  # metres
     external_frame: str = "source"  # the externals' points: "source" | "dataset" frame
     exclude: tuple[str, ...] = ()  # classes out of the class means (protocol.py)
     ignore_label: str | None = None  # a label (name or index) whose GT points are dropped

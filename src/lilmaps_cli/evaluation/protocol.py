@@ -41,8 +41,8 @@ class Protocol:
     seeds: tuple[int, ...] = field(default_factory=tuple)
 
     def describe(self) -> str:
-        """One line, e.g. ``20 classes (excl. wall, floor), region support, decoded at GT
-        points``."""
+        """One line, e.g. ``20 classes (means excl. wall, floor), region support, decoded
+        at GT points``."""
         parts = [f"{len(self.classes)} classes"
                  + (f" (means excl. {', '.join(self.excluded)})" if self.excluded else "")]
         if self.ignore_label is not None:
