@@ -266,11 +266,30 @@ def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> 
     breaks = [i for i, inp in enumerate(inputs) if i == 0 or inp != inputs[i - 1]]
     notes = (["(common): on the GT points every map of the same input answers for; the "
               "plain A also counts each map's coverage."] if len(metrics) > 5 else [])
+    notes += protocol_notes(results[c] for c in dict.fromkeys(q["cell_id"]) if c in results)
     return Table(name="map_quality", title="Map quality (A / mR / mP / mIoU / coverage in %)",
                  notes=notes,
                  frame=wide.reset_index(drop=True),
                  formats=["str"] + ["pct"] * (wide.shape[1] - 1),
                  latex_columns={0: list(first.loc[labels, "latex"])}, breaks=breaks)
+
+
+def protocol_notes(results: Any) -> list[str]:
+    """One "Protocol: ..." line per distinct protocol among the cells' metrics (maps are
+    decoded at the GT points, external predictions associated by distance), the seeds of
+    the cells sharing it gathered into one list."""
+    from dataclasses import replace
+
+    from .protocol import Protocol
+
+    seeds: dict[Protocol, set[int]] = {}
+    for res in results:
+        p = (res.metrics or {}).get("protocol")
+        if p:
+            proto = Protocol.from_dict(p)
+            seeds.setdefault(replace(proto, seeds=()), set()).update(proto.seeds)
+    return [f"Protocol: {replace(p, seeds=tuple(sorted(s))).describe()}."
+            for p, s in seeds.items()]
 
 
 def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
@@ -302,7 +321,9 @@ def decoders_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) ->
                  frame=frame, formats=["str"] * frame.shape[1],
                  latex_columns={1: list(d["latex"])},
                  notes=["Simple decoder (corner features only), GT input. Pretrained[X]: "
-                        "decoder pretrained on vocabulary X and frozen during mapping."])
+                        "decoder pretrained on vocabulary X and frozen during mapping.",
+                        *protocol_notes(results[c] for c in dict.fromkeys(d["cell_id"])
+                                        if c in results)])
 
 
 def tau_table(rows: Sequence[RowRef], results: Mapping[str, CellResult],
