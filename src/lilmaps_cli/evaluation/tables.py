@@ -219,21 +219,117 @@ def to_latex(table: Table) -> str:
     return "\n".join([f"% {table.title}", *lines]) + "\n"
 
 
-def to_rich(table: Table) -> Any:
-    from rich.table import Table as RichTable
+#: the key columns a split table repeats: leading columns with these headers, and the first
+#: column after them (the row's name)
+KEY_HEADERS = ("Scene", "tau")
+#: a wrapped text value column is never narrower than this
+MIN_TEXT_WIDTH = 12
 
-    cells = _cells(table, display)
-    t = RichTable(title=table.title, title_justify="left", header_style="bold")
-    for j, (h, f) in enumerate(zip(table.header(), table.formats, strict=True)):
-        width = max([len(h)] + [len(c) for c in cells[j]])
-        t.add_column(h, justify="left" if f == "str" else "right", no_wrap=f != "str",
-                     min_width=min(width, 24) if f == "str" else None)
-    for i, row in enumerate(cells.itertuples(index=False)):
-        t.add_row(*row, end_section=(i + 1) in table.breaks)
-    if table.notes:
-        t.caption = "  ".join(table.notes)
-        t.caption_justify = "left"
-    return t
+
+def _text_min(text: str) -> int:
+    """The narrowest a header can wrap to: its longest word."""
+    return max((len(w) for w in text.split()), default=0)
+
+
+class RichTables:
+    """A :class:`Table` for the terminal, laid out when printed, at the console's width (or
+    ``width``): a column with one value for every row (one scene) is moved into the title
+    and the group label all columns share is dropped; the key columns (scene, the row's
+    name) never shrink; value columns that do not fit beside them go to further tables
+    that repeat the key columns. Every string is a :class:`rich.text.Text`, so data is
+    never read as markup (``[scannet20]`` prints as is)."""
+
+    def __init__(self, table: Table, width: int | None = None) -> None:
+        self.table = table
+        self.width = width
+
+    def _layout(self) -> tuple[str, list[str], list[str], list[str], pd.DataFrame, int]:
+        """(title, group labels, leaf headers, formats, text cells, number of key columns)
+        of the columns kept."""
+        t = self.table
+        cells = _cells(t, display)
+        leaves, title = t.leaves(), t.title
+        groups = ([str(g) for g in t.frame.columns.get_level_values(0)] if t.grouped
+                  else [""] * len(leaves))
+        if len(set(groups) - {""}) == 1:  # one scene: its name goes to the title
+            title = f"{title}, {next(g for g in groups if g)}"
+            groups = [""] * len(leaves)
+        keep = []
+        for j, h in enumerate(leaves):
+            values = set(cells[j])
+            if h in KEY_HEADERS and t.formats[j] == "str" and len(values) == 1 and t.n_rows:
+                title = f"{title}, {next(iter(values))}"
+                continue
+            keep.append(j)
+        n_key = 0
+        while n_key < len(keep) - 1 and leaves[keep[n_key]] in KEY_HEADERS:
+            n_key += 1
+        cells = cells[keep]
+        cells.columns = range(len(keep))
+        return (title, [groups[j] for j in keep], [leaves[j] for j in keep],
+                [t.formats[j] for j in keep], cells, min(n_key + 1, len(keep)))
+
+    def tables(self, width: int) -> list[Any]:
+        """The rich tables at ``width`` columns."""
+        from rich.table import Table as RichTable
+        from rich.text import Text
+
+        title, groups, headers, formats, cells, n_key = self._layout()
+
+        def natural(j: int) -> int:
+            return max([len(headers[j])] + [len(c) for c in cells[j]])
+
+        def least(j: int) -> int:  # what a column needs at the least
+            if j < n_key or formats[j] != "str":
+                return max([_text_min(headers[j])] + [len(c) for c in cells[j]])
+            return min(natural(j), max(MIN_TEXT_WIDTH, _text_min(headers[j])))
+
+        key_width = sum(natural(j) + 3 for j in range(n_key)) + 1
+        parts: list[tuple[str, list[int]]] = []  # (group label, columns)
+        used = key_width
+        for j in range(n_key, len(headers)):
+            need = least(j) + 3
+            if parts and parts[-1][0] == groups[j] and used + need <= width:
+                parts[-1][1].append(j)
+                used += need
+            else:
+                parts.append((groups[j], [j]))
+                used = key_width + need
+        parts = parts or [("", [])]
+        out = []
+        for k, (group, part) in enumerate(parts):
+            head = f"{title}, {group}" if group else title
+            if len(parts) > 1:
+                head += f" ({k + 1}/{len(parts)})"
+            rt = RichTable(title=Text(head), title_justify="left", header_style="bold")
+            widths = {j: natural(j) for j in range(n_key)}
+            spare = width - key_width - sum(least(j) + 3 for j in part)
+            for j in part:  # each value column its least, then what is left, in order
+                widths[j] = least(j) + max(0, min(spare, natural(j) - least(j)))
+                spare -= widths[j] - least(j)
+            for j in [*range(n_key), *part]:
+                rt.add_column(Text(headers[j]), justify="left" if formats[j] == "str" else
+                              "right", width=widths[j], overflow="fold")
+            wrap = [formats[j] == "str" and j >= n_key for j in range(len(headers))]
+            for i in range(len(cells)):
+                rt.add_row(*(Text(cells.iat[i, j], no_wrap=not wrap[j])
+                             for j in [*range(n_key), *part]),
+                           end_section=(i + 1) in self.table.breaks)
+            out.append(rt)
+        return out
+
+    def __rich_console__(self, console: Any, options: Any) -> Any:
+        from rich.text import Text
+
+        width = min(self.width or options.max_width, options.max_width)
+        yield from self.tables(width)
+        for note in self.table.notes:
+            yield Text(note)
+
+
+def to_rich(table: Table, width: int | None = None) -> RichTables:
+    """The table for ``Console.print``, laid out at ``width`` (default: the console's)."""
+    return RichTables(table, width)
 
 
 # -- the ablation's tables --------------------------------------------------------------
