@@ -37,7 +37,7 @@ def main_callback(
 
 
 def _register() -> None:
-    from .commands import demo, encode, evaluate, info, mapcmd, prepare, query
+    from .commands import demo, encode, evaluate, info, mapcmd, prepare, query, report
 
     app.command("prepare")(prepare.prepare_command)
     app.command("encode")(encode.encode_command)
@@ -46,6 +46,7 @@ def _register() -> None:
     app.command("query")(query.query_command)
     app.command("info")(info.info_command)
     app.command("demo")(demo.demo_command)
+    app.command("report")(report.report_command)
 
 
 _register()

@@ -168,15 +168,9 @@ def demo_command(
                                              demo_grid_options(size, device=device, seed=seed),
                                              jobs=jobs)
     checks = expected_checks(grid, report.results, report.views)
-    from rich.table import Table
+    from ..evaluation.tables import checks_table, to_rich
 
-    table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
-                  title_justify="left")
-    for col in ("check", "result", "numbers"):
-        table.add_column(col)
-    for c in checks:
-        table.add_row(c.name, "[green]pass[/]" if c.passed else "[red]FAIL[/]", c.detail)
-    out.print(table)
+    out.print(to_rich(checks_table(checks)))
 
     query_files: list[Path] = []
     picked = _query_map(grid, outcome.results)

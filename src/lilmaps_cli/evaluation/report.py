@@ -7,7 +7,8 @@
     tau_sweep.png    the feature-count figure; f1_per_class.png the decoders' F1 per class
     manifest.json    versions, options, cell specs and ids, seeds, command line, host (its
                      CPU: model, SIMD flags, what `--precision auto` runs), each scene's
-                     frames, GT points and content digest
+                     frames, GT points and content digest, the whole grid (``"grid"``,
+                     :mod:`.stored`: what ``lilmaps report`` rebuilds it from)
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from .grid import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
 from .results import results_csv
 from .runs import CellResult
+from .stored import grid_to_dict
 from .tables import (
     Table,
     cost_table,
@@ -236,6 +238,7 @@ def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequenc
                  for r in grid.rows],
         "failed": dict(failed or {}),
         "notes": list(grid.notes),
+        "grid": grid_to_dict(grid),  # what `lilmaps report` rebuilds the grid from
     }
 
 

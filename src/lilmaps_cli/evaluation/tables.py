@@ -270,7 +270,8 @@ class RichTables:
                 [t.formats[j] for j in keep], cells, min(n_key + 1, len(keep)))
 
     def tables(self, width: int) -> list[Any]:
-        """The rich tables at ``width`` columns."""
+        """Each table's title (a line that wraps at the console's width) and the rich
+        table, at ``width`` columns."""
         from rich.table import Table as RichTable
         from rich.text import Text
 
@@ -284,7 +285,7 @@ class RichTables:
                 return max([_text_min(headers[j])] + [len(c) for c in cells[j]])
             return min(natural(j), max(MIN_TEXT_WIDTH, _text_min(headers[j])))
 
-        key_width = sum(natural(j) + 3 for j in range(n_key)) + 1
+        key_width = sum(natural(j) + 3 for j in range(n_key)) - 1  # no outer border
         parts: list[tuple[str, list[int]]] = []  # (group label, columns)
         used = key_width
         for j in range(n_key, len(headers)):
@@ -301,12 +302,13 @@ class RichTables:
             head = f"{title}, {group}" if group else title
             if len(parts) > 1:
                 head += f" ({k + 1}/{len(parts)})"
-            rt = RichTable(title=Text(head), title_justify="left", header_style="bold")
+            rt = RichTable(header_style="bold", show_edge=False)
             widths = {j: natural(j) for j in range(n_key)}
-            spare = width - key_width - sum(least(j) + 3 for j in part)
-            for j in part:  # each value column its least, then what is left, in order
-                widths[j] = least(j) + max(0, min(spare, natural(j) - least(j)))
-                spare -= widths[j] - least(j)
+            spare = max(0, width - key_width - sum(least(j) + 3 for j in part))
+            want = {j: natural(j) - least(j) for j in part}
+            share = min(1.0, spare / max(1, sum(want.values())))
+            for j in part:  # each value column its least, and the room left by its want
+                widths[j] = least(j) + int(want[j] * share)
             for j in [*range(n_key), *part]:
                 rt.add_column(Text(headers[j]), justify="left" if formats[j] == "str" else
                               "right", width=widths[j], overflow="fold")
@@ -315,7 +317,7 @@ class RichTables:
                 rt.add_row(*(Text(cells.iat[i, j], no_wrap=not wrap[j])
                              for j in [*range(n_key), *part]),
                            end_section=(i + 1) in self.table.breaks)
-            out.append(rt)
+            out += [Text(""), Text(head, style="bold"), rt]
         return out
 
     def __rich_console__(self, console: Any, options: Any) -> Any:
@@ -450,3 +452,13 @@ def cost_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Tab
     return Table(name="cost", title="Cost per variant", frame=frame,
                  formats=["str", "str", "int", "f1", "f2", "int", "bytes", "ratio"],
                  notes=notes)
+
+
+def checks_table(checks: Sequence[Any]) -> Table:
+    """The expected results: one line per check (``name``, ``passed``, ``detail``)."""
+    frame = pd.DataFrame({"Result": ["pass" if c.passed else "FAIL" for c in checks],
+                          "Check": [c.name for c in checks],
+                          "Numbers": [c.detail for c in checks]},
+                         columns=["Result", "Check", "Numbers"])
+    return Table(name="expected_results", title="Expected results: the paper's claims",
+                 frame=frame, formats=["str"] * 3)
