@@ -200,6 +200,15 @@ def test_cli_prepare_writes_a_dataset(tmp_path, studio_table):
     with open_dataset(out) as ds:
         assert ds.n_frames == 2 and (ds.width, ds.height) == (32, 24) and not ds.has_rgb
         assert ds.extra["seed"] == 3
+        assert "gt_observed" in ds.extra  # synthetic: the GT the frames observe by default
+        n_observed = len(ds.gt_labels)
+    res = runner.invoke(app, ["prepare", "synthetic:studio", "-o", str(tmp_path / "all.h5"),
+                              "--frames", "2", "--resolution", "32x24", "--density", "100",
+                              "--seed", "3", "--text-encoder", f"table:{studio_table}",
+                              "--no-rgb", "--gt-region", "all"])
+    assert res.exit_code == 0, res.output
+    with open_dataset(tmp_path / "all.h5") as ds:
+        assert "gt_observed" not in ds.extra and len(ds.gt_labels) > 2 * n_observed
 
 
 @pytest.mark.parametrize("args, message", [

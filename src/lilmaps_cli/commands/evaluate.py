@@ -38,6 +38,12 @@ def eval_command(
     dataset: Path | None = typer.Option(None, "--dataset", "-d",
                                         help="Prepared dataset the map was built from."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
+    png: Path | None = typer.Option(
+        None, "--png", help="Write a top-down picture: GT | prediction | errors (ceiling "
+        "removed, a legend of the classes present)."),
+    ply: Path | None = typer.Option(
+        None, "--ply", help="Write the GT points coloured by the predicted class, with "
+        "int label and gt_label properties (MeshLab, CloudCompare)."),
     labels: str | None = typer.Option(
         None, "--labels", help="Evaluate on these label names only (comma-separated)."),
     allow_other_dataset: bool = typer.Option(
@@ -109,8 +115,9 @@ def eval_command(
                                if paths else "missing MAP.h5 argument")
         if dataset is None:
             raise LilmapsError("--dataset SCENE.h5 is required to evaluate a map")
-        check_outputs({"--json": json_out}, {"the map": paths[0], "--dataset": dataset})
-        evaluate_one(paths[0], dataset, json_out=json_out,
+        check_outputs({"--json": json_out, "--png": png, "--ply": ply},
+                      {"the map": paths[0], "--dataset": dataset})
+        evaluate_one(paths[0], dataset, json_out=json_out, png=png, ply=ply,
                      labels=[s.strip() for s in labels.split(",") if s.strip()]
                      if labels else None, allow_other_dataset=allow_other_dataset,
                      region=region, common_with=list(common_with or []))
@@ -118,7 +125,8 @@ def eval_command(
     if common_with:
         raise LilmapsError("--common-with does not apply with --ablation (the ablation "
                            "computes the common support of each input's maps itself)")
-    for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
+    for name, flag in (("dataset", "--dataset"), ("json_out", "--json"), ("png", "--png"),
+                       ("ply", "--ply"),
                        ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset")):
         if _given(args[name]):
             raise LilmapsError(f"{flag} does not apply with --ablation (the scenes are the "
@@ -211,15 +219,17 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
 
 def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
                  labels: list[str] | None, allow_other_dataset: bool = False,
-                 region: str = "support", common_with: list[Path] | None = None
-                 ) -> dict[str, Any]:
+                 region: str = "support", common_with: list[Path] | None = None,
+                 png: Path | None = None, ply: Path | None = None) -> dict[str, Any]:
     from ..evaluation.metrics import evaluate_map
     from ..fileio import write_text_atomic
 
     with console.status(f"evaluating {map_path.name} on {dataset.name}"):
-        result = evaluate_map(map_path, dataset, labels=labels,
-                              allow_other_dataset=allow_other_dataset, region=region,
-                              common_with=list(common_with or [])).to_dict()
+        evaluated = evaluate_map(map_path, dataset, labels=labels,
+                                 allow_other_dataset=allow_other_dataset, region=region,
+                                 common_with=list(common_with or []),
+                                 keep_points=png is not None or ply is not None)
+        result = evaluated.to_dict()
     where = "" if region == "support" else ", inside = observed finest voxels"
     summary, per = metrics_tables(result, f"{map_path.name} ({result.get('map_kind', '')}) "
                                           f"on {dataset.name}{where}, in %")
@@ -232,12 +242,58 @@ def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
             f"{100 * c['accuracy']:.1f}, mR {100 * c['mean_recall']:.1f}, mP "
             f"{100 * c['mean_precision']:.1f}, mIoU {100 * c['miou']:.1f}"))
     out.print(per)
+    note = coverage_note(result)
+    if note:
+        console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
     for caution in result.get("cautions", []):
         console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)
+    if evaluated.points is not None:
+        write_class_figures(evaluated, map_path, dataset, labels, region, png=png, ply=ply)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1, sort_keys=True) + "\n")
         console.print(escape(f"wrote {json_out}"), highlight=False)
     return result
+
+
+#: below this coverage ``eval`` says why A is low
+LOW_COVERAGE = 0.8
+
+
+def coverage_note(result: dict[str, Any]) -> str | None:
+    """One line when the map covers few GT points: they count as wrong, and what A is on
+    the covered ones."""
+    cov, n = float(result["coverage"]), int(result.get("n_points", 0))
+    if cov >= LOW_COVERAGE or n == 0:
+        return None
+    covered = n - int(result.get("n_unmapped", 0))
+    a_cov = (f"A on the covered points is {100 * result['accuracy'] * n / covered:.1f}"
+             if covered else "no GT point is covered")
+    return (f"coverage {100 * cov:.1f} %: the GT points outside the map count as wrong in A "
+            f"and mR; {a_cov}. To score what the frames observe, prepare the scene with "
+            "--gt-region observed and map all of its frames.")
+
+
+def write_class_figures(evaluated: Any, map_path: Path, dataset: Path,
+                        labels: list[str] | None, region: str, *, png: Path | None,
+                        ply: Path | None) -> None:
+    """The ``--png`` and ``--ply`` of one evaluated map (``keep_points``)."""
+    import numpy as np
+
+    from ..evaluation.figures import class_ply, eval_png, evaluated_points
+
+    pts = evaluated.points
+    points = evaluated_points(dataset, labels)
+    pred = np.where(pts.region(region), pts.pred, -1)
+    s = evaluated.summary()
+    if png is not None:
+        title = (f"{map_path.name} on {dataset.name}: A {100 * s['accuracy']:.1f}, "
+                 f"mIoU {100 * s['miou']:.1f}, coverage {100 * evaluated.coverage:.1f} %")
+        with console.status(f"drawing {png.name}"):
+            eval_png(png, points, pts.gt, pred, evaluated.label_names, title=title)
+        console.print(escape(f"wrote {png}"), highlight=False)
+    if ply is not None:
+        class_ply(ply, points, pts.gt, pred, len(evaluated.label_names))
+        console.print(escape(f"wrote {ply}"), highlight=False)
 
 
 # -- the ablation -------------------------------------------------------------------------

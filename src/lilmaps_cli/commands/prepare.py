@@ -101,11 +101,12 @@ def prepare_command(
     render: bool = typer.Option(False, "--render", help="scannet without exported frames: "
                                 "render a trajectory from the mesh."),
     no_rgb: bool = typer.Option(False, "--no-rgb", help="Do not store RGB images."),
-    gt_region: str = typer.Option(
-        "all", "--gt-region", metavar="all|observed",
+    gt_region: str | None = typer.Option(
+        None, "--gt-region", metavar="all|observed",
         help="GT from the whole mesh, or only the points some frame observes (on the "
              "surface its depth shows, within --gt-tol; crops a multi-floor house to the "
-             "visited floor)."),
+             "visited floor) [synthetic: observed, as a scan holds only what was seen; "
+             "other sources: all].", show_default=False),
     gt_tol: float = typer.Option(
         0.01, "--gt-tol", metavar="METRES",
         help="--gt-region observed: how closely a point must lie on the surface a frame's "
@@ -149,6 +150,8 @@ def prepare_command(
     flags = {"mesh": mesh, "category_mapping": category_mapping, "label_names": label_names}
     src_opts = source_options(entry, {k: None if v is None else str(v) for k, v in flags.items()},
                               source_option)
+    if gt_region is None:  # a synthetic mesh has surfaces no camera sees; a scan has not
+        gt_region = "observed" if entry.name == "synthetic" else "all"
     if scannet20:
         if label_set not in (None, "scannet20"):
             raise LilmapsError(f"--scannet20 is --label-set scannet20; it contradicts "
