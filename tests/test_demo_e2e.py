@@ -49,10 +49,10 @@ def metric(row: dict[str, str], key: str) -> float:
 def test_demo_writes_everything(demo: dict[str, Any]) -> None:
     out, ablation = demo["out"], demo["ablation"]
     for name in ("report.md", "results.csv", "map_quality.csv", "decoders.csv",
-                 "tau_sweep.csv", "cost.csv", "tables.tex", "tau_sweep.png",
-                 "f1_per_class.png", "manifest.json"):
+                 "tau_sweep.csv", "cost.csv", "tables.tex", "manifest.json"):
         assert (ablation / name).is_file(), name
-    assert (ablation / "tau_sweep.png").read_bytes()[:4] == b"\x89PNG"
+    for name in ("tau_sweep.png", "f1_per_class.png", "fig3_update.png", "fig4_methods.png"):
+        assert (ablation / "figures" / name).read_bytes()[:4] == b"\x89PNG", name
     assert (out / "query_sofa.ply").read_bytes().startswith(b"ply")
     assert (out / "query_sofa.png").read_bytes()[:4] == b"\x89PNG"
     # the quick tour's 12 frames never see the sofa (no sofa GT point is observed): the

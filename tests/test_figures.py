@@ -32,7 +32,7 @@ def test_the_ceiling_goes_by_its_label_else_by_height():
 def test_each_pixel_shows_its_highest_point():
     pts = np.array([[0.01, 0.01, 0.0], [0.02, 0.02, 1.0], [0.01, 0.02, 0.5],
                     [0.95, 0.01, 0.2], [0.01, 0.95, 0.3]])
-    view = topdown_index(pts, cell=0.1)
+    view = topdown_index(pts, cell=0.1, fill=0)
     assert view.index.shape == (10, 10)
     assert view.index[-1, 0] == 1  # the bottom-left pixel: the highest of three points
     assert view.index[-1, 9] == 3 and view.index[0, 0] == 4  # row 0 is the largest y

@@ -76,3 +76,18 @@ def test_a_lazy_task_shows_no_bar_until_it_has_work(monkeypatch):
     with common.progress_task("mapping"):  # the default: the bar from the start
         pass
     assert _RecordingProgress.entered == 2
+
+
+def test_a_bracketed_cell_name_prints_as_it_is(capsys):
+    import io
+
+    from rich.console import Console
+    from rich.markup import escape
+
+    buf = io.StringIO()
+    progress = PlainProgress("frames", interval=1e9)
+    progress.console = Console(file=buf, width=200)
+    task = progress.add_task(escape("LiLMaps^simple_Pretrained[nuscenes16]"), total=2)
+    progress.update(task, completed=2)
+    assert "LiLMaps^simple_Pretrained[nuscenes16]: 2/2 frames" in buf.getvalue()
+    assert "\\[" not in buf.getvalue()

@@ -87,3 +87,27 @@ def test_a_folder_that_is_not_an_ablation_is_one_error_line(tmp_path: Path) -> N
     (tmp_path / "x" / "manifest.json").write_text("{not json")
     res = CliRunner().invoke(app, ["report", str(tmp_path / "x")])
     assert res.exit_code == 3 and "unreadable manifest" in res.output
+
+
+def test_figures_hold_the_class_maps_and_report_draws_them_again(finished, monkeypatch):
+    import numpy as np
+
+    from lilmaps_cli.datasets.store import Dataset
+    from lilmaps_cli.evaluation.common_support import points_path, save_points
+    from lilmaps_cli.evaluation.metrics import PointResults
+
+    out, grid = finished
+    with Dataset(grid.scenes["apartment"]) as ds:
+        gt = ds.gt_labels[ds.gt_labels >= 0].astype(np.int16)
+    for r in grid.rows_of("quality"):
+        pred = gt.copy() if r.method == "LiLMaps" else np.full_like(gt, -1)
+        save_points(points_path(out, r.cell_id), PointResults(
+            gt=gt, pred=pred, inside=pred >= 0, observed=pred >= 0))
+    monkeypatch.setenv("COLUMNS", "80")
+    res = CliRunner().invoke(app, ["report", str(out)])
+    assert res.exit_code == 0, res.output
+    figures = out / "figures"
+    for name in ("fig3_update.png", "fig4_methods.png", "tau_sweep.png", "f1_per_class.png"):
+        assert (figures / name).read_bytes()[:4] == b"\x89PNG", name
+    md = (out / "report.md").read_text()
+    assert "(figures/fig3_update.png)" in md and "(figures/fig4_methods.png)" in md

@@ -208,7 +208,9 @@ class PlainProgress:
         if not self.enabled:
             return
         unit = t["fields"].get("unit", self.unit)
-        parts = [f"{t['description'].strip()}: {int(done)}"
+        # a description is markup, as in rich's Progress: its plain text, printed as data
+        desc = Text.from_markup(t["description"]).plain.strip()
+        parts = [f"{desc}: {int(done)}"
                  + (f"/{int(total)} {unit} ({100 * done / total:.0f}%)" if total else f" {unit}")]
         base_done, base_time = t["base"]
         if done > base_done and now > base_time:

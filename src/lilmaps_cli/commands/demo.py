@@ -201,6 +201,7 @@ def demo_command(
     lines = [("scene", scene), ("report (all tables)", report.files.get("report.md")),
              ("results (long CSV)", report.files.get("results.csv")),
              ("LaTeX tables", report.files.get("tables.tex")),
+             ("figures (Fig. 3, Fig. 4)", results_dir / "figures"),
              ("tau-sweep plot", report.files.get("tau_sweep.png")),
              ("F1 per class", report.files.get("f1_per_class.png")),
              ("maps and per-cell results", results_dir / "cells")]

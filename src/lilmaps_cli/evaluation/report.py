@@ -4,7 +4,9 @@
     results.csv      long format, one line per cell (results.RESULT_COLUMNS)
     map_quality.csv, decoders.csv, tau_sweep.csv, cost.csv   one per table
     tables.tex       every table as a LaTeX booktabs table
-    tau_sweep.png    the feature-count figure; f1_per_class.png the decoders' F1 per class
+    figures/         fig3_update.png (LiLMaps* | GT | LiLMaps per input), fig4_methods.png
+                     (each map beside the GT), tau_sweep.png (the feature-count figure),
+                     f1_per_class.png (the decoders' F1 per class); per scene with several
     manifest.json    versions, options, cell specs and ids, seeds, command line, host (its
                      CPU: model, SIMD flags, what `--precision auto` runs), each scene's
                      frames, GT points and content digest, the whole grid (``"grid"``,
@@ -31,6 +33,7 @@ from ..errors import LilmapsError
 from ..fileio import write_text_atomic
 from ..progress import ProgressCallback
 from .common_support import with_common_support
+from .figures import ablation_class_maps
 from .grid import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
 from .results import results_csv
@@ -48,6 +51,7 @@ from .tables import (
 )
 from .views import ViewStats, describe, sem_view_stats_of_grid
 
+FIGURES = "figures"  # the folder of every figure, under OUTDIR
 PACKAGES = ("lilmaps-cli", "torch", "numpy", "scipy", "h5py", "pandas", "matplotlib", "ray",
             "trimesh", "embreex")
 
@@ -278,12 +282,19 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
     report.files["tables.tex"] = out / "tables.tex"
 
     figures: list[str] = []
+    figdir = out / FIGURES
+    figdir.mkdir(parents=True, exist_ok=True)
+    class_maps, map_notes = ablation_class_maps(figdir, grid, results, out)
+    report.notes += map_notes
+    for f in class_maps:
+        report.files[f.name] = f.path
+        figures.append(f"![{f.caption}]({FIGURES}/{f.name})")
     counts = {s: c for s, c in tau_counts(grid.rows, results).items()
               if any(v is not None for per in c.values() for v in per.values())}
     if counts:
-        tau_sweep_plot(counts, grid.n_classes, out / "tau_sweep.png")
-        report.files["tau_sweep.png"] = out / "tau_sweep.png"
-        figures.append("![Stored features per tau](tau_sweep.png)")
+        tau_sweep_plot(counts, grid.n_classes, figdir / "tau_sweep.png")
+        report.files["tau_sweep.png"] = figdir / "tau_sweep.png"
+        figures.append(f"![Stored features per tau]({FIGURES}/tau_sweep.png)")
     scenes = list(dict.fromkeys(r.scene for r in grid.rows if r.table == "decoders"))
     for scene in scenes:
         per_variant = {r.label: results[r.cell_id].metrics["per_class"]  # type: ignore[index]
@@ -292,9 +303,10 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
         if not per_variant:
             continue
         name = "f1_per_class.png" if len(scenes) == 1 else f"f1_per_class_{scene}.png"
-        f1_per_class_plot(per_variant, out / name, title=f"F1 per class ({scene}, decoders)")
-        report.files[name] = out / name
-        figures.append(f"![F1 per class, {scene}]({name})")
+        f1_per_class_plot(per_variant, figdir / name,
+                          title=f"F1 per class ({scene}, decoders)")
+        report.files[name] = figdir / name
+        figures.append(f"![F1 per class, {scene}]({FIGURES}/{name})")
 
     md = ["# lilmaps ablation", "",
           f"Scenes: {', '.join(f'{n} (`{p}`)' for n, p in grid.scenes.items())}.  ",
@@ -302,7 +314,8 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
           f"{manifest.get('created', '')} with `{' '.join(manifest.get('command', []))}`.", ""]
     for t in tables:
         md += [to_markdown(t), ""]
-    md += [f + "\n" for f in figures]
+    if figures:
+        md += ["## Figures", ""] + [f + "\n" for f in figures]
     if report.views:
         md += ["## SEM input: views per voxel", "",
                "What fusing a voxel's views can gain (`evaluation/views.py`): with few "
