@@ -296,7 +296,8 @@ class RichTables:
             else:
                 parts.append((groups[j], [j]))
                 used = key_width + need
-        parts = parts or [("", [])]
+        parts = self._balanced(parts, lambda cols: key_width + sum(least(j) + 3 for j in cols)
+                               <= width) or [("", [])]
         out = []
         for k, (group, part) in enumerate(parts):
             head = f"{title}, {group}" if group else title
@@ -318,6 +319,21 @@ class RichTables:
                              for j in [*range(n_key), *part]),
                            end_section=(i + 1) in self.table.breaks)
             out += [Text(""), Text(head, style="bold"), rt]
+        return out
+
+    @staticmethod
+    def _balanced(parts: list[tuple[str, list[int]]], fits: Callable[[list[int]], bool]
+                  ) -> list[tuple[str, list[int]]]:
+        """The same number of parts per group, with their columns spread evenly (not a
+        full table and one column left over) where the even parts fit."""
+        out: list[tuple[str, list[int]]] = []
+        for group in dict.fromkeys(g for g, _ in parts):
+            mine = [cols for g, cols in parts if g == group]
+            flat = [j for cols in mine for j in cols]
+            size = -(-len(flat) // len(mine))
+            even = [flat[i:i + size] for i in range(0, len(flat), size)]
+            chosen = even if len(even) == len(mine) and all(map(fits, even)) else mine
+            out += [(group, cols) for cols in chosen]
         return out
 
     def __rich_console__(self, console: Any, options: Any) -> Any:
