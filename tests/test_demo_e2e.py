@@ -56,10 +56,10 @@ def test_demo_writes_everything(demo: dict[str, Any]) -> None:
     assert (out / "query_sofa.ply").read_bytes().startswith(b"ply")
     assert (out / "query_sofa.png").read_bytes()[:4] == b"\x89PNG"
     # the quick tour's 12 frames never see the sofa (no sofa GT point is observed): the
-    # query example must not call anything a sofa, and says what it boxes
+    # query example must not call anything a sofa, and says what it outlines
     flat = " ".join(demo["output"].split())
     assert "0 cluster(s) are 'a sofa' against the map's labels" in flat
-    assert "the best-scoring, not the query by the labels, (boxed in the PNG)" in flat
+    assert "the best-scoring, not the query by the labels, (outlined in the PNG)" in flat
     for title in ("Map quality", "Decoders", "Stored features", "Cost per variant",
                   "Expected results", "demo finished in"):
         assert title in demo["output"]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lilmaps_cli.baselines.common import SparseGridMap
+from lilmaps_cli.colors import NO_PREDICTION, cosine_colors
 from lilmaps_cli.errors import DependencyError, InputFormatError, LilmapsError
 from lilmaps_cli.keys import pack_keys
 from lilmaps_cli.mapheader import MapHeader
@@ -87,15 +88,21 @@ def test_query_label_clusters_ply_png(tmp_path):
     np.testing.assert_allclose(c.centroid, [3.5 * CELL, 3.5 * CELL, 2.5 * CELL], atol=1e-6)
     np.testing.assert_allclose(c.extent, [2 * CELL] * 3, atol=1e-6)
     assert c.mean_score > 0.99 and c.mean_relevancy > 0.1
-    # PLY: every occupied point, top ones pure red, scores stored
+    # PLY: every occupied point, coloured on the fixed cosine scale, grey below the
+    # scored region's threshold; scores and the top points stored
     v = read_vertices(res.ply_path)
     assert len(v) == 136
     rgb = np.c_[v["red"], v["green"], v["blue"]]
-    red = np.all(rgb == [255, 0, 0], axis=1)
-    np.testing.assert_array_equal(red, res.top)
+    top = v["top"] > 0.5
+    np.testing.assert_array_equal(top, res.top)
     np.testing.assert_allclose(v["score"], res.scores)
-    assert v["score"][red].min() > v["score"][~red].max()
-    assert (v["relevancy"][red] > 0).all() and (v["relevancy"][~red] < 0).all()
+    assert v["score"][top].min() > v["score"][~top].max()
+    assert (v["relevancy"][top] > 0).all() and (v["relevancy"][~top] < 0).all()
+    above = res.scores >= res.region_threshold
+    np.testing.assert_array_equal(rgb[above], cosine_colors(res.scores[above]))
+    assert (rgb[~above] == NO_PREDICTION).all() and (~above).any()
+    # a score of 1 is the scale's top colour whatever the map's own range
+    np.testing.assert_array_equal(rgb[np.argmax(res.scores)], cosine_colors(np.ones(1))[0])
     png = (tmp_path / "sofa.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10000
     # with min size 1 the stray voxel is its own (smaller) cluster, ranked by mean score

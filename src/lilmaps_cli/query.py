@@ -20,10 +20,11 @@ query more than any other label: against the label set it would be classified as
 query. It is reported per point (PLY property) and per cluster.
 
 The top points are the ``top_k`` best (default: the top 2 %) plus any tying with the k-th
-score. Outputs: a PLY coloured by score (matplotlib ``coolwarm``, blue low -> red high, over the
-non-top points' range) with the top points in pure red; optionally a top-down PNG with the
-best cluster's box; and the clusters of the *scored region* with size, centroid and
-extent. The scored region is the top points plus every point scoring at least halfway from
+score. Outputs: a PLY coloured by score on one fixed cosine scale
+(:data:`.colors.COSINE_RANGE`, as LERF's viewer: a map with nothing like the query stays
+cold), grey below the scored region's threshold, with ``score``, ``relevancy`` and ``top``
+properties; optionally a top-down PNG in the same colours with the best cluster outlined;
+and the clusters of the *scored region* with size, centroid and extent. The scored region is the top points plus every point scoring at least halfway from
 the median point's score to the best (:data:`REGION_FRACTION`): an object the query names
 scores high over its whole surface, so the region covers it whole, whatever ``top_k``.
 Clusters are its connected components at the voxel scale (neighbours within 1.8 x the
@@ -64,7 +65,6 @@ QUERY_MAJORITY = 0.5
 #: a cluster that is the query with under this share of the largest one's points is a
 #: fragment of an object (:func:`query_fragments`)
 FRAGMENT_SHARE = 0.05
-TOP_COLOR = np.array([255, 0, 0], dtype=np.uint8)
 INVALID_COLOR = np.array([128, 128, 128], dtype=np.uint8)
 
 
@@ -323,64 +323,84 @@ def query_fragments(clusters: list[Cluster], share: float = FRAGMENT_SHARE) -> l
     return [c for c in clusters if c.is_query and c.size < share * max(sizes)]
 
 
-def score_colors(score: np.ndarray, top: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(M, 3) uint8: ``coolwarm`` over the non-top scores, top points pure red, points
-    without a feature grey."""
-    from matplotlib import colormaps
+def score_colors(score: np.ndarray, valid: np.ndarray, threshold: float | None
+                 ) -> np.ndarray:
+    """(M, 3) uint8: the cosine on the fixed scale of every picture
+    (:func:`..colors.cosine_colors`: never stretched to this map's range, so a map with
+    nothing like the query stays cold), grey below ``threshold`` and without a feature."""
+    from .colors import cosine_colors
 
-    rest = valid & ~top
-    colors = np.tile(INVALID_COLOR, (score.shape[0], 1))
-    if rest.any():
-        lo = float(score[rest].min())
-        hi = float(score[top].min()) if top.any() else float(score[rest].max())
-        t = np.clip((score[rest] - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
-        colors[rest] = (colormaps["coolwarm"](t)[:, :3] * 255).round().astype(np.uint8)
-    colors[top] = TOP_COLOR
+    colors = cosine_colors(score, None if threshold is None or not np.isfinite(threshold)
+                           else threshold)
+    colors[~valid] = INVALID_COLOR
     return colors
+
+
+def cluster_members(points: np.ndarray, region: np.ndarray, cluster: Cluster,
+                    pad: float = 1e-6) -> np.ndarray:
+    """(M,) bool: the scored region's points inside the cluster's bounding box."""
+    inside = np.all((points >= cluster.bbox_min - pad) & (points <= cluster.bbox_max + pad),
+                    axis=1)
+    return region & inside
+
+
+def _outline(ax: Any, xy: np.ndarray, cell: float) -> None:
+    """A thick white-and-black outline around the footprint of ``xy`` (one cell wider)."""
+    from scipy.ndimage import binary_dilation
+
+    lo = xy.min(axis=0) - 3 * cell
+    idx = np.floor((xy - lo) / cell).astype(np.int64)
+    shape = idx.max(axis=0) + 4
+    mask = np.zeros((shape[1], shape[0]), dtype=bool)
+    mask[idx[:, 1], idx[:, 0]] = True
+    mask = binary_dilation(mask, iterations=1)
+    xs = lo[0] + (np.arange(shape[0]) + 0.5) * cell
+    ys = lo[1] + (np.arange(shape[1]) + 0.5) * cell
+    for color, width in (("white", 5.0), ("black", 2.2)):
+        ax.contour(xs, ys, mask.astype(float), levels=[0.5], colors=color, linewidths=width)
 
 
 def write_topdown_png(path: str | Path, points: np.ndarray, score: np.ndarray,
                       top: np.ndarray, valid: np.ndarray, clusters: list[Cluster],
-                      title: str, spacing: float | None = None) -> None:
-    """Top-down scatter of the occupied points coloured by score (higher scores drawn over
-    lower ones), top points red, cluster ranks at their centroids, the best cluster boxed
-    (its legend says when it is not the query); axes in metres; square markers about one
-    cell wide (the points' ``spacing``). Written atomically."""
+                      title: str, spacing: float | None = None, *,
+                      threshold: float | None = None, region: np.ndarray | None = None
+                      ) -> None:
+    """Top-down scatter of the occupied points coloured by their cosine to the query on
+    the fixed scale (:data:`..colors.COSINE_RANGE`), grey below ``threshold``; higher
+    scores drawn over lower ones and the top points last, so what resembles the query
+    shows under a ceiling. The best cluster gets a thick outline around its points'
+    footprint and a star, the others their rank at the centroid; axes in metres; square
+    markers about one cell wide (the points' ``spacing``). Written atomically."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
+    from .colors import COSINE_CMAP, COSINE_RANGE
+
     fig = Figure(figsize=(8, 7), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    rest = np.flatnonzero(valid & ~top)
-    # best drawn last (on top): what resembles the query stays visible under a ceiling
-    rest = rest[np.argsort(score[rest], kind="stable")]
-    lo = float(score[valid].min()) if valid.any() else 0.0
-    hi = float(score[valid].max()) if valid.any() else 1.0
-    norm = Normalize(vmin=lo, vmax=max(hi, lo + 1e-6))
+    colors = score_colors(score, valid, threshold) / 255.0
+    order = np.flatnonzero(valid)
+    order = order[np.lexsort((score[order], top[order]))]  # non-top first, by score
     spacing = spacing if spacing is not None else point_spacing(points)
     span = float(np.ptp(points[:, :2], axis=0).max()) + spacing if points.size else 1.0
     side_pt = spacing / span * 420.0  # the axes are about 420 pt wide
     size = float(np.clip(side_pt, 0.7, 15.0)) ** 2
-    ax.scatter(points[rest, 0], points[rest, 1], c=score[rest], cmap="coolwarm", norm=norm,
-               s=size, marker="s", linewidths=0)
-    t = np.flatnonzero(top)
-    ax.scatter(points[t, 0], points[t, 1], c="red", s=size, marker="s", linewidths=0,
-               label=f"top {t.size} points")
-    if clusters:  # the best cluster's box
-        from matplotlib.patches import Rectangle
-
+    ax.scatter(points[order, 0], points[order, 1], c=colors[order], s=size, marker="s",
+               linewidths=0)
+    if clusters:
         best = clusters[0]
-        pad = spacing / 2
-        ax.add_patch(Rectangle((float(best.bbox_min[0]) - pad, float(best.bbox_min[1]) - pad),
-                               float(best.extent[0]) + 2 * pad, float(best.extent[1]) + 2 * pad,
-                               fill=False, edgecolor="black", linewidth=1.8,
-                               label=(f"best cluster ({best.size} points)" if best.is_query
-                                      else f"best-scoring cluster ({best.size} points), "
-                                           "not the query by the labels")))
-    for c in clusters:
+        members = cluster_members(points, region if region is not None else top, best)
+        if members.any():
+            _outline(ax, points[members, :2], spacing)
+        what = ("best cluster" if best.is_query
+                else "best-scoring cluster, not the query by the labels")
+        ax.scatter([float(best.centroid[0])], [float(best.centroid[1])], marker="*", s=260,
+                   c="white", edgecolors="black", linewidths=1.5, zorder=5,
+                   label=f"{what} ({best.size} points, outlined)")
+    for c in clusters[1:]:
         ax.annotate(str(c.rank), (float(c.centroid[0]), float(c.centroid[1])),
                     color="black", fontsize=9, fontweight="bold", ha="center", va="center",
                     bbox={"boxstyle": "circle,pad=0.2", "fc": "white", "alpha": 0.8})
@@ -388,9 +408,11 @@ def write_topdown_png(path: str | Path, points: np.ndarray, score: np.ndarray,
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
-    fig.colorbar(ScalarMappable(norm=norm, cmap="coolwarm"), ax=ax,
-                 label="cosine similarity to the query", shrink=0.8)
+    if clusters:
+        ax.legend(loc="upper right", fontsize=8)
+    below = "" if threshold is None else f"; grey: below {threshold:.2f}"
+    fig.colorbar(ScalarMappable(norm=Normalize(*COSINE_RANGE), cmap=COSINE_CMAP), ax=ax,
+                 label=f"cosine similarity to the query (fixed scale{below})", shrink=0.8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
@@ -433,14 +455,14 @@ def run_query(map_path: str | Path | SemanticMap, text: str, out_ply: str | Path
     every = cluster_top_points(points, region, score, rel, own, radius,
                                min_size=min_cluster_size, base=median)
     clusters = every[:max_clusters]
-    write_points(out_ply, points, score_colors(score, top, valid),
-              {"score": score, "relevancy": rel})
+    write_points(out_ply, points, score_colors(score, valid, region_t),
+                 {"score": score, "relevancy": rel, "top": top.astype(np.float32)})
     png_path = None
     if png is not None:
         png_path = Path(png)
         write_topdown_png(png_path, points, score, top, valid, clusters,
                           f'"{text}": top {int(top.sum())} of {points.shape[0]} points',
-                          spacing=spacing)
+                          spacing=spacing, threshold=region_t, region=region)
     return QueryResult(
         text=text, embedding_source=source, map_kind=header.kind,
         n_points=int(points.shape[0]), n_top=int(top.sum()),

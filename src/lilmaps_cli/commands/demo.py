@@ -189,12 +189,12 @@ def demo_command(
             where = ("" if best is None else
                      f" {query_summary(res)}; the best"
                      + ("" if best.is_query else "-scoring, not the query by the labels,")
-                     + " (boxed in the PNG): "
+                     + " (outlined in the PNG): "
                      f"{best.size} points at "
                      + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
                      + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
-            console.print(f"query {QUERY_TEXT!r} on {label}: {res.n_top} of {res.n_points} "
-                          f"points in red;{where}", highlight=False)
+            console.print(f"query {QUERY_TEXT!r} on {label}: the top {res.n_top} of "
+                          f"{res.n_points} points;{where}", highlight=False)
     minutes = (time.perf_counter() - t0) / 60
     console.print(f"\n[bold]demo finished in {minutes:.1f} min.[/] Everything is under "
                   f"{outdir}/:", highlight=False)

@@ -16,7 +16,7 @@ def query_command(
     text: str = typer.Argument(..., help="What to look for, e.g. 'sofa' or 'a place to sit'."),
     output: Path = typer.Option(..., "-o", "--output", help="PLY point cloud coloured by score."),
     top: int | None = typer.Option(None, "--top",
-                                   help="Number of best points shown in red [default: top 2%]."),
+                                   help="Number of best points (the top) [default: top 2%]."),
     png: Path | None = typer.Option(None, "--png", help="Also write a top-down PNG."),
     text_encoder: str | None = typer.Option(
         None, "--text-encoder",
@@ -26,8 +26,8 @@ def query_command(
         None, "--json", help="Also write the result as JSON: the clusters (size, centroid, "
         "extent, scores, whether each is the query) and the counts."),
 ) -> None:
-    """Score the map's occupied region by similarity to TEXT; write a PLY with the best
-    matches in red and list their clusters."""
+    """Score the map's occupied region by similarity to TEXT; write a PLY coloured by the
+    cosine on a fixed scale (grey below the scored region) and list the clusters."""
     from rich.markup import escape
     from rich.table import Table
 
@@ -52,8 +52,8 @@ def query_command(
                       f"{100 * c.query_share:.0f} %")
     out.print(table)
     console.print(escape(query_summary(res)), highlight=False)
-    console.print(f"embedding: {res.embedding_source}; {res.n_top} of {res.n_points} points "
-                  f"in red (cos >= {res.threshold:.3f}); clusters of the scored region, "
+    console.print(f"embedding: {res.embedding_source}; the top {res.n_top} of {res.n_points} "
+                  f"points (cos >= {res.threshold:.3f}); clusters of the scored region, "
                   f"{int(res.region.sum())} points (cos >= {res.region_threshold:.3f})",
                   highlight=False)
     if json_out is not None:
