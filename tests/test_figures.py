@@ -74,7 +74,7 @@ def test_eval_cli_writes_png_and_ply_and_says_why_a_is_low(tmp_path: Path) -> No
     from lilmaps_cli.config import BaselineConfig, InputConfig
 
     scene = tiny_scene(tmp_path / "tiny.h5")
-    m = tmp_path / "fusion.h5"
+    m = tmp_path / "fusion[sem].h5"  # a bracketed name prints as it is
     build_baseline("fusion3d", scene, m, BaselineConfig(inputs=InputConfig(
         variant="sem", pixel_stride=1)))
     png, ply, js = tmp_path / "e.png", tmp_path / "e.ply", tmp_path / "e.json"
@@ -87,6 +87,7 @@ def test_eval_cli_writes_png_and_ply_and_says_why_a_is_low(tmp_path: Path) -> No
     assert len(v["label"]) == data["n_points"] == 24  # the tiny scene's labelled points
     assert (v["label"] == -1).sum() == data["n_unmapped"]
     text = " ".join(res.output.split())
+    assert "fusion[sem].h5 (fusion3d) on tiny.h5" in text
     assert data["coverage"] < 0.8  # two frames see little of the cube of GT points
     assert f"note: coverage {100 * data['coverage']:.1f} %" in text
     assert "count as wrong in A and mR" in text and "--gt-region observed" in text

@@ -199,7 +199,7 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any]:
     """(summary table, per-class table) of an ``EvalResult.to_dict()``."""
     from rich.table import Table
 
-    summary = Table(title=title, title_justify="left")
+    summary = Table(title=escape(title), title_justify="left")
     for col in ("A", "mR", "mP", "mIoU", "coverage", "mR (all)", "mP (all)", "mIoU (all)",
                 "points"):
         summary.add_column(col, justify="right")
