@@ -311,6 +311,8 @@ def ablation_class_maps(figdir: str | Path, grid, results, workdir: str | Path
                              panel(ema) if ema else Panel(f"LiLMaps_{inp}", None)])
             fig4.append([gt_panel] + [panel(r) for r in of.values()])
         legend = class_legend(names, g, *[p[keep] for p in preds.values()])
+        if any((p[keep] < 0).any() for p in preds.values()):
+            legend.append(("no prediction (outside the map)", NO_PREDICTION))
         tail = "" if len(scenes) == 1 else f"_{scene}"
         for stem, panels, caption in (
                 ("fig3_update", fig3, f"{scene}: without (LiLMaps*) and with (LiLMaps) the "
