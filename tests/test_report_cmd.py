@@ -89,6 +89,7 @@ def test_a_folder_that_is_not_an_ablation_is_one_error_line(tmp_path: Path) -> N
     assert res.exit_code == 3 and "unreadable manifest" in res.output
 
 
+@pytest.mark.slow
 def test_figures_hold_the_class_maps_and_report_draws_them_again(finished, monkeypatch):
     import numpy as np
 
