@@ -103,5 +103,7 @@ def test_coverage_note_names_the_accuracy_on_the_covered_points() -> None:
                           "accuracy": 0.36})
     assert note is not None and note.startswith("coverage 40.0 %")
     assert "A on the covered points is 90.0" in note
+    assert "--region fine" in coverage_note({"coverage": 0.4, "n_points": 100, "region": "fine",
+                                            "n_unmapped": 60, "accuracy": 0.36})
     assert coverage_note({"coverage": 0.85, "n_points": 100, "n_unmapped": 15,
                           "accuracy": 0.8}) is None

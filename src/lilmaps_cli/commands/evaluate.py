@@ -268,9 +268,11 @@ def coverage_note(result: dict[str, Any]) -> str | None:
     covered = n - int(result.get("n_unmapped", 0))
     a_cov = (f"A on the covered points is {100 * result['accuracy'] * n / covered:.1f}"
              if covered else "no GT point is covered")
-    return (f"coverage {100 * cov:.1f} %: the GT points outside the map count as wrong in A "
-            f"and mR; {a_cov}. To score what the frames observe, prepare the scene with "
-            "--gt-region observed and map all of its frames.")
+    where = " (inside: the observed finest voxels, --region fine)" if (
+        result.get("region") == "fine") else ""
+    return (f"coverage {100 * cov:.1f} %{where}: the GT points outside the map count as "
+            f"wrong in A and mR; {a_cov}. To score what the frames observe, prepare the "
+            "scene with --gt-region observed and map all of its frames.")
 
 
 def write_class_figures(evaluated: Any, map_path: Path, dataset: Path,
