@@ -49,17 +49,17 @@ def metric(row: dict[str, str], key: str) -> float:
 def test_demo_writes_everything(demo: dict[str, Any]) -> None:
     out, ablation = demo["out"], demo["ablation"]
     for name in ("report.md", "results.csv", "map_quality.csv", "decoders.csv",
-                 "tau_sweep.csv", "cost.csv", "tables.tex", "tau_sweep.png",
-                 "f1_per_class.png", "manifest.json"):
+                 "tau_sweep.csv", "cost.csv", "tables.tex", "manifest.json"):
         assert (ablation / name).is_file(), name
-    assert (ablation / "tau_sweep.png").read_bytes()[:4] == b"\x89PNG"
+    for name in ("tau_sweep.png", "f1_per_class.png", "fig3_update.png", "fig4_methods.png"):
+        assert (ablation / "figures" / name).read_bytes()[:4] == b"\x89PNG", name
     assert (out / "query_sofa.ply").read_bytes().startswith(b"ply")
     assert (out / "query_sofa.png").read_bytes()[:4] == b"\x89PNG"
     # the quick tour's 12 frames never see the sofa (no sofa GT point is observed): the
-    # query example must not call anything a sofa, and says what it boxes
+    # query example must not call anything a sofa, and says what it outlines
     flat = " ".join(demo["output"].split())
     assert "0 cluster(s) are 'a sofa' against the map's labels" in flat
-    assert "the best-scoring, not the query by the labels, (boxed in the PNG)" in flat
+    assert "the best-scoring, not the query by the labels, (outlined in the PNG)" in flat
     for title in ("Map quality", "Decoders", "Stored features", "Cost per variant",
                   "Expected results", "demo finished in"):
         assert title in demo["output"]

@@ -168,15 +168,9 @@ def demo_command(
                                              demo_grid_options(size, device=device, seed=seed),
                                              jobs=jobs)
     checks = expected_checks(grid, report.results, report.views)
-    from rich.table import Table
+    from ..evaluation.tables import checks_table, to_rich
 
-    table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
-                  title_justify="left")
-    for col in ("check", "result", "numbers"):
-        table.add_column(col)
-    for c in checks:
-        table.add_row(c.name, "[green]pass[/]" if c.passed else "[red]FAIL[/]", c.detail)
-    out.print(table)
+    out.print(to_rich(checks_table(checks)))
 
     query_files: list[Path] = []
     picked = _query_map(grid, outcome.results)
@@ -195,18 +189,19 @@ def demo_command(
             where = ("" if best is None else
                      f" {query_summary(res)}; the best"
                      + ("" if best.is_query else "-scoring, not the query by the labels,")
-                     + " (boxed in the PNG): "
+                     + " (outlined in the PNG): "
                      f"{best.size} points at "
                      + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
                      + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
-            console.print(f"query {QUERY_TEXT!r} on {label}: {res.n_top} of {res.n_points} "
-                          f"points in red;{where}", highlight=False)
+            console.print(f"query {QUERY_TEXT!r} on {label}: the top {res.n_top} of "
+                          f"{res.n_points} points;{where}", highlight=False)
     minutes = (time.perf_counter() - t0) / 60
     console.print(f"\n[bold]demo finished in {minutes:.1f} min.[/] Everything is under "
                   f"{outdir}/:", highlight=False)
     lines = [("scene", scene), ("report (all tables)", report.files.get("report.md")),
              ("results (long CSV)", report.files.get("results.csv")),
              ("LaTeX tables", report.files.get("tables.tex")),
+             ("figures (Fig. 3, Fig. 4)", results_dir / "figures"),
              ("tau-sweep plot", report.files.get("tau_sweep.png")),
              ("F1 per class", report.files.get("f1_per_class.png")),
              ("maps and per-cell results", results_dir / "cells")]

@@ -42,6 +42,12 @@ def eval_command(
     dataset: Path | None = typer.Option(None, "--dataset", "-d",
                                         help="Prepared dataset the map was built from."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
+    png: Path | None = typer.Option(
+        None, "--png", help="Write a top-down picture: GT | prediction | errors (ceiling "
+        "removed, a legend of the classes present)."),
+    ply: Path | None = typer.Option(
+        None, "--ply", help="Write the GT points coloured by the predicted class, with "
+        "int label and gt_label properties (MeshLab, CloudCompare)."),
     labels: str | None = typer.Option(
         None, "--labels", help="Evaluate on these label names only (comma-separated)."),
     allow_other_dataset: bool = typer.Option(
@@ -154,28 +160,31 @@ def eval_command(
             if frame is not None:
                 choice("--frame", frame, ("source", "dataset"))
             number("--max-distance", max_distance, low=0, low_open=True)
-            check_outputs({"--json": json_out}, {"the prediction": paths[0],
+            check_outputs({"--json": json_out, "--png": png, "--ply": ply},
+                          {"the prediction": paths[0],
                                                  "--dataset": dataset,
                                                  **({"--points": points} if points else {})})
             evaluate_prediction_one(
                 paths[0], dataset, json_out=json_out, labels=label_list, points=points,
                 label_names=label_names, max_distance=max_distance, frame=frame or "source",
-                exclude=parse_class_list(exclude), ignore_label=ignore_label)
+                exclude=parse_class_list(exclude), ignore_label=ignore_label, png=png, ply=ply)
             return
         given = [flag for name, flag in _EXTERNAL_ONLY if _given(args[name])]
         if given:
             raise LilmapsError(f"{', '.join(given)} only apply to a prediction file (PLY, "
                                "NPZ, OpenScene .pt), not to a map")
-        check_outputs({"--json": json_out}, {"the map": paths[0], "--dataset": dataset})
+        check_outputs({"--json": json_out, "--png": png, "--ply": ply},
+                      {"the map": paths[0], "--dataset": dataset})
         evaluate_one(paths[0], dataset, json_out=json_out, labels=label_list,
                      allow_other_dataset=allow_other_dataset, region=region,
                      common_with=list(common_with or []), exclude=parse_class_list(exclude),
-                     ignore_label=ignore_label)
+                     ignore_label=ignore_label, png=png, ply=ply)
         return
     if common_with:
         raise LilmapsError("--common-with does not apply with --ablation (the ablation "
                            "computes the common support of each input's maps itself)")
-    for name, flag in (("dataset", "--dataset"), ("json_out", "--json"),
+    for name, flag in (("dataset", "--dataset"), ("json_out", "--json"), ("png", "--png"),
+                       ("ply", "--ply"),
                        ("labels", "--labels"), ("allow_other_dataset", "--allow-other-dataset"),
                        ("points", "--points"), ("label_names", "--label-names")):
         if _given(args[name]):
@@ -309,7 +318,7 @@ def metrics_tables(result: dict[str, Any], title: str) -> tuple[Any, Any, Any]:
     caption = None
     if protocol:
         caption = f"protocol: {Protocol.from_dict(protocol).describe()}"
-    summary = Table(title=title, title_justify="left", caption=caption,
+    summary = Table(title=escape(title), title_justify="left", caption=caption,
                     caption_justify="left")
     for col in ("A", "mR", "mP", "mIoU", "mF1", "fmIoU", "coverage", "points"):
         summary.add_column(col, justify="right")
@@ -360,6 +369,9 @@ def _print_result(result: dict[str, Any], title: str, *, json_out: Path | None,
     if common_note:
         out.print(escape(common_note))
     out.print(per)
+    note = coverage_note(result)
+    if note:
+        console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
     for caution in result.get("cautions", []):
         console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)
     if json_out is not None:
@@ -371,35 +383,42 @@ def evaluate_prediction_one(pred_path: Path, dataset: Path, *, json_out: Path | 
                             labels: list[str] | None, points: Path | None,
                             label_names: Path | None, max_distance: float | None,
                             frame: str, exclude: tuple[str, ...] = (),
-                            ignore_label: str | None = None) -> dict[str, Any]:
+                            ignore_label: str | None = None, png: Path | None = None,
+                            ply: Path | None = None) -> dict[str, Any]:
     """Score another method's prediction file on the dataset, print and optionally save."""
     from ..evaluation.external import evaluate_external
     from ..evaluation.protocol import DEFAULT_MAX_DISTANCE
 
     ignore = _resolve_ignore(dataset, ignore_label)
     with console.status(f"evaluating {pred_path.name} on {dataset.name}"):
-        result = evaluate_external(
+        evaluated = evaluate_external(
             pred_path, dataset, points=points, label_names=label_names,
             max_distance=DEFAULT_MAX_DISTANCE if max_distance is None else max_distance,
-            frame=frame, labels=labels, excluded=exclude, ignore_label=ignore).to_dict()
+            frame=frame, labels=labels, excluded=exclude, ignore_label=ignore,
+            keep_points=png is not None or ply is not None)
+        result = evaluated.to_dict()
     _print_result(result, f"{pred_path.name} ({result.get('map_kind', '')}) on "
                           f"{dataset.name}, in %", json_out=json_out)
+    write_class_figures(evaluated, pred_path, dataset, labels, "support", ignore_label=ignore,
+                        png=png, ply=ply)
     return result
 
 
 def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
                  labels: list[str] | None, allow_other_dataset: bool = False,
                  region: str = "support", common_with: list[Path] | None = None,
-                 exclude: tuple[str, ...] = (), ignore_label: str | None = None
-                 ) -> dict[str, Any]:
+                 exclude: tuple[str, ...] = (), ignore_label: str | None = None,
+                 png: Path | None = None, ply: Path | None = None) -> dict[str, Any]:
     from ..evaluation.metrics import evaluate_map
 
     ignore = _resolve_ignore(dataset, ignore_label)
     with console.status(f"evaluating {map_path.name} on {dataset.name}"):
-        result = evaluate_map(map_path, dataset, labels=labels,
-                              allow_other_dataset=allow_other_dataset, region=region,
-                              common_with=list(common_with or []), excluded=exclude,
-                              ignore_label=ignore).to_dict()
+        evaluated = evaluate_map(map_path, dataset, labels=labels,
+                                 allow_other_dataset=allow_other_dataset, region=region,
+                                 common_with=list(common_with or []), excluded=exclude,
+                                 ignore_label=ignore,
+                                 keep_points=png is not None or ply is not None)
+        result = evaluated.to_dict()
     where = "" if region == "support" else ", inside = observed finest voxels"
     note = None
     if "common" in result:
@@ -410,7 +429,54 @@ def evaluate_one(map_path: Path, dataset: Path, *, json_out: Path | None,
                 f"{100 * c['mean_precision']:.1f}, mIoU {100 * c['miou']:.1f}")
     _print_result(result, f"{map_path.name} ({result.get('map_kind', '')}) on "
                           f"{dataset.name}{where}, in %", json_out=json_out, common_note=note)
+    write_class_figures(evaluated, map_path, dataset, labels, region, ignore_label=ignore,
+                        png=png, ply=ply)
     return result
+
+
+#: below this coverage ``eval`` says why A is low
+LOW_COVERAGE = 0.8
+
+
+def coverage_note(result: dict[str, Any]) -> str | None:
+    """One line when the map covers few GT points: they count as wrong, and what A is on
+    the covered ones."""
+    cov, n = float(result["coverage"]), int(result.get("n_points", 0))
+    if cov >= LOW_COVERAGE or n == 0:
+        return None
+    covered = n - int(result.get("n_unmapped", 0))
+    a_cov = (f"A on the covered points is {100 * result['accuracy'] * n / covered:.1f}"
+             if covered else "no GT point is covered")
+    where = " (inside: the observed finest voxels, --region fine)" if (
+        result.get("region") == "fine") else ""
+    return (f"coverage {100 * cov:.1f} %{where}: the GT points outside the map count as "
+            f"wrong in A and mR; {a_cov}. To score what the frames observe, prepare the "
+            "scene with --gt-region observed and map all of its frames.")
+
+
+def write_class_figures(evaluated: Any, map_path: Path, dataset: Path,
+                        labels: list[str] | None, region: str, *, ignore_label: str | None,
+                        png: Path | None, ply: Path | None) -> None:
+    """The ``--png`` and ``--ply`` of one evaluated map or prediction (``keep_points``)."""
+    import numpy as np
+
+    from ..evaluation.figures import class_ply, eval_png, evaluated_points
+
+    if png is None and ply is None:
+        return
+    pts = evaluated.points
+    points = evaluated_points(dataset, labels, ignore_label=ignore_label)
+    pred = np.where(pts.region(region), pts.pred, -1)
+    s = evaluated.summary()
+    if png is not None:
+        title = (f"{map_path.name} on {dataset.name}: A {100 * s['accuracy']:.1f}, "
+                 f"mIoU {100 * s['miou']:.1f}, coverage {100 * evaluated.coverage:.1f} %")
+        with console.status(f"drawing {png.name}"):
+            eval_png(png, points, pts.gt, pred, evaluated.label_names, title=title)
+        console.print(escape(f"wrote {png}"), highlight=False)
+    if ply is not None:
+        class_ply(ply, points, pts.gt, pred, len(evaluated.label_names))
+        console.print(escape(f"wrote {ply}"), highlight=False)
 
 
 # -- the ablation -------------------------------------------------------------------------
