@@ -368,7 +368,8 @@ def test_a_map_states_its_protocol(tmp_path: Path) -> None:
     assert d["protocol"]["association"] == "decoded at GT points"
     assert d["protocol"]["excluded"] == ["wall"] and d["protocol"]["region"] == "support"
     assert "decoded at GT points" in " ".join(res.output.split())
-    tables = [ln for ln in res.output.splitlines() if not ln.startswith("caution:")]
+    tables = [ln for ln in res.output.splitlines()
+              if not ln.startswith(("caution:", "note:"))]  # one-line messages, not tables
     assert max(len(line) for line in tables) <= 80
     res = _eval(m, "--dataset", ds, "--max-distance", "0.1")
     assert res.exit_code == 2 and "prediction file" in res.output
