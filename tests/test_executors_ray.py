@@ -127,14 +127,21 @@ def test_executors_respect_dependencies(make: Any) -> None:
     assert started.index("late") > max(started.index("job0"), started.index("job1"))
 
 
-def test_a_dead_worker_fails_the_jobs_left_and_the_run_returns() -> None:
-    """A worker that dies breaks the pool: the job it ran and every job not run yet end as
-    errors (none is lost, the run returns), and jobs waiting for them are reported too."""
+def test_a_worker_that_always_dies_fails_its_job_only() -> None:
+    """A job whose worker dies runs once more on a fresh worker; dying again fails that job
+    (and the jobs waiting for it), with the exit named; every other job is done."""
     jobs = [("die", {"seed": 0, "die": True}), *[(f"job{i}", {"seed": i}) for i in range(4)]]
-    done, errors, _, _ = collect(ProcessExecutor(2), jobs, {"job3": ["die"]})
-    assert set(done) | set(errors) == {k for k, _ in jobs} and not set(done) & set(errors)
-    assert "die" in errors and "job3" in errors
-    assert "terminated abruptly" in errors["die"] or "BrokenProcessPool" in errors["die"]
+    retried: list[tuple[str, str]] = []
+    done: dict[str, Any] = {}
+    errors: dict[str, str] = {}
+    ProcessExecutor(2).run(toy_job, jobs, JobEvents(
+        on_done=done.__setitem__, on_error=errors.__setitem__,
+        on_retry=lambda k, why: retried.append((k, why))), after={"job3": ["die"]})
+    assert set(done) == {"job0", "job1", "job2"}
+    assert done["job1"] == toy_job({"seed": 1}, None)
+    assert errors == {"die": "worker exited with code 3, also on its retry",
+                      "job3": "required job die did not finish"}
+    assert retried == [("die", "worker exited with code 3")]
 
 
 def test_make_executor_choices() -> None:

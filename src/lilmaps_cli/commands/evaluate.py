@@ -13,7 +13,7 @@ from typing import Any
 import typer
 from rich.markup import escape
 
-from ..errors import LilmapsError
+from ..errors import CellsFailedError, LilmapsError
 from ..fileio import check_outputs
 from ..validate.options import choice, integer, number
 from ..validate.options import seed as opt_seed
@@ -312,7 +312,14 @@ def grid_progress(grid: Any, n_done: int) -> Iterator[Any]:
             progress.console.print(f"[red]failed[/] {names.get(cid, cid)}: {escape(message)}",
                                    highlight=False)
 
-        yield JobEvents(on_start=start, on_progress=step, on_done=done, on_error=error)
+        def retry(cid: str, why: str) -> None:
+            if cid in tasks:
+                progress.remove_task(tasks.pop(cid))
+            progress.console.print(f"[yellow]retry[/] {names.get(cid, cid)}: {escape(why)}; "
+                                   "running it once more on a fresh worker", highlight=False)
+
+        yield JobEvents(on_start=start, on_progress=step, on_done=done, on_error=error,
+                        on_retry=retry)
 
 
 def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: str = "local",
@@ -353,6 +360,6 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
                          + ", ".join(sorted(p.name for p in report.files.values()))),
                   highlight=False)
     if outcome.failed:
-        raise LilmapsError(f"{len(outcome.failed)} of {len(grid.cells)} cells failed (see "
+        raise CellsFailedError(f"{len(outcome.failed)} of {len(grid.cells)} cells failed (see "
                            f"{outdir / 'report.md'}); rerun the same command to retry them")
     return grid, outcome, report

@@ -1,14 +1,16 @@
 """Running the ablation grid (:mod:`.grid`): every cell not yet in the results store
 (:mod:`.result_store`), in one executor run (:mod:`.executors`: a cell starts once the
-cells it requires are done, the longest first, :meth:`.grid.Grid.schedule`); each result is stored as it arrives, so an interrupted run
-resumes. The caller follows the run through :class:`~.executors.JobEvents` (``on_done``
-receives the cell's :class:`~.runs.CellResult`).
+cells it requires are done, the longest first, :meth:`.grid.Grid.schedule`); each result
+is stored as it arrives, so an interrupted run resumes; a cell whose worker process dies
+runs once more on a fresh one (:class:`~.executors.ProcessExecutor`). The caller follows
+the run through :class:`~.executors.JobEvents` (``on_done`` receives the cell's
+:class:`~.runs.CellResult`, ``on_retry`` says why a cell runs again).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,7 @@ class RunOutcome:
     computed: list[str]  # cells computed in this run
     skipped: list[str]  # cells already done before this run
     failed: dict[str, str]  # cell id -> one-line error
+    retried: dict[str, str] = field(default_factory=dict)  # cell id -> why its worker died
 
 
 JobFunction = Callable[[Any, Any], Any]
@@ -53,8 +56,12 @@ def run_grid(grid: Grid, outdir: str | Path, executor: Executor, *,
         outcome.failed[key] = message
         events.error(key, message)
 
+    def retry(key: str, why: str) -> None:
+        outcome.retried[key] = why
+        events.retry(key, why)
+
     job_events = JobEvents(on_start=events.on_start, on_progress=events.on_progress,
-                           on_done=done, on_error=error)
+                           on_done=done, on_error=error, on_retry=retry)
     todo = [(cid, {"cell": grid.cells[cid].to_dict(), "workdir": str(outdir),
                    "threads": nthreads})
             for cid in grid.schedule() if cid not in outcome.results]

@@ -13,11 +13,13 @@ have succeeded; a job whose prerequisite failed is an error itself and never run
 run covers a whole dependency graph: no stage waits for the slowest job of the one before.
 
 - ``SequentialExecutor``: one job after the other in this process (the default).
-- ``ProcessExecutor``: ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
-  method (safe with torch and threads); progress travels back through a queue handed to the
-  workers at start-up.
+- ``ProcessExecutor``: worker processes started with the *spawn* method (safe with torch and
+  threads), each with its own pipe for the job, its progress and its result. A worker that
+  dies mid-job (SIGKILL from the OOM killer) costs that job one retry on a fresh worker
+  (``on_retry``); a second death fails it with the signal named. Nothing else is touched.
 - ``RayExecutor``: Ray tasks on an existing cluster (``address``) or a local instance, with
-  ``num_cpus``/``num_gpus`` per task. Ray is the optional extra ``lilmaps-cli[ray]`` and is
+  ``num_cpus``/``num_gpus`` per task; a task whose worker or node is lost is retried once
+  by Ray itself (``max_retries``), a Python exception in a task fails it at once. Ray is the optional extra ``lilmaps-cli[ray]`` and is
   imported only here, only when used. On a multi-node cluster the datasets and the output
   directory must be on a file system every node sees under the same paths.
 """
@@ -26,13 +28,13 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import queue as queue_mod
-import time
+import pickle
+import signal
 import traceback
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.connection import wait as mp_wait
 from typing import Any, Protocol
 
 from ..errors import DependencyError, LilmapsError
@@ -48,6 +50,7 @@ class JobEvents:
     on_progress: Callable[[str, int, int, Mapping[str, float]], None] | None = None
     on_done: Callable[[str, Any], None] | None = None
     on_error: Callable[[str, str], None] | None = None
+    on_retry: Callable[[str, str], None] | None = None  # (key, why): it runs once more
 
     def start(self, key: str) -> None:
         if self.on_start:
@@ -64,6 +67,10 @@ class JobEvents:
     def error(self, key: str, message: str) -> None:
         if self.on_error:
             self.on_error(key, message)
+
+    def retry(self, key: str, why: str) -> None:
+        if self.on_retry:
+            self.on_retry(key, why)
 
 
 class Executor(Protocol):
@@ -104,6 +111,10 @@ class Dependencies:
                 del self._queue[i]
                 return key, self._payload[key]
         return None
+
+    def retry(self, key: str) -> None:
+        """``key`` was handed out but is to run once more: it goes first."""
+        self._queue.insert(0, key)
 
     def succeeded(self, key: str) -> None:
         for waits in self._waiting.values():
@@ -171,133 +182,171 @@ class SequentialExecutor:
 
 # -- local processes ----------------------------------------------------------------------
 
-_WORKER_QUEUE: Any = None
+def _death_text(exitcode: int | None) -> str:
+    """Why a worker process ended without finishing its job, e.g. 'worker killed by
+    SIGKILL' (the OOM killer's signal) or 'worker exited with code 3'."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"worker killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"worker killed by signal {-exitcode}"
+    return f"worker exited with code {exitcode}" if exitcode is not None else "worker lost"
 
 
-def _init_worker(q: Any) -> None:
-    global _WORKER_QUEUE
-    _WORKER_QUEUE = q
+def _worker_main(conn: Connection, debug: bool) -> None:
+    """A worker process: run the jobs the parent sends, one at a time, sending back
+    ``("progress", key, done, total, stats)`` and then ``("done", key, result)`` or
+    ``("error", key, message)``; ``None`` (or a closed pipe) ends it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # on Ctrl-C the parent stops its workers
+    with contextlib.suppress(EOFError, OSError):
+        while (task := conn.recv()) is not None:
+            fn, key, payload = task
+
+            def on_progress(done: int, total: int, stats: Mapping[str, float],
+                            _key: str = key) -> None:
+                conn.send(("progress", _key, int(done), int(total),
+                           {k: float(v) for k, v in stats.items()}))
+
+            try:
+                result = fn(payload, on_progress)
+            except Exception as exc:  # noqa: BLE001 - the parent reports it, the worker goes on
+                if debug:
+                    traceback.print_exc()
+                conn.send(("error", key, _error_text(exc)))
+                continue
+            try:
+                conn.send(("done", key, result))
+            except (TypeError, AttributeError, pickle.PicklingError) as exc:
+                conn.send(("error", key, f"its result cannot be sent back ({exc})"))
 
 
-def _pool_call(fn: JobFn, key: str, payload: Any) -> Any:
-    """Runs in a worker process: announce the start, relay progress through the queue."""
-    q = _WORKER_QUEUE
-    if q is not None:
-        q.put(("start", key, 0, 0, {}))
-
-    def on_progress(done: int, total: int, stats: Mapping[str, float]) -> None:
-        if q is not None:
-            q.put(("progress", key, int(done), int(total),
-                   {k: float(v) for k, v in stats.items()}))
-
-    try:
-        return fn(payload, on_progress)
-    except LilmapsError as exc:
-        # re-raise as a plain error with the one-line message (always picklable)
-        raise RuntimeError(_error_text(exc)) from None
-    finally:
-        # the queue's feeder thread may deliver after the result: this marks the job's last
-        # message, so the parent reports done only after all of its progress
-        if q is not None:
-            q.put(("end", key, 0, 0, {}))
+@dataclass
+class _Worker:
+    process: Any  # multiprocessing's SpawnProcess
+    conn: Connection  # the parent's end of the worker's pipe
+    key: str | None = None  # the job it runs now
 
 
 class ProcessExecutor:
-    """``jobs`` local worker processes (spawn start method)."""
+    """``jobs`` local worker processes (spawn start method), each with a pipe of its own.
+
+    A worker that dies (a signal such as the OOM killer's SIGKILL, a crash in native code)
+    costs only its own job: that job is run once more on a fresh worker (``retries``), and
+    fails with the cause named (``worker killed by SIGKILL``) if that worker dies too. The
+    other workers and the jobs queued go on untouched."""
 
     name = "processes"
 
-    def __init__(self, jobs: int = 2) -> None:
+    def __init__(self, jobs: int = 2, *, retries: int = 1, debug: bool = False) -> None:
         if jobs < 1:
             raise LilmapsError(f"--jobs must be at least 1 (got {jobs})", field="jobs")
         self.jobs = int(jobs)
+        self.retries = int(retries)
+        self.debug = debug
 
     def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents,
             after: Mapping[str, Sequence[str]] | None = None) -> None:
         if not jobs:
             return
         deps = Dependencies(jobs, after)
-        workers = min(self.jobs, len(jobs))
         ctx = multiprocessing.get_context("spawn")
-        q = ctx.Queue()
-        pending: dict[Future[Any], str] = {}
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                 initializer=_init_worker, initargs=(q,)) as pool:
+        size = min(self.jobs, len(jobs))
+        workers: list[_Worker] = []
+        deaths: dict[str, int] = {}
 
-            def hand_out() -> None:
-                # one job per free worker, so the next one is picked when a worker frees
-                # up: a job that became ready meanwhile goes before later ones in the order
-                while len(pending) < workers and (job := deps.take()) is not None:
-                    try:
-                        pending[pool.submit(_pool_call, fn, job[0], job[1])] = job[0]
-                    except BrokenProcessPool as exc:  # a worker died: no job runs any more
-                        events.error(job[0], _error_text(exc))
-                        deps.failed(job[0], events)
+        def start_worker() -> _Worker:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, self.debug), daemon=True)
+            proc.start()
+            child.close()
+            worker = _Worker(proc, parent)
+            workers.append(worker)
+            return worker
 
-            ended: set[str] = set()
+        def hand_out() -> None:
+            # one job per free worker, so the next one is picked when a worker frees up: a
+            # job that became ready meanwhile goes before later ones in the order
+            while True:
+                idle = next((w for w in workers if w.key is None), None)
+                if idle is None and len(workers) >= size:
+                    return
+                job = deps.take()
+                if job is None:
+                    return
+                idle = idle or start_worker()
+                idle.key = job[0]
+                events.start(job[0])
+                with contextlib.suppress(OSError):  # a worker dead already: its sentinel says
+                    idle.conn.send((fn, job[0], job[1]))
+
+        def finished(worker: _Worker, kind: str, key: str, value: Any) -> None:
+            worker.key = None
+            if kind == "done":
+                deps.succeeded(key)
+                events.done(key, value)
+            else:
+                events.error(key, value)
+                deps.failed(key, events)
+
+        def receive(worker: _Worker) -> bool:
+            """Relay what the worker sent; False once its pipe is closed."""
             try:
+                while worker.conn.poll():
+                    kind, key, *rest = worker.conn.recv()
+                    if kind == "progress":
+                        events.progress(key, *rest)
+                    else:
+                        finished(worker, kind, key, rest[0])
+            except (EOFError, OSError):
+                return False
+            return True
+
+        def buried(worker: _Worker) -> None:
+            """The worker is gone: its job, if any, runs again on a fresh worker or fails."""
+            worker.process.join(timeout=5)
+            workers.remove(worker)
+            worker.conn.close()
+            key, worker.key = worker.key, None
+            if key is None:
+                return
+            cause = _death_text(worker.process.exitcode)
+            if deaths.get(key, 0) < self.retries:
+                deaths[key] = deaths.get(key, 0) + 1
+                events.retry(key, cause)
+                deps.retry(key)
+            else:
+                events.error(key, f"{cause}" + (", also on its retry" if self.retries else ""))
+                deps.failed(key, events)
+
+        try:
+            hand_out()
+            while busy := [w for w in workers if w.key is not None]:
+                ready = set(mp_wait([w.conn for w in busy] + [w.process.sentinel for w in busy],
+                                    timeout=1.0))
+                for w in busy:
+                    if w.conn in ready and receive(w) and w.process.sentinel not in ready:
+                        continue
+                    if w.process.sentinel in ready or not w.process.is_alive():
+                        receive(w)  # its last messages, if it finished before it ended
+                        buried(w)
                 hand_out()
-                while pending:
-                    self._drain(q, events, ended)
-                    finished, _ = wait(list(pending), timeout=0.2, return_when=FIRST_COMPLETED)
-                    self._drain(q, events, ended)
-                    for fut in finished:
-                        key = pending.pop(fut)
-                        exc = fut.exception()
-                        if not isinstance(exc, BrokenProcessPool):  # else no worker is left
-                            self._drain_until_end(q, events, ended, key)  # to send its end
-                        if exc is not None:
-                            events.error(key, exc.args[0] if isinstance(exc, RuntimeError)
-                                         and exc.args else _error_text(exc))
-                            deps.failed(key, events)
-                        else:
-                            deps.succeeded(key)
-                            events.done(key, fut.result())
-                    hand_out()
-                deps.stuck(events)
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                # Ctrl-C reaches the workers too (same process group), SIGTERM only this
-                # process: stop them, so leaving the pool does not wait for running cells
-                for proc in list((getattr(pool, "_processes", None) or {}).values()):
-                    with contextlib.suppress(Exception):
-                        proc.terminate()
-                raise
-        q.close()
-
-    @staticmethod
-    def _dispatch(msg: tuple[Any, ...], events: JobEvents, ended: set[str]) -> None:
-        kind, key, done, total, stats = msg
-        if kind == "start":
-            events.start(key)
-        elif kind == "end":
-            ended.add(key)
-        else:
-            events.progress(key, done, total, stats)
-
-    @classmethod
-    def _drain(cls, q: Any, events: JobEvents, ended: set[str]) -> None:
-        while True:
-            try:
-                cls._dispatch(q.get_nowait(), events, ended)
-            except queue_mod.Empty:
-                return
-
-    @classmethod
-    def _drain_until_end(cls, q: Any, events: JobEvents, ended: set[str], key: str,
-                         timeout: float = 30.0) -> None:
-        """Relay messages until job ``key``'s end marker (a worker killed hard never sends
-        one: give up after ``timeout`` seconds)."""
-        deadline = time.monotonic() + timeout
-        while key not in ended:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return
-            try:
-                cls._dispatch(q.get(timeout=left), events, ended)
-            except queue_mod.Empty:
-                return
+            deps.stuck(events)
+        except BaseException:
+            # Ctrl-C or SIGTERM: stop the workers now (they ignore SIGINT), then leave
+            for w in workers:
+                with contextlib.suppress(Exception):
+                    w.process.terminate()
+            raise
+        finally:
+            for w in workers:
+                with contextlib.suppress(OSError):
+                    w.conn.send(None)
+            for w in workers:
+                w.process.join(timeout=10)
+                if w.process.is_alive():
+                    w.process.kill()
+                    w.process.join()
+                w.conn.close()
 
 
 # -- Ray -----------------------------------------------------------------------------------
@@ -326,11 +375,26 @@ class RayExecutor:
     name = "ray"
 
     def __init__(self, address: str | None = None, num_cpus: float = 1.0,
-                 num_gpus: float = 0.0) -> None:
+                 num_gpus: float = 0.0, *, retries: int = 1) -> None:
         self.address = address
         self.num_cpus = float(num_cpus)
         self.num_gpus = float(num_gpus)
+        self.retries = int(retries)
         self._ray = _import_ray()
+
+    def _failure_text(self, exc: BaseException) -> str:
+        """One line for a failed task: the job's own error, or the lost worker or node."""
+        lost = tuple(getattr(self._ray.exceptions, name) for name in (
+            "WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError", "OwnerDiedError")
+            if hasattr(self._ray.exceptions, name))
+        if isinstance(exc, lost):
+            again = f", also on its {self.retries} retr{'y' if self.retries == 1 else 'ies'}" \
+                if self.retries else ""
+            return f"Ray worker lost ({type(exc).__name__}){again}"
+        cause = getattr(exc, "cause", None) or exc
+        msg = (cause.args[0] if isinstance(cause, RuntimeError) and cause.args
+               else _error_text(cause))
+        return str(msg).strip().splitlines()[0]
 
     def run(self, fn: JobFn, jobs: Sequence[tuple[str, Any]], events: JobEvents,
             after: Mapping[str, Sequence[str]] | None = None) -> None:
@@ -347,7 +411,10 @@ class RayExecutor:
                 raise DependencyError(f"cannot connect to Ray at {self.address!r}: {e}") from e
             started_here = True
         try:
-            task = ray.remote(num_cpus=self.num_cpus, num_gpus=self.num_gpus)(_ray_call)
+            # a task whose worker process or node is lost runs once more (Ray's own retry);
+            # an exception raised by the job is its answer and fails it at once
+            task = ray.remote(num_cpus=self.num_cpus, num_gpus=self.num_gpus,
+                              max_retries=self.retries, retry_exceptions=False)(_ray_call)
             refs: dict[Any, str] = {}
 
             def hand_out() -> None:  # every ready job: Ray's scheduler places them
@@ -363,10 +430,7 @@ class RayExecutor:
                     try:
                         result = ray.get(ref)
                     except Exception as exc:  # noqa: BLE001 - report and go on
-                        cause = getattr(exc, "cause", None) or exc
-                        msg = (cause.args[0] if isinstance(cause, RuntimeError) and cause.args
-                               else _error_text(cause))
-                        events.error(key, str(msg).strip().splitlines()[0])
+                        events.error(key, self._failure_text(exc))
                         deps.failed(key, events)
                         continue
                     deps.succeeded(key)
@@ -386,7 +450,8 @@ def make_executor(kind: str = "local", *, jobs: int = 1, ray_address: str | None
     if kind == "local":
         if jobs < 1:
             raise LilmapsError(f"--jobs must be at least 1 (got {jobs})", field="jobs")
-        return SequentialExecutor(debug=debug) if jobs == 1 else ProcessExecutor(jobs)
+        return SequentialExecutor(debug=debug) if jobs == 1 else ProcessExecutor(jobs,
+                                                                                  debug=debug)
     if kind == "ray":
         return RayExecutor(ray_address, num_cpus=ray_num_cpus, num_gpus=ray_num_gpus)
     raise LilmapsError(f"unknown executor {kind!r} (local, ray)", field="executor")
