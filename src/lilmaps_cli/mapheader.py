@@ -35,6 +35,7 @@ class MapHeader:
     label_embeddings: np.ndarray  # (K, D) float32
     config: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)  # frames, seconds, ...
+    dataset_digest: str = ""  # Dataset.content_digest() of the dataset ("": not recorded)
 
 
 def write_map_header(f: h5py.File, header: MapHeader) -> None:
@@ -42,6 +43,8 @@ def write_map_header(f: h5py.File, header: MapHeader) -> None:
     f.attrs["kind"] = header.kind
     f.attrs["dataset_source"] = header.dataset_source
     f.attrs["dataset_path"] = header.dataset_path
+    if header.dataset_digest:
+        f.attrs["dataset_digest"] = header.dataset_digest
     f.attrs["text_encoder"] = header.text_encoder
     f.attrs["prompt"] = header.prompt
     f.attrs["config"] = json.dumps(header.config, sort_keys=True)
@@ -65,6 +68,7 @@ def read_map_header(f: h5py.File, path: str | Path = "", *, validate: bool = Tru
         kind=chk.value("kind"),
         dataset_source=chk.value("dataset_source", default=""),
         dataset_path=chk.value("dataset_path", default=""),
+        dataset_digest=chk.value("dataset_digest", default=""),
         text_encoder=chk.value("text_encoder", default=""),
         prompt=chk.value("prompt", default="{}"),
         label_names=[str(n) for n in chk.read("labels/names")],

@@ -60,6 +60,21 @@ def print_error(message: str) -> None:
     console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
 
 
+@contextlib.contextmanager
+def locked_output(out: Any) -> Iterator[Any]:
+    """Hold the advisory lock of the output ``out`` (:mod:`lilmaps_cli.locks`) while the
+    block runs; a lock a dead run left is taken over with a yellow note."""
+    import shlex
+
+    from ..locks import output_lock
+
+    command = shlex.join(["lilmaps", *sys.argv[1:]])
+    command = command if len(command) <= 200 else command[:197] + "..."
+    with output_lock(out, command, on_note=lambda note: console.print(
+            f"[yellow]note:[/] {escape(note)}", highlight=False)) as path:
+        yield path
+
+
 def guarded(fn: F) -> F:
     """Turn a :class:`LilmapsError` into one red line and the error's exit code; a traceback
     only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130, SIGTERM 143."""

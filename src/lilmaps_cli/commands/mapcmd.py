@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +11,7 @@ import typer
 from ..encoders.per_pixel import check_pixel_encoder, features_file, pixel_usages
 from ..errors import InputFormatError, LilmapsError
 from ..mapping.decoders import DECODERS
-from .common import console, guarded, out, progress_task
+from .common import console, guarded, locked_output, out, progress_task
 
 INPUTS = ("gt", "sem", "encoder")
 UPDATES = ("ema", "ema-printed", "mean", "none")
@@ -191,7 +192,7 @@ def map_command(
     from ..datasets.store import open_dataset
     from ..fileio import check_outputs
     from ..mapping.mapper import run_mapping
-    from ..mapping.resume import check_resumable, partial_path, resume_point
+    from ..mapping.resume import check_resume_agrees, partial_path, resume_point
     from ..mapping.track import check_track_options
     from ..mapping.validate import validate_config
 
@@ -206,7 +207,7 @@ def map_command(
     point = resume_point(output) if resume else None
     base = None
     if point is not None:  # the stored settings; the run goes on to the end (or --max-frames)
-        base = point.config
+        base = copy.deepcopy(point.config)  # (the stored ones stay to compare with)
         base.max_frames = None
     cfg = build_config(options, config_path=config, base=base)
     validate_config(cfg)  # fail before the progress bar appears
@@ -221,23 +222,27 @@ def map_command(
                    "--record-track": record_track},
                   {"the dataset": dataset, "--config": config, "--decoder-init": init,
                    "--encoder's features file": features, "--decoder-track": decoder_track})
-    with open_dataset(dataset) as ds:  # a missing or malformed dataset fails here, too
-        n_frames = ds.n_frames
-        if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it
-            check_pixel_encoder(cfg.inputs.encoder, ds)
-    if point is not None:
-        check_resumable(point.config, cfg, point.path)
-        total = len(frame_schedule(n_frames, cfg.frame_step, cfg.max_frames))
-        if point.frames_done >= total:
-            console.print(f"nothing to resume: {escape(str(point.path))} already holds "
-                          f"{point.frames_done} of {total} frames", highlight=False)
-            return
-        console.print(f"resuming from {escape(str(point.path))}: {point.frames_done} of "
-                      f"{total} frames done, continuing at frame {point.next_frame}",
-                      highlight=False)
-    with progress_task("mapping", unit="frames") as on_progress:
-        summary = run_mapping(dataset, output, cfg, on_progress=on_progress, resume=resume,
-                              record_track=record_track, replay_track=decoder_track)
+    with locked_output(output):  # MAP.h5 and MAP.h5.partial: one run at a time
+        with open_dataset(dataset) as ds:  # a missing or malformed dataset fails here, too
+            n_frames = ds.n_frames
+            if cfg.inputs.variant == "encoder":  # and an encoder spec that cannot work on it
+                check_pixel_encoder(cfg.inputs.encoder, ds)
+            if point is not None:  # read again: the checkpoint is ours only now
+                point = resume_point(output)
+                check_resume_agrees(point, cfg, ds)
+        if point is not None:
+            total = len(frame_schedule(n_frames, cfg.frame_step, cfg.max_frames))
+            if point.frames_done >= total:
+                console.print(f"nothing to resume: {escape(str(point.path))} already holds "
+                              f"{point.frames_done} of {total} frames", highlight=False)
+                return
+            console.print(f"resuming from {escape(str(point.path))}: {point.frames_done} of "
+                          f"{total} frames done, continuing at frame {point.next_frame}",
+                          highlight=False)
+        with progress_task("mapping", unit="frames") as on_progress:
+            summary = run_mapping(dataset, output, cfg, on_progress=on_progress,
+                                  resume=resume, record_track=record_track,
+                                  replay_track=decoder_track)
     out.print(_summary_table(summary))
     for caution in summary.cautions:
         console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)

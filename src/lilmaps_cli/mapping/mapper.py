@@ -65,7 +65,7 @@ from ..validate.dataset import voxel_face_caution
 from . import adaptive, track
 from .frame import algorithm1, map_frame
 from .mapfile import MapState, load_decoder_from_map
-from .resume import check_resumable, partial_path, resume_point
+from .resume import check_resume_agrees, partial_path, resume_point
 from .validate import validate_config
 
 #: depth points of a frame checked for lying on voxel faces (a plane on the grid holds a
@@ -127,12 +127,12 @@ def _initial_state(cfg: MappingConfig, ds: Dataset, device: torch.device) -> Map
     return state
 
 
-def _header(ds: Dataset, state: MapState) -> MapHeader:
+def _header(ds: Dataset, state: MapState, digest: str) -> MapHeader:
     return MapHeader(kind=LILMAPS_KIND, dataset_source=ds.source,
                      dataset_path=str(Path(ds.path).resolve()), text_encoder=ds.text_encoder,
                      prompt=ds.prompt, label_names=list(ds.label_names),
                      label_embeddings=ds.label_embeddings, config=to_dict(state.cfg),
-                     stats=_stats(state))
+                     stats=_stats(state), dataset_digest=digest)
 
 
 def _stats(state: MapState) -> dict:
@@ -208,10 +208,12 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
     with Dataset(dataset_path) as ds, contextlib.ExitStack() as stack:
         from ..encoders.input_variants import make_input_source
 
+        digest = ds.content_digest()  # once: every checkpoint's header carries it
         if resume:
-            src = resume_point(out_path).path
+            point = resume_point(out_path)
+            src = point.path
             state, old_header = MapState.load(src, device)
-            check_resumable(state.cfg, cfg, src)
+            check_resume_agrees(point, cfg, ds)
             if (old_header.dataset_source != ds.source
                     or state.embedding_dim != ds.embedding_dim
                     or old_header.label_names != list(ds.label_names)):
@@ -268,7 +270,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
             last = pos + 1 == total
             if cfg.checkpoint_every and state.frames_done % cfg.checkpoint_every == 0 and not last:
                 t_ck = time.perf_counter()
-                state.save(part, _header(ds, state))
+                state.save(part, _header(ds, state, digest))
                 state.elapsed_seconds += time.perf_counter() - t_ck
             frame_points.append(st.points)
             report(on_progress, pos + 1, total, loss=st.loss, known=len(state.memory),
@@ -280,7 +282,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
                 f"{cfg.inputs.max_depth:g} m, or no label for any): nothing to map",
                 path=ds.path, field="frames/depth")
         if frame_seconds or resumed_from == 0 or src != out_path:
-            state.save(out_path, _header(ds, state))  # the complete map, atomically
+            state.save(out_path, _header(ds, state, digest))  # the complete map, atomically
         part.unlink(missing_ok=True)
     return MappingSummary(
         frames=state.frames_done, seconds=state.elapsed_seconds,

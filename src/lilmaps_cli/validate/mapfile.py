@@ -29,6 +29,7 @@ MAP_HEADER = Spec(
         Attr("kind", "str"),
         Attr("dataset_source", "str", optional=True),
         Attr("dataset_path", "str", optional=True),
+        Attr("dataset_digest", "str", optional=True),
         Attr("text_encoder", "str", optional=True),
         Attr("prompt", "str", optional=True),
         Attr("config", "json"),
