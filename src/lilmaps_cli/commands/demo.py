@@ -23,7 +23,7 @@ from ..errors import LilmapsError
 from ..fileio import check_outputs
 from ..validate.options import integer
 from ..validate.options import seed as opt_seed
-from .common import console, guarded, out
+from .common import console, guarded, locked_output, out
 
 
 @dataclass(frozen=True)
@@ -162,61 +162,62 @@ def demo_command(
     check_outputs({"-o": outdir}, folders=["-o"])
     size = FULL if full else QUICK if quick else REDUCED
     outdir.mkdir(parents=True, exist_ok=True)
-    scene = prepare_demo_scene(outdir, size, seed=seed)
-    results_dir = outdir / f"ablation_{size.name}_s{seed}"
-    grid, outcome, report = run_ablation_cli([scene], results_dir,
-                                             demo_grid_options(size, device=device, seed=seed),
-                                             jobs=jobs)
-    checks = expected_checks(grid, report.results, report.views)
-    from rich.table import Table
+    with locked_output(outdir):  # one demo per folder
+        scene = prepare_demo_scene(outdir, size, seed=seed)
+        results_dir = outdir / f"ablation_{size.name}_s{seed}"
+        grid, outcome, report = run_ablation_cli([scene], results_dir,
+                                                 demo_grid_options(size, device=device, seed=seed),
+                                                 jobs=jobs)
+        checks = expected_checks(grid, report.results, report.views)
+        from rich.table import Table
 
-    table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
-                  title_justify="left")
-    for col in ("check", "result", "numbers"):
-        table.add_column(col)
-    for c in checks:
-        table.add_row(c.name, "[green]pass[/]" if c.passed else "[red]FAIL[/]", c.detail)
-    out.print(table)
+        table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
+                      title_justify="left")
+        for col in ("check", "result", "numbers"):
+            table.add_column(col)
+        for c in checks:
+            table.add_row(c.name, "[green]pass[/]" if c.passed else "[red]FAIL[/]", c.detail)
+        out.print(table)
 
-    query_files: list[Path] = []
-    picked = _query_map(grid, outcome.results)
-    if picked is not None:
-        label, rel = picked
-        stem = "query_" + QUERY_TEXT.split()[-1]
-        ply, png = outdir / f"{stem}.ply", outdir / f"{stem}.png"
-        try:
-            with console.status(f"querying the {label} map for {QUERY_TEXT!r}"):
-                res = run_query(results_dir / rel, QUERY_TEXT, ply, png=png)
-        except LilmapsError as e:
-            console.print(f"[yellow]query example skipped:[/] {escape(str(e))}", highlight=False)
-        else:
-            query_files = [ply, png]
-            best = res.clusters[0] if res.clusters else None
-            where = ("" if best is None else
-                     f" {query_summary(res)}; the best"
-                     + ("" if best.is_query else "-scoring, not the query by the labels,")
-                     + " (boxed in the PNG): "
-                     f"{best.size} points at "
-                     + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
-                     + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
-            console.print(f"query {QUERY_TEXT!r} on {label}: {res.n_top} of {res.n_points} "
-                          f"points in red;{where}", highlight=False)
-    minutes = (time.perf_counter() - t0) / 60
-    console.print(f"\n[bold]demo finished in {minutes:.1f} min.[/] Everything is under "
-                  f"{outdir}/:", highlight=False)
-    lines = [("scene", scene), ("report (all tables)", report.files.get("report.md")),
-             ("results (long CSV)", report.files.get("results.csv")),
-             ("LaTeX tables", report.files.get("tables.tex")),
-             ("tau-sweep plot", report.files.get("tau_sweep.png")),
-             ("F1 per class", report.files.get("f1_per_class.png")),
-             ("maps and per-cell results", results_dir / "cells")]
-    lines += [("query example", p) for p in query_files]
-    for what, path in lines:
-        if path is not None:
-            console.print(escape(f"  {what:<26} {path}"), highlight=False)
-    console.print(f"  try: lilmaps query {results_dir / rel if picked else 'MAP.h5'} "
-                  f"\"a place to sleep\" -o bed.ply --png bed.png", highlight=False)
-    failed = [c for c in checks if not c.passed]
-    if failed:
-        console.print(f"[yellow]{len(failed)} expected result(s) not reached at this size: "
-                      "see the table above (reported, not tuned away).[/]", highlight=False)
+        query_files: list[Path] = []
+        picked = _query_map(grid, outcome.results)
+        if picked is not None:
+            label, rel = picked
+            stem = "query_" + QUERY_TEXT.split()[-1]
+            ply, png = outdir / f"{stem}.ply", outdir / f"{stem}.png"
+            try:
+                with console.status(f"querying the {label} map for {QUERY_TEXT!r}"):
+                    res = run_query(results_dir / rel, QUERY_TEXT, ply, png=png)
+            except LilmapsError as e:
+                console.print(f"[yellow]query example skipped:[/] {escape(str(e))}", highlight=False)
+            else:
+                query_files = [ply, png]
+                best = res.clusters[0] if res.clusters else None
+                where = ("" if best is None else
+                         f" {query_summary(res)}; the best"
+                         + ("" if best.is_query else "-scoring, not the query by the labels,")
+                         + " (boxed in the PNG): "
+                         f"{best.size} points at "
+                         + ", ".join(f"{v:.2f}" for v in best.centroid) + " m, extent "
+                         + " x ".join(f"{v:.2f}" for v in best.extent) + " m")
+                console.print(f"query {QUERY_TEXT!r} on {label}: {res.n_top} of {res.n_points} "
+                              f"points in red;{where}", highlight=False)
+        minutes = (time.perf_counter() - t0) / 60
+        console.print(f"\n[bold]demo finished in {minutes:.1f} min.[/] Everything is under "
+                      f"{outdir}/:", highlight=False)
+        lines = [("scene", scene), ("report (all tables)", report.files.get("report.md")),
+                 ("results (long CSV)", report.files.get("results.csv")),
+                 ("LaTeX tables", report.files.get("tables.tex")),
+                 ("tau-sweep plot", report.files.get("tau_sweep.png")),
+                 ("F1 per class", report.files.get("f1_per_class.png")),
+                 ("maps and per-cell results", results_dir / "cells")]
+        lines += [("query example", p) for p in query_files]
+        for what, path in lines:
+            if path is not None:
+                console.print(escape(f"  {what:<26} {path}"), highlight=False)
+        console.print(f"  try: lilmaps query {results_dir / rel if picked else 'MAP.h5'} "
+                      f"\"a place to sleep\" -o bed.ply --png bed.png", highlight=False)
+        failed = [c for c in checks if not c.passed]
+        if failed:
+            console.print(f"[yellow]{len(failed)} expected result(s) not reached at this size: "
+                          "see the table above (reported, not tuned away).[/]", highlight=False)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import guarded, out, progress_task
+from .common import guarded, locked_output, out, progress_task
 
 
 @guarded
@@ -39,7 +39,7 @@ def encode_command(
     integer("--batch-size", batch_size, low=1)
     check_seed("--seed", seed)
     check_outputs({"-o": output}, {"the dataset": dataset})
-    with progress_task("encoding", unit="frames") as on_progress:
+    with locked_output(output), progress_task("encoding", unit="frames") as on_progress:
         s = encode_dataset(dataset, encoder, output, seed=seed, device=device, dtype=dtype,
                            batch_size=batch_size, on_progress=on_progress)
     t = Table(title="lilmaps encode", show_header=False, title_justify="left")

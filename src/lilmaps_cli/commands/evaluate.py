@@ -333,33 +333,37 @@ def run_ablation_cli(scenes: list[Path], outdir: Path, opts: Any, *, executor: s
     from ..evaluation.report import make_manifest, write_report
     from ..evaluation.result_store import ResultStore
     from ..evaluation.tables import to_rich
-    from .common import debug_enabled, progress_task
+    from .common import debug_enabled, locked_output, progress_task
 
     grid = build_grid([str(p) for p in scenes], opts)
     for note in grid.notes:
         console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
     ex = make_executor(executor, jobs=jobs, ray_address=ray_address, ray_num_cpus=ray_num_cpus,
                        ray_num_gpus=ray_num_gpus, debug=debug_enabled())
-    n_done = len(ResultStore(outdir).load_grid(grid))
-    console.print(f"ablation: {len(grid.cells)} cells ({n_done} already done) on "
-                  f"{len(grid.scenes)} scene(s), executor {ex.name}"
-                  + (f" x{jobs}" if ex.name == "processes" else "") + f" -> {escape(str(outdir))}",
-                  highlight=False)
-    with grid_progress(grid, n_done) as events:
-        outcome = run_grid(grid, outdir, ex, events=events)
-    manifest = make_manifest(grid, opts, executor=ex.name, argv=sys.argv,
-                             failed=outcome.failed)
-    with progress_task("SEM views per voxel", unit="frames", lazy=True) as on_views:
-        report = write_report(outdir, grid, outcome.results, manifest=manifest,
-                              failed=outcome.failed, region=getattr(opts, "region", "support"),
-                              on_progress=on_views)
-    if print_tables:
-        for t in report.tables:
-            out.print(to_rich(t))
-    console.print(escape(f"wrote {outdir}/: "
-                         + ", ".join(sorted(p.name for p in report.files.values()))),
-                  highlight=False)
-    if outcome.failed:
-        raise CellsFailedError(f"{len(outcome.failed)} of {len(grid.cells)} cells failed (see "
-                           f"{outdir / 'report.md'}); rerun the same command to retry them")
+    outdir.mkdir(parents=True, exist_ok=True)
+    with locked_output(outdir):  # one run per results folder
+        n_done = len(ResultStore(outdir).load_grid(grid))
+        console.print(f"ablation: {len(grid.cells)} cells ({n_done} already done) on "
+                      f"{len(grid.scenes)} scene(s), executor {ex.name}"
+                      + (f" x{jobs}" if ex.name == "processes" else "")
+                      + f" -> {escape(str(outdir))}", highlight=False)
+        with grid_progress(grid, n_done) as events:
+            outcome = run_grid(grid, outdir, ex, events=events)
+        manifest = make_manifest(grid, opts, executor=ex.name, argv=sys.argv,
+                                 failed=outcome.failed)
+        with progress_task("SEM views per voxel", unit="frames", lazy=True) as on_views:
+            report = write_report(outdir, grid, outcome.results, manifest=manifest,
+                                  failed=outcome.failed,
+                                  region=getattr(opts, "region", "support"),
+                                  on_progress=on_views)
+        if print_tables:
+            for t in report.tables:
+                out.print(to_rich(t))
+        console.print(escape(f"wrote {outdir}/: "
+                             + ", ".join(sorted(p.name for p in report.files.values()))),
+                      highlight=False)
+        if outcome.failed:
+            raise CellsFailedError(f"{len(outcome.failed)} of {len(grid.cells)} cells failed "
+                                   f"(see {outdir / 'report.md'}); rerun the same command to "
+                                   "retry them")
     return grid, outcome, report

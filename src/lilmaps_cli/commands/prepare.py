@@ -11,7 +11,7 @@ import typer
 from ..datasets.sources import source_usages
 from ..encoders.text import BUILTIN_TABLES
 from ..errors import LilmapsError
-from .common import guarded, out, progress_task
+from .common import guarded, locked_output, out, progress_task
 
 BUILTIN_CLIP_HELP = ", ".join(f"clip:{n}" for n in BUILTIN_TABLES)
 
@@ -172,6 +172,6 @@ def prepare_command(
         "--label-set": label_set if label_set and Path(label_set).exists() else None,
         "--text-encoder's table": table,
         **{k: v for k, v in given.items() if v and Path(v).exists()}})
-    with progress_task("preparing", unit="frames") as on_progress:
+    with locked_output(output), progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)
     out.print(_summary_table(summary))
