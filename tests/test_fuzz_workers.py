@@ -145,3 +145,213 @@ def test_a_grid_keeps_its_cells_when_one_worker_dies_twice(
     monkeypatch.delenv(KILL_ENV)  # the rerun computes that one cell, nothing else
     again = run_grid(grid, out, SequentialExecutor(), job=fake_cell_job, threads=1)
     assert again.computed == [victim] and again.failed == {}
+
+
+# -- the CLI -------------------------------------------------------------------------------
+
+def _default_sigint() -> None:
+    """The child's SIGINT as an interactive user's (a suite started in the background
+    inherits SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _one_error(output: str) -> str:
+    """The one ``error:`` line of a failed command (and no traceback)."""
+    assert "Traceback" not in output, output
+    errors = [ln for ln in output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1, output
+    return errors[0]
+
+
+def _leftovers(folder: Path) -> list[str]:
+    """Temporary, checkpoint, lock and core files under ``folder``."""
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
+                  if p.suffix in (".lock", ".partial", ".tmp") or ".tmp" in p.name
+                  or p.name.startswith("core"))
+
+
+def _fake_run_cell(fail: str | None = None) -> Any:
+    """A stand-in for :func:`runs.run_cell` (no mapping); cells of method ``fail`` raise."""
+    from lilmaps_cli.errors import LilmapsError
+
+    def run_cell(cell: CellSpec, workdir: str | Path, **kw: object) -> CellResult:
+        if cell.method == fail:
+            raise LilmapsError("no map today", path="x.h5")
+        return CellResult.from_dict(fake_cell_job({"cell": cell.to_dict(),
+                                                   "workdir": str(workdir)}, None))
+
+    return run_cell
+
+
+HOLD = """
+import sys, time
+from lilmaps_cli.locks import output_lock
+with output_lock(sys.argv[1], "lilmaps eval --ablation scene.h5 -o out"):
+    print("held", flush=True)
+    time.sleep(120)
+"""
+
+
+def test_two_ablations_on_one_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A second ablation on a folder in use is refused (exit 8, the holder named), the
+    folder untouched; once the holder is killed its lock is taken over with a note."""
+    import subprocess
+    import sys
+
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+    from lilmaps_cli.locks import lock_path
+
+    scene = wall_scene(tmp_path / "wall.h5")
+    out = tmp_path / "abl"
+    args = ["eval", "--ablation", str(scene), "-o", str(out), "--quick", "--taus", "0.02",
+            "--other-labels", "scannet20"]
+    monkeypatch.setattr(runs, "run_cell", _fake_run_cell())
+    env = {"LILMAPS_PROGRESS": "0"}
+    out.mkdir()
+    (out / "notes.txt").write_text("kept as it is\n")
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "held\n"
+        res = CliRunner().invoke(app, args, env=env)
+        assert res.exit_code == 8, res.output
+        line = _one_error(res.output)
+        assert f"lock {lock_path(out)} held by pid {holder.pid} on " in line
+        assert "lilmaps eval --ablation scene.h5 -o out" in line
+        now = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        assert now == {**before, lock_path(out): lock_path(out).read_bytes()}
+    finally:
+        holder.kill()  # as the OOM killer would: its lock file stays, its flock goes
+        holder.wait()
+    assert lock_path(out).exists()
+    res = CliRunner().invoke(app, args, env=env)
+    assert res.exit_code == 0, res.output
+    assert f"note: took over the lock {lock_path(out)} left by pid {holder.pid}" in " ".join(
+        res.output.split())
+    assert (out / "notes.txt").read_text() == "kept as it is\n" and (out / "report.md").exists()
+    assert _leftovers(tmp_path) == []
+
+
+def test_a_grid_with_failed_cells_exits_7(tmp_path: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+
+    scene = wall_scene(tmp_path / "wall.h5")
+    monkeypatch.setattr(runs, "run_cell", _fake_run_cell(fail="fusion3d"))
+    res = CliRunner().invoke(app, ["eval", "--ablation", str(scene), "-o", str(tmp_path / "a"),
+                                   "--quick", "--taus", "0.02", "--other-labels", "scannet20"],
+                             env={"LILMAPS_PROGRESS": "0"})
+    assert res.exit_code == 7, res.output
+    line = _one_error(res.output)
+    assert "3 of " in line and "cells failed" in line and "report.md" in line
+    report = (tmp_path / "a" / "report.md").read_text()
+    assert report.count("x.h5: no map today") == 3  # the GT, SEM and ENC Fusion3D cells
+    assert _leftovers(tmp_path) == []
+
+
+def _map_args(iters: int) -> list[str]:
+    from fuzz_fixtures import MAP_ARGS
+
+    return [str(iters) if MAP_ARGS[i - 1] == "--map-iters" else a
+            for i, a in enumerate(MAP_ARGS)] + ["--input", "sem"]
+
+
+@pytest.mark.slow
+def test_two_maps_at_once_on_one_output(tmp_path: Path) -> None:
+    """While one `lilmaps map -o m.h5` runs, a second on the same output is refused with
+    exit 8 naming the lock and its holder; the first finishes and its map is valid."""
+    import subprocess
+    import sys
+
+    from typer.testing import CliRunner
+
+    import lilmaps_cli.mapping.mapper  # noqa: F401 - imported before the first run starts
+    from fuzz_fixtures import make_dataset
+    from lilmaps_cli.cli import app
+    from lilmaps_cli.fileio import open_h5
+    from lilmaps_cli.locks import lock_path
+    from lilmaps_cli.validate import validate_map
+
+    ds = make_dataset(tmp_path / "ds.h5")
+    out = tmp_path / "m.h5"
+    first = subprocess.Popen(  # about a second per frame
+        [sys.executable, "-m", "lilmaps_cli", "map", str(ds), "-o", str(out),
+         *_map_args(500)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+        env={**os.environ, "LILMAPS_PROGRESS": "1"}, preexec_fn=_default_sigint)
+    assert first.stderr is not None
+    lines = []
+    try:
+        for line in first.stderr:  # the lock is held from before the first frame
+            lines.append(line)
+            if line.startswith("mapping: 1/3"):
+                break
+        before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+        res = CliRunner().invoke(app, ["map", str(ds), "-o", str(out), *_map_args(3)],
+                                 env={"LILMAPS_PROGRESS": "0"})
+        assert res.exit_code == 8, res.output
+        line = _one_error(res.output)
+        assert f"lock {lock_path(out)} held by pid {first.pid} on " in line, line
+        assert f"lilmaps map {ds} -o {out}" in line
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    finally:
+        rest = first.stderr.read()
+        first.wait(timeout=120)
+    assert first.returncode == 0, "".join(lines) + rest
+    assert "error" not in rest and "Traceback" not in rest
+    with open_h5(out, "map") as f:
+        validate_map(f, out)  # header, arrays and every value
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds.h5", "m.h5"]
+
+
+def test_a_lock_left_by_a_dead_run_is_taken_over(tmp_path: Path) -> None:
+    import json
+    import socket
+    import subprocess
+
+    from typer.testing import CliRunner
+
+    from fuzz_fixtures import make_dataset
+    from lilmaps_cli.cli import app
+    from lilmaps_cli.locks import lock_path
+
+    ds = make_dataset(tmp_path / "ds.h5")
+    out = tmp_path / "m.h5"
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # a pid that ran and is gone
+    lock_path(out).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(),
+                                          "command": "lilmaps map ds.h5 -o m.h5",
+                                          "since": "2026-01-02T03:04:05+0000"}))
+    res = CliRunner().invoke(app, ["map", str(ds), "-o", str(out), *_map_args(3)],
+                             env={"LILMAPS_PROGRESS": "0"})
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert (f"note: took over the lock {lock_path(out)} left by pid {dead.pid} on "
+            f"{socket.gethostname()} since 2026-01-02T03:04:05+0000 (lilmaps map ds.h5 -o "
+            "m.h5), which is no longer running") in text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds.h5", "m.h5"]
+
+
+def test_the_lock_is_removed_on_errors_and_names_a_lock_being_taken(tmp_path: Path) -> None:
+    """The lock goes with the block however it ends; a lock held but still empty (its
+    holder just starting) is named as such."""
+    import fcntl
+
+    from lilmaps_cli.errors import OutputLockedError
+    from lilmaps_cli.locks import lock_path, output_lock
+
+    out = tmp_path / "x.h5"
+    with pytest.raises(KeyboardInterrupt), output_lock(out, "lilmaps x"):
+        assert lock_path(out).exists()
+        raise KeyboardInterrupt
+    assert not lock_path(out).exists()
+    with open(lock_path(out), "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(OutputLockedError, match="held by a run that is starting"):
+            with output_lock(out, "lilmaps y"):
+                pass
+    assert OutputLockedError.exit_code == 8
