@@ -355,3 +355,57 @@ def test_the_lock_is_removed_on_errors_and_names_a_lock_being_taken(tmp_path: Pa
             with output_lock(out, "lilmaps y"):
                 pass
     assert OutputLockedError.exit_code == 8
+
+
+def _spawn_workers(parent: int) -> list[int]:
+    """The pids of the multiprocessing workers (not its resource tracker) of ``parent``."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes().decode(errors="replace")
+        except (OSError, IndexError, ValueError):
+            continue  # gone meanwhile
+        if ppid == parent and "spawn_main" in cmdline:
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds workers in /proc")
+def test_a_worker_killed_during_a_real_ablation_costs_one_retried_cell(tmp_path: Path) -> None:
+    """`lilmaps eval --ablation --jobs 2` with one worker SIGKILLed mid-cell (as the OOM
+    killer does): that cell runs again on a fresh worker, every cell ends done, exit 0."""
+    import subprocess
+    import sys
+    import time
+
+    scene = wall_scene(tmp_path / "wall.h5")
+    out = tmp_path / "abl"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lilmaps_cli", "eval", "--ablation", str(scene), "-o", str(out),
+         "--quick", "--jobs", "2", "--taus", "0.02", "--max-frames", "1", "--map-iters", "2",
+         "--decoder-iters", "2", "--device", "cpu"],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "LILMAPS_PROGRESS": "0"}, preexec_fn=_default_sigint)
+    try:
+        deadline = time.monotonic() + 60
+        while not (workers := _spawn_workers(proc.pid)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert workers, "no worker process appeared"
+        time.sleep(0.5)  # it holds its first cell (importing, or running it)
+        os.kill(workers[0], signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr and "error:" not in stderr
+    text = " ".join(stderr.split())
+    assert text.count("retry ") == 1, stderr
+    assert "worker killed by SIGKILL; running it once more on a fresh worker" in text
+    assert "failed" not in text
+    cells = sorted((out / "cells").glob("*.json"))
+    assert len(cells) == 22 and "ablation: 22 cells (0 already done)" in text
+    assert _leftovers(tmp_path) == []
