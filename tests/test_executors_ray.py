@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -27,10 +28,16 @@ from lilmaps_cli.evaluation.executors import (
 
 def toy_job(payload: Mapping[str, Any], on_progress: Any) -> dict[str, Any]:
     """Deterministic: a seeded random sum, with progress reports; fails on request."""
+    if payload.get("count"):  # one line per run of this job
+        with open(payload["count"], "a") as f:
+            f.write("run\n")
     if payload.get("fail"):
         raise LilmapsError("asked to fail", field="fail")
     if payload.get("die"):  # a worker killed hard (out of memory, a signal)
         os._exit(3)
+    if payload.get("die_once") and not Path(payload["die_once"]).exists():
+        Path(payload["die_once"]).write_text("died")  # so its retry runs to the end
+        os.kill(os.getpid(), signal.SIGKILL)
     rng = np.random.default_rng(int(payload["seed"]))
     total = 0.0
     for i in range(3):
@@ -170,6 +177,22 @@ def test_ray_executor_matches_local(ray_local: Any) -> None:
     assert dag_done == dag_seq and dag_err == dag_seq_err
     assert dag_started.index("late") > max(dag_started.index("job0"), dag_started.index("job1"))
     assert ray_local.is_initialized()  # an instance it did not start is left running
+
+
+def test_ray_retries_a_task_whose_worker_died(ray_local: Any, tmp_path: Path) -> None:
+    """Ray's own retry (max_retries): a task whose worker is SIGKILLed once runs again and
+    succeeds; one whose worker dies every time fails alone, named as a lost worker; a
+    Python error is not retried."""
+    marker = tmp_path / "died-once"
+    jobs = [("once", {"seed": 1, "die_once": str(marker)}), ("always", {"seed": 2, "die": True}),
+            ("bad", {"seed": 3, "fail": True, "count": str(tmp_path / "bad-runs")}),
+            ("fine", {"seed": 4})]
+    done, errors, _, _ = collect(RayExecutor(num_cpus=1), jobs)
+    assert marker.read_text() == "died"
+    assert done == {"once": toy_job({"seed": 1}, None), "fine": toy_job({"seed": 4}, None)}
+    assert errors == {"always": "Ray worker lost (WorkerCrashedError), also on its 1 retry",
+                      "bad": "field 'fail': asked to fail"}
+    assert (tmp_path / "bad-runs").read_text() == "run\n"  # an exception is its answer
 
 
 # -- two real cells -------------------------------------------------------------------------
