@@ -155,6 +155,16 @@ def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+def _child_env(*, progress: bool) -> dict[str, str]:
+    """A CLI subprocess's environment: it runs in the test's folder (where a core file would
+    land) and imports this checkout's lilmaps_cli wherever that is."""
+    import lilmaps_cli
+
+    src = str(Path(lilmaps_cli.__file__).resolve().parents[1])
+    path = os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, "LILMAPS_PROGRESS": "1" if progress else "0"}
+
+
 def _one_error(output: str) -> str:
     """The one ``error:`` line of a failed command (and no traceback)."""
     assert "Traceback" not in output, output
@@ -282,7 +292,7 @@ def test_two_maps_at_once_on_one_output(tmp_path: Path) -> None:
     first = subprocess.Popen(  # about a second per frame
         [sys.executable, "-m", "lilmaps_cli", "map", str(ds), "-o", str(out),
          *_map_args(500)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-        env={**os.environ, "LILMAPS_PROGRESS": "1"}, preexec_fn=_default_sigint)
+        env=_child_env(progress=True), preexec_fn=_default_sigint, cwd=tmp_path)
     assert first.stderr is not None
     lines = []
     try:
@@ -387,7 +397,7 @@ def test_a_worker_killed_during_a_real_ablation_costs_one_retried_cell(tmp_path:
          "--quick", "--jobs", "2", "--taus", "0.02", "--max-frames", "1", "--map-iters", "2",
          "--decoder-iters", "2", "--device", "cpu"],
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        env={**os.environ, "LILMAPS_PROGRESS": "0"}, preexec_fn=_default_sigint)
+        env=_child_env(progress=False), preexec_fn=_default_sigint, cwd=tmp_path)
     try:
         deadline = time.monotonic() + 60
         while not (workers := _spawn_workers(proc.pid)) and time.monotonic() < deadline:
