@@ -189,7 +189,8 @@ def demo_command(
                 with console.status(f"querying the {label} map for {QUERY_TEXT!r}"):
                     res = run_query(results_dir / rel, QUERY_TEXT, ply, png=png)
             except LilmapsError as e:
-                console.print(f"[yellow]query example skipped:[/] {escape(str(e))}", highlight=False)
+                console.print(f"[yellow]query example skipped:[/] {escape(str(e))}",
+                              highlight=False)
             else:
                 query_files = [ply, png]
                 best = res.clusters[0] if res.clusters else None

@@ -19,9 +19,10 @@ run covers a whole dependency graph: no stage waits for the slowest job of the o
   (``on_retry``); a second death fails it with the signal named. Nothing else is touched.
 - ``RayExecutor``: Ray tasks on an existing cluster (``address``) or a local instance, with
   ``num_cpus``/``num_gpus`` per task; a task whose worker or node is lost is retried once
-  by Ray itself (``max_retries``), a Python exception in a task fails it at once. Ray is the optional extra ``lilmaps-cli[ray]`` and is
-  imported only here, only when used. On a multi-node cluster the datasets and the output
-  directory must be on a file system every node sees under the same paths.
+  by Ray itself (``max_retries``), a Python exception in a task fails it at once. Ray is
+  the optional extra ``lilmaps-cli[ray]`` and is imported only here, only when used. On a
+  multi-node cluster the datasets and the output directory must be on a file system every
+  node sees under the same paths.
 """
 
 from __future__ import annotations
@@ -268,12 +269,14 @@ class ProcessExecutor:
             # job that became ready meanwhile goes before later ones in the order
             while True:
                 idle = next((w for w in workers if w.key is None), None)
-                if idle is None and len(workers) >= size:
+                room = len(workers) < size  # (a dead worker leaves room for a fresh one)
+                if idle is None and not room:
                     return
                 job = deps.take()
                 if job is None:
                     return
-                idle = idle or start_worker()
+                if idle is None or (room and job[0] in deaths):  # a retry: a fresh worker
+                    idle = start_worker()
                 idle.key = job[0]
                 events.start(job[0])
                 with contextlib.suppress(OSError):  # a worker dead already: its sentinel says
