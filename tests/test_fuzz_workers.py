@@ -202,6 +202,7 @@ with output_lock(sys.argv[1], "lilmaps eval --ablation scene.h5 -o out"):
 """
 
 
+@pytest.mark.slow
 def test_two_ablations_on_one_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A second ablation on a folder in use is refused (exit 8, the holder named), the
     folder untouched; once the holder is killed its lock is taken over with a note."""
