@@ -23,7 +23,7 @@ from ..errors import LilmapsError
 from ..fileio import check_outputs
 from ..validate.options import integer
 from ..validate.options import seed as opt_seed
-from .common import console, guarded, out
+from .common import console, guarded, locked_output, out
 
 
 @dataclass(frozen=True)
@@ -150,10 +150,6 @@ def demo_command(
     tables), print the tables, write the plots and a query example."""
     import time
 
-    from ..evaluation.report import expected_checks
-    from ..query import query_summary, run_query
-    from .evaluate import run_ablation_cli
-
     t0 = time.perf_counter()
     if full and quick:
         raise LilmapsError("--full and --quick exclude each other")
@@ -162,6 +158,18 @@ def demo_command(
     check_outputs({"-o": outdir}, folders=["-o"])
     size = FULL if full else QUICK if quick else REDUCED
     outdir.mkdir(parents=True, exist_ok=True)
+    with locked_output(outdir):  # one demo per folder
+        _run_demo(outdir, size, seed=seed, device=device, jobs=jobs, t0=t0)
+
+
+def _run_demo(outdir: Path, size: DemoSize, *, seed: int, device: str, jobs: int,
+              t0: float) -> None:
+    import time
+
+    from ..evaluation.report import expected_checks
+    from ..query import query_summary, run_query
+    from .evaluate import run_ablation_cli
+
     scene = prepare_demo_scene(outdir, size, seed=seed)
     results_dir = outdir / f"ablation_{size.name}_s{seed}"
     grid, outcome, report = run_ablation_cli([scene], results_dir,
