@@ -37,13 +37,14 @@ def main_callback(
 
 
 def _register() -> None:
-    from .commands import demo, encode, evaluate, info, mapcmd, prepare, query
+    from .commands import demo, encode, evaluate, info, mapcmd, prepare, query, view
 
     app.command("prepare")(prepare.prepare_command)
     app.command("encode")(encode.encode_command)
     app.command("map")(mapcmd.map_command)
     app.command("eval")(evaluate.eval_command)
     app.command("query")(query.query_command)
+    app.command("view")(view.view_command)
     app.command("info")(info.info_command)
     app.command("demo")(demo.demo_command)
 
