@@ -481,19 +481,25 @@ def check_can_listen(host: str, port: int) -> None:
                                "--host must be an address of this machine") from None
 
 
-def make_server(host: str, port: int) -> Any:
-    """A started ``viser.ViserServer`` on ``host:port`` (checked first), quiet; a
-    :class:`DependencyError` when viser is not installed."""
-    import contextlib
-    import io
-
+def require_viser() -> Any:
+    """The ``viser`` module; a :class:`DependencyError` when it is not installed."""
     from .errors import DependencyError
 
-    check_can_listen(host, port)
     try:
         import viser
     except ImportError as e:
-        raise DependencyError(f"lilmaps view needs viser ({e}); pip install viser") from e
+        raise DependencyError(f"lilmaps view needs viser ({e}): pip install "
+                              "'lilmaps-cli[view]'") from e
+    return viser
+
+
+def make_server(host: str, port: int) -> Any:
+    """A started ``viser.ViserServer`` on ``host:port`` (checked first), quiet."""
+    import contextlib
+    import io
+
+    check_can_listen(host, port)
+    viser = require_viser()
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own URL panel
         return viser.ViserServer(host=host, port=int(port), verbose=False)
 

@@ -51,12 +51,14 @@ def view_command(
         build_scene,
         check_can_listen,
         make_server,
+        require_viser,
         server_url,
     )
 
     integer("--max-points", max_points, low=1)
     integer("--max-cameras", max_cameras, low=0)
     check_can_listen(host, port)  # before minutes of decoding, not after
+    require_viser()
     options = ViewOptions(max_points=max_points, max_frustums=max_cameras,
                           text_encoder=text_encoder)
     m = load_map(map_path)
