@@ -137,7 +137,7 @@ def test_query_table_colours_its_cells_on_the_fixed_scale_and_boxes_them(room):
     m = load_map(mp)
     points = m.occupied_points()
     view = query_view(m, m.header, points, "table")
-    is_table = np.isclose(points[:, 2], 0.55) & (points[:, 0] > 1.0) & (points[:, 1] > 0.5)
+    is_table = np.isclose(points[:, 2], 0.55) & (points[:, 0] < 2.5) & (points[:, 1] < 1.5)
     assert view.source == "label:table" and view.own_label == "table"
     assert view.n_region == 24 and view.threshold == pytest.approx(1.0)
     np.testing.assert_array_equal(view.colors[is_table],

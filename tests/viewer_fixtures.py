@@ -29,11 +29,11 @@ def embeddings() -> np.ndarray:
 
 
 def room_cells() -> tuple[np.ndarray, np.ndarray]:
-    """``(coords (M, 3) int, labels (M,))``: a 30 x 20 floor, walls along x = 0 and y = 0
-    (8 cells high), a 6 x 4 table top at height 5."""
+    """``(coords (M, 3) int, labels (M,))``: a 30 x 20 floor, walls along its far sides
+    x index 29 and y index 19 (8 cells high), a 6 x 4 table top at height 5."""
     floor = [(i, j, 0) for i in range(30) for j in range(20)]
-    wall = ([(0, j, k) for j in range(20) for k in range(1, 9)]
-            + [(i, 0, k) for i in range(1, 30) for k in range(1, 9)])
+    wall = ([(29, j, k) for j in range(20) for k in range(1, 9)]
+            + [(i, 19, k) for i in range(29) for k in range(1, 9)])
     table = [(i, j, 5) for i in range(12, 18) for j in range(8, 12)]
     coords = np.array(floor + wall + table, dtype=np.int64)
     labels = np.r_[np.zeros(len(floor)), np.ones(len(wall)), np.full(len(table), 2)]

@@ -41,6 +41,9 @@ DEFAULT_MAX_FRUSTUMS = 100
 QUERY_BOX_COLOR = (220, 20, 60)  # a cluster that is the query
 OTHER_BOX_COLOR = (60, 60, 60)  # a cluster that only scores high
 FRUSTUM_COLOR = (40, 40, 40)
+#: seconds of quiet in the query box before it runs: the browser sends the text as it is
+#: typed, and Enter can arrive before the last keystrokes
+QUERY_DELAY = 0.4
 
 
 @dataclass
@@ -345,7 +348,8 @@ def initial_camera(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # -- the viser side ------------------------------------------------------------------------
 class MapViewer:
     """Pushes a :class:`ViewScene` into a ``viser.ViserServer`` and answers its controls:
-    the colouring dropdown, the query box (Enter or *Search*) and *Clear*."""
+    the colouring dropdown, the query box (run when typing pauses, or by *Search*) and
+    *Clear query*."""
 
     def __init__(self, server: Any, m: SemanticMap, scene: ViewScene, title: str,
                  options: ViewOptions | None = None) -> None:
@@ -354,6 +358,8 @@ class MapViewer:
         self._lock = threading.Lock()  # one query at a time; callbacks run in a thread pool
         self._boxes: list[Any] = []
         self._query: QueryView | None = None
+        self._timer: threading.Timer | None = None
+        self._timer_lock = threading.Lock()
         # an all-world point size: about one cell of the shown points
         self._point_size = float(max(scene.spacing, 1e-4))
         server.scene.set_up_direction("+z")
@@ -385,11 +391,12 @@ class MapViewer:
                          + (f", {len(s.frustums)} cameras" if s.frustums else ""))
         self._mode = gui.add_dropdown("Colour by", list(s.modes), initial_value="prediction")
         self._mode.on_update(lambda _: self._show_mode(self._mode.value))
-        with gui.add_form("Query") as form:
-            self._text = gui.add_text("Text", "", hint="a label name or any text; Enter")
-            search = gui.add_button("Search")
-        search.on_click(lambda _: form.submit())
-        form.on_submit(lambda _: self.run_query(self._text.value))
+        # (not a viser form: a form's Enter can commit a stale value and drop the rest)
+        self._text = gui.add_text("Query", "", hint="a label name or any text; it runs "
+                                  "when you stop typing")
+        search = gui.add_button("Search")
+        self._text.on_update(lambda _: self._schedule_query())
+        search.on_click(lambda _: self._schedule_query(force=True))
         clear = gui.add_button("Clear query")
         clear.on_click(lambda _: self.clear_query())
         self._status = gui.add_markdown("")
@@ -414,6 +421,21 @@ class MapViewer:
         for b in self._boxes:
             b.remove()
         self._boxes = []
+
+    def _schedule_query(self, force: bool = False) -> None:
+        """Run the query box's text once it has been quiet for :data:`QUERY_DELAY`."""
+        with self._timer_lock:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer = threading.Timer(QUERY_DELAY, self._query_box_text, (force,))
+            self._timer.daemon = True
+            self._timer.start()
+
+    def _query_box_text(self, force: bool) -> None:
+        text = self._text.value
+        if not force and self._query is not None and self._query.text == text:
+            return
+        self.run_query(text)
 
     def run_query(self, text: str) -> QueryView | None:
         """Recolour by ``text``; an error is shown in the panel, not raised."""
