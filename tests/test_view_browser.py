@@ -31,7 +31,7 @@ from viewer_fixtures import make_dataset, make_map
 
 pytestmark = pytest.mark.slow
 
-WINDOW = (1100, 720)
+WINDOW = (900, 600)
 CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
                   "--no-first-run", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync",
@@ -107,14 +107,16 @@ class Viewer:
 
 
 def _screenshot(driver) -> np.ndarray:
-    """(H, W, 3) uint8 of the page, the legend's colour swatches painted white (they hold
-    the class and cosine colours the scene is checked for)."""
+    """(H, W, 3) uint8 of the page, the legend's colour swatches (they hold the class and
+    cosine colours the scene is checked for) and viser's notifications (an orange bar)
+    painted white."""
     from PIL import Image
 
     img = np.array(Image.open(io.BytesIO(driver.get_screenshot_as_png())).convert("RGB"))
     rects = driver.execute_script(
         "const r = window.devicePixelRatio || 1;"
-        "return [...document.querySelectorAll('span[style*=\"background:#\"]')].map(e => {"
+        "const sel = 'span[style*=\"background:#\"], [class*=\"Notification-root\"]';"
+        "return [...document.querySelectorAll(sel)].map(e => {"
         "const b = e.getBoundingClientRect();"
         "return [b.left * r, b.top * r, b.right * r, b.bottom * r]; });")
     for x0, y0, x1, y1 in rects:
@@ -140,7 +142,7 @@ def _wait_for(driver, test, timeout: float, what: str, keep: Path) -> np.ndarray
 
             Image.fromarray(img).save(keep)
             raise AssertionError(f"the page never showed {what} (last screenshot: {keep})")
-        time.sleep(0.5)
+        time.sleep(1.0)  # a software-rendered screenshot is costly: poll gently
 
 
 def _query_box(driver):
@@ -195,8 +197,8 @@ def test_view_in_headless_chromium_recolours_by_query(tmp_path):
         from PIL import Image
 
         Image.fromarray(after).save(tmp_path / "after.png")
-        if os.environ.get("LILMAPS_VIEW_SCREENSHOT"):
-            Image.fromarray(after).save(os.environ["LILMAPS_VIEW_SCREENSHOT"])
+        if os.environ.get("LILMAPS_VIEW_SCREENSHOT"):  # the page as it is, swatches too
+            driver.save_screenshot(os.environ["LILMAPS_VIEW_SCREENSHOT"])
         page = driver.page_source
         assert "label:table" in page and "1 cluster(s), 1 of them" in page
     finally:
