@@ -12,14 +12,8 @@ from __future__ import annotations
 
 import io
 import os
-import queue
-import re
 import shutil
-import signal
-import subprocess
-import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -27,7 +21,7 @@ import numpy as np
 import pytest
 
 from lilmaps_cli.colors import NO_PREDICTION, class_palette, cosine_colors
-from viewer_fixtures import make_dataset, make_map
+from viewer_fixtures import ViewerProcess, make_dataset, make_map
 
 pytestmark = pytest.mark.slow
 
@@ -60,50 +54,6 @@ def _browser() -> tuple[str, str]:
             pytest.fail(reason)
         pytest.skip(reason)
     return chromium, driver
-
-
-class Viewer:
-    """``lilmaps view`` in a subprocess; its stderr lines in a queue."""
-
-    def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "lilmaps_cli", "view", *args],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.seen: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.put(line)
-
-    def url(self, timeout: float = 90.0) -> str:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.lines.get(timeout=0.5)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    break
-                continue
-            self.seen.append(line)
-            m = re.search(r" at (http://127\.0\.0\.1:\d+) \(Ctrl-C to stop\)", line)
-            if m:
-                return m.group(1)
-        raise AssertionError(f"lilmaps view printed no URL: {''.join(self.seen)!r}")
-
-    def interrupt(self) -> tuple[int, str]:
-        self.proc.send_signal(signal.SIGINT)
-        rc = self.proc.wait(timeout=30)
-        time.sleep(0.2)
-        while not self.lines.empty():
-            self.seen.append(self.lines.get())
-        return rc, "".join(self.seen)
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
 
 
 def _screenshot(driver) -> np.ndarray:
@@ -162,7 +112,7 @@ def test_view_in_headless_chromium_recolours_by_query(tmp_path):
 
     mp = make_map(tmp_path / "map.h5")
     ds = make_dataset(tmp_path / "room.h5")
-    viewer = Viewer(str(mp), "--dataset", str(ds), "--host", "127.0.0.1", "--port", "0")
+    viewer = ViewerProcess(str(mp), "--dataset", str(ds), "--host", "127.0.0.1", "--port", "0")
     driver = None
     try:
         url = viewer.url()
@@ -172,6 +122,7 @@ def test_view_in_headless_chromium_recolours_by_query(tmp_path):
             opts.add_argument(flag)
         driver = webdriver.Chrome(service=Service(driver_path), options=opts)
         driver.set_page_load_timeout(60)
+        driver.set_script_timeout(60)  # a starved software renderer answers slowly
         driver.get(url)
         floor, wall, table = (tuple(int(v) for v in c) for c in class_palette(3))
         hot = tuple(int(v) for v in cosine_colors(np.array([1.0]))[0])

@@ -27,6 +27,7 @@ from lilmaps_cli.viewer import (
     subsample,
 )
 from viewer_fixtures import (
+    ViewerProcess,
     camera_poses,
     make_dataset,
     make_map,
@@ -220,3 +221,21 @@ def test_cli_refuses_another_dataset(room, tmp_path):
     with h5py.File(ds, "r+") as f:
         f.attrs["source"] = "test:other"
     _one_error_line(_view(str(mp), "--dataset", str(ds)), 2, "--allow-other-dataset")
+
+
+@pytest.mark.slow
+def test_cli_serves_the_page_on_loopback_and_ctrl_c_exits_130(room):
+    import urllib.request
+
+    pytest.importorskip("viser")
+    mp, ds = room
+    viewer = ViewerProcess(str(mp), "--dataset", str(ds), "--port", "0")
+    try:
+        url = viewer.url()
+        with urllib.request.urlopen(url, timeout=30) as r:  # the prebuilt client, offline
+            assert r.status == 200 and b"<html" in r.read(4096).lower()
+    finally:
+        rc, err = viewer.interrupt()
+        viewer.kill()
+    assert rc == 130 and err.splitlines()[-1] == "interrupted", err
+    assert f"viewing {mp} at {url} (Ctrl-C to stop)" in err and "Traceback" not in err

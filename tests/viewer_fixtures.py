@@ -5,6 +5,13 @@ a few cameras around the room."""
 
 from __future__ import annotations
 
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -88,3 +95,47 @@ def make_dataset(path: Path) -> Path:
     frames = [Frame(i, p, np.full((H, W), 2.0, np.float32)) for i, p in enumerate(camera_poses())]
     write_dataset(path, header, frames)
     return path
+
+
+class ViewerProcess:
+    """``lilmaps view`` in a subprocess; its stderr lines in a queue."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "lilmaps_cli", "view", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.seen: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.put(line)
+
+    def url(self, timeout: float = 90.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                line = self.lines.get(timeout=0.5)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            self.seen.append(line)
+            m = re.search(r" at (http://127\.0\.0\.1:\d+) \(Ctrl-C to stop\)", line)
+            if m:
+                return m.group(1)
+        raise AssertionError(f"lilmaps view printed no URL: {''.join(self.seen)!r}")
+
+    def interrupt(self) -> tuple[int, str]:
+        self.proc.send_signal(signal.SIGINT)
+        rc = self.proc.wait(timeout=30)
+        time.sleep(0.2)
+        while not self.lines.empty():
+            self.seen.append(self.lines.get())
+        return rc, "".join(self.seen)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
