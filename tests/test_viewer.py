@@ -239,3 +239,11 @@ def test_cli_serves_the_page_on_loopback_and_ctrl_c_exits_130(room):
         viewer.kill()
     assert rc == 130 and err.splitlines()[-1] == "interrupted", err
     assert f"viewing {mp} at {url} (Ctrl-C to stop)" in err and "Traceback" not in err
+
+
+def test_cli_without_viser_is_exit_4_before_decoding(room, monkeypatch):
+    import sys
+
+    mp, _ = room
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser raises ImportError
+    _one_error_line(_view(str(mp), "--port", "0"), 4, "pip install 'lilmaps-cli[view]'")

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .colors import CORRECT, NO_PREDICTION, WRONG, class_palette, cosine_colors, label_colors
-from .errors import LilmapsError
+from .errors import DependencyError, InputFormatError, LilmapsError
 from .evaluation.metrics import UNMAPPED, classify
 from .mapheader import MapHeader
 from .maps import SemanticMap
@@ -314,8 +314,6 @@ def build_scene(m: SemanticMap, dataset: Any | None = None, options: ViewOptions
         all_gt = None
         source = "map"
     if dataset is not None and emb.shape[1] != m.embedding_dim:
-        from .errors import InputFormatError
-
         raise InputFormatError(
             f"the map's features have dimension {m.embedding_dim}, the dataset's label "
             f"embeddings {emb.shape[1]} (was the map built from another dataset?)",
@@ -505,8 +503,6 @@ def check_can_listen(host: str, port: int) -> None:
 
 def require_viser() -> Any:
     """The ``viser`` module; a :class:`DependencyError` when it is not installed."""
-    from .errors import DependencyError
-
     try:
         import viser
     except ImportError as e:
