@@ -1,7 +1,7 @@
 """A planted room for the viewer tests: a fusion3d map of cells (floor, two walls, a table)
 in which some floor cells hold the wall's feature (known errors), some GT cells lie
 outside the map (known uncovered points), and a dataset with the same cells as its GT and
-a few cameras around the room."""
+a few cameras around the room; and ``lilmaps view`` run as a subprocess."""
 
 from __future__ import annotations
 
@@ -98,11 +98,14 @@ def make_dataset(path: Path) -> Path:
 
 
 class ViewerProcess:
-    """``lilmaps view`` in a subprocess; its stderr lines in a queue."""
+    """``lilmaps view`` in a subprocess; its stderr lines in a queue. Its Ctrl-C is
+    restored to the default (a test run in a background job would pass it on ignored)."""
 
     def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "lilmaps_cli", "view", *args],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "lilmaps_cli", "view", *args], stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE, text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         self.lines: queue.Queue[str] = queue.Queue()
         self.seen: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -129,7 +132,11 @@ class ViewerProcess:
 
     def interrupt(self) -> tuple[int, str]:
         self.proc.send_signal(signal.SIGINT)
-        rc = self.proc.wait(timeout=30)
+        try:
+            rc = self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError("lilmaps view did not stop on Ctrl-C") from None
         time.sleep(0.2)
         while not self.lines.empty():
             self.seen.append(self.lines.get())
