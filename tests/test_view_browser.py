@@ -95,6 +95,16 @@ def _wait_for(driver, test, timeout: float, what: str, keep: Path) -> np.ndarray
         time.sleep(1.0)  # a software-rendered screenshot is costly: poll gently
 
 
+def _wait_for_text(driver, text: str, timeout: float) -> None:
+    """Until the page's text holds ``text`` (cheap to poll, unlike a screenshot)."""
+    end = time.monotonic() + timeout
+    while not driver.execute_script("return document.body.innerText.includes(arguments[0])",
+                                    text):
+        if time.monotonic() > end:
+            raise AssertionError(f"the page never said {text!r}")
+        time.sleep(0.25)
+
+
 def _query_box(driver):
     """The query's text input (the input beside its label "Query")."""
     return driver.execute_script(
@@ -128,6 +138,7 @@ def test_view_in_headless_chromium_recolours_by_query(tmp_path):
         hot = tuple(int(v) for v in cosine_colors(np.array([1.0]))[0])
         area = WINDOW[0] * WINDOW[1]
 
+        _wait_for_text(driver, "labelled GT points", 45)  # the scene has been sent
         # the room in its class colours (the points fade in: wait for the exact colours)
         before = _wait_for(driver, lambda im: _count(im, floor) > 0.01 * area
                            and _count(im, wall) > 0.002 * area and _count(im, table) > 50,
@@ -138,6 +149,7 @@ def test_view_in_headless_chromium_recolours_by_query(tmp_path):
         box = _query_box(driver)
         assert box is not None, "no query text box on the page"
         box.send_keys("table")
+        _wait_for_text(driver, "(label:table)", 30)  # the query has run
         after = _wait_for(driver, lambda im: _count(im, hot) > 50
                           and _count(im, floor) < 0.05 * _count(before, floor),
                           30, "the query's colours", tmp_path / "after.png")

@@ -15,7 +15,9 @@ from lilmaps_cli.datasets.store import Dataset
 from lilmaps_cli.errors import LilmapsError
 from lilmaps_cli.maps import load_map
 from lilmaps_cli.viewer import (
+    Box,
     ViewOptions,
+    box_edges,
     build_scene,
     camera_fov,
     camera_frustums,
@@ -94,6 +96,21 @@ def test_camera_fov():
     k = np.array([[8.0, 0, 8], [0, 8.0, 6], [0, 0, 1]])
     fov, aspect = camera_fov(k, 16, 12)
     assert fov == pytest.approx(2 * np.arctan(12 / 16)) and aspect == pytest.approx(4 / 3)
+
+
+def test_box_edges_are_the_twelve_edges_of_each_box():
+    boxes = [Box(np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0]), 1, True),
+             Box(np.zeros(3), np.ones(3), 2, False)]
+    segs, cols = box_edges(boxes)
+    assert segs.shape == (24, 2, 3) and cols.shape == (24, 2, 3)
+    first = segs[:12]
+    lengths = np.linalg.norm(first[:, 1] - first[:, 0], axis=1)
+    assert sorted(lengths.tolist()) == [2.0] * 4 + [4.0] * 4 + [6.0] * 4
+    corners = np.unique(first.reshape(-1, 3), axis=0)
+    assert len(corners) == 8 and corners.min(0).tolist() == [0, 0, 0]
+    assert corners.max(0).tolist() == [2, 4, 6]
+    assert (cols[:12] == (220, 20, 60)).all() and (cols[12:] == (60, 60, 60)).all()
+    assert box_edges([])[0].shape == (0, 2, 3)
 
 
 def test_scene_on_gt_points_prediction_gt_and_errors(room):

@@ -43,7 +43,7 @@ OTHER_BOX_COLOR = (60, 60, 60)  # a cluster that only scores high
 FRUSTUM_COLOR = (40, 40, 40)
 #: seconds of quiet in the query box before it runs: the browser sends the text as it is
 #: typed, and Enter can arrive before the last keystrokes
-QUERY_DELAY = 0.4
+QUERY_DELAY = 0.6
 
 
 @dataclass
@@ -264,6 +264,24 @@ def cluster_boxes(clusters: list[Any], pad: float) -> list[Box]:
                 rank=c.rank, is_query=c.is_query) for c in clusters]
 
 
+def box_edges(boxes: list[Box]) -> tuple[np.ndarray, np.ndarray]:
+    """``(segments (12 B, 2, 3) float32, colours (12 B, 2, 3) uint8)``: the twelve edges of
+    each box, red for a cluster that is the query, dark grey for one that only scores high.
+    (Lines, not viser's boxes: a box's lit material takes a software renderer many seconds
+    to compile, the frustums' lines are compiled already.)"""
+    corner = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    # corner pairs that differ in exactly one coordinate
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8)
+             if np.count_nonzero(corner[a] != corner[b]) == 1]
+    segs, cols = [], []
+    for box in boxes:
+        c = np.asarray(box.center) + corner * np.asarray(box.dimensions)
+        segs += [(c[a], c[b]) for a, b in edges]
+        cols += [(QUERY_BOX_COLOR if box.is_query else OTHER_BOX_COLOR,) * 2] * len(edges)
+    return (np.asarray(segs, np.float32).reshape(-1, 2, 3),
+            np.asarray(cols, np.uint8).reshape(-1, 2, 3))
+
+
 def query_view(m: SemanticMap, header: MapHeader, points: np.ndarray, text: str, *,
                spacing: float | None = None, max_clusters: int = 10,
                text_encoder: str | None = None, batch_size: int = 65536) -> QueryView:
@@ -454,12 +472,11 @@ class MapViewer:
             self._remove_boxes()
             self._query = view
             self._cloud.colors = view.colors
-            for b in view.boxes:
-                self._boxes.append(self.server.scene.add_box(
-                    f"/query/cluster_{b.rank}",
-                    color=QUERY_BOX_COLOR if b.is_query else OTHER_BOX_COLOR,
-                    dimensions=tuple(b.dimensions), wireframe=True, position=tuple(b.center),
-                    cast_shadow=False, receive_shadow=False))
+            if view.boxes:
+                segments, colors = box_edges(view.boxes)
+                self._boxes.append(self.server.scene.add_line_segments(
+                    "/query/clusters", segments, colors,
+                    thickness=max(self.scene.spacing / 5, 1e-4)))
             self._status.content = (f"*{html.escape(text)}* ({html.escape(view.source)}): "
                                     f"{html.escape(view.summary())}")
             self._legend.content = cosine_legend_html(view.threshold)
