@@ -1,7 +1,8 @@
 """Shared helpers of the benchmark scripts: peak memory, machine facts, JSON + markdown out.
 
 Benchmarks measure ratios within one run where they compare speeds (the machines are shared
-and noisy); each script writes ``benchmarks/out/<name>.json`` and ``<name>.md``.
+and noisy); each script writes ``<name>.json`` and ``<name>.md`` into ``benchmarks/out/``, or
+into the folder ``LILMAPS_BENCH_OUT`` names (``docs/results/benchmarks`` for the published ones).
 """
 
 from __future__ import annotations
@@ -16,7 +17,12 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-OUT_DIR = Path(__file__).resolve().parent / "out"
+OUT_DIR = Path(__file__).resolve().parent / "out"  # the prepared scenes' cache stays here
+
+
+def results_dir() -> Path:
+    """Where results go: ``LILMAPS_BENCH_OUT`` if set, else ``benchmarks/out/``."""
+    return Path(os.environ.get("LILMAPS_BENCH_OUT") or OUT_DIR)
 
 
 def prepared_apartment(frames: int, seed: int = 0) -> Path:
@@ -136,13 +142,14 @@ def _speed_line(before: dict[str, float] | None, after: dict[str, float]) -> str
 
 
 def write_results(name: str, results: dict[str, Any], targets: Iterable[tuple[str, str, bool]],
-                  out_dir: Path = OUT_DIR, speed_before: dict[str, float] | None = None
+                  out_dir: Path | None = None, speed_before: dict[str, float] | None = None
                   ) -> Path:
     """Write ``<name>.json`` (results + machine + its speed + targets) and ``<name>.md``.
 
     ``targets`` are ``(description, measured, passed)`` rows; ``speed_before`` is
     :func:`machine_speed` taken when the run began (it is taken again now).
     """
+    out_dir = results_dir() if out_dir is None else out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     targets = list(targets)
     speed_after = machine_speed()
