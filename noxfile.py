@@ -2,12 +2,15 @@
 
 - ``lint``: ruff over the whole tree.
 - ``tests``: the pytest suite (``nox -s tests -- -k octree`` passes arguments to pytest).
-- ``benchmarks``: the speed and memory benchmarks (JSON + markdown into ``benchmarks/out/``).
+- ``docs``: the site under docs/ built with mkdocs-material in ``--strict`` mode (a broken
+  link or anchor fails it), and the README's relative links checked.
+- ``benchmarks``: the speed and memory benchmarks (JSON + markdown into ``benchmarks/out/``,
+  or the folder ``LILMAPS_BENCH_OUT`` names).
 - ``clip`` (not a default session): MaskCLIP end to end on real open_clip ViTs built with
   random weights (the ``clip``-marked tests); installs torch 2.14.1 + torchvision 0.29.1 +
   open_clip_torch, several GB (``nox -R -s clip`` reuses the environment).
 
-``nox -s lint tests`` is the README's test command and what CI runs. Virtual environments are
+``nox -s lint tests docs`` is the README's test command and what CI runs. Virtual environments are
 reused between runs (``reuse_venv``), so a second run installs nothing new. On a machine
 without an NVIDIA GPU the sessions that need torch install its CPU build first, exactly as
 ``setup.sh`` does for ``.venv``.
@@ -21,10 +24,11 @@ import subprocess
 
 import nox
 
-nox.options.sessions = ["lint", "tests"]
+nox.options.sessions = ["lint", "tests", "docs"]
 nox.options.reuse_venv = "yes"
 
 RUFF = "ruff==0.17.7"  # pinned: a new ruff release must not turn CI red on its own
+MKDOCS_MATERIAL = "mkdocs-material==9.8.3"  # pinned like ruff, for the same reason
 CPU_TORCH = "torch==2.13.0"  # a local CPU wheel on the project's machines
 LINT_PATHS = ("src", "tests", "benchmarks", "data_prep", "noxfile.py")
 
@@ -63,6 +67,15 @@ def tests(session: nox.Session) -> None:
     _install(session)
     session.run("python", "-m", "pytest", "-q", *session.posargs,
                 env={"PIP_DISABLE_PIP_VERSION_CHECK": "1"})
+
+
+@nox.session
+def docs(session: nox.Session) -> None:
+    session.install(MKDOCS_MATERIAL)
+    site = os.path.join(session.create_tmp(), "site")  # the build is a check, not an output
+    session.run("mkdocs", "build", "--strict", "--site-dir", site,
+                env={"NO_MKDOCS_2_WARNING": "1"})
+    session.run("python", "tests/check_readme_links.py")
 
 
 @nox.session
