@@ -427,7 +427,7 @@ for _opt, _value, _name in [
         ("--bogus", "1", "--bogus")]:
     case(f"option-map{_opt}={_value}", [*MAP, _opt, _value], 2, (_name,))
 case("option-map-missing-output", ["map", "{ds}"], 2, ("-o",))
-case("option-map-missing-dataset", ["map"], 2, ("dataset",))
+case("option-map-missing-dataset", ["map"], 2, ("DATASET",))
 case("option-map-device", [*MAP, *MAP_ARGS[:-4], "--device", "tpu"], 2, ("tpu",))
 
 
@@ -454,7 +454,7 @@ for _opt, _value in [("--top", "0"), ("--top", "-3"), ("--clusters", "0"),
                      ("--clusters", "-1"), ("--top", "many")]:
     case(f"option-query{_opt}={_value}", [*Q, _opt, _value], 2, (_opt,))
 case("option-query-empty-text", ["query", "{map}", "   ", "-o", "{d}/q.ply"], 2, ("empty",))
-case("option-query-missing-text", ["query", "{map}"], 2, ("text",))
+case("option-query-missing-text", ["query", "{map}"], 2, ("TEXT",))
 
 E = ["eval", "--ablation", "{ds}", "-o", "{d}/abl"]
 for _opt, _value in [("--jobs", "0"), ("--jobs", "-2"), ("--max-frames", "0"),

@@ -20,14 +20,20 @@ UpdateRule = Literal["ema", "ema-printed", "mean", "none"]
 STORAGE_BYTES = {"fp32": 4, "fp16": 2}
 
 
+def documented(default: Any, help: str) -> Any:
+    """A config field with its one description: ``lilmaps map --help`` and the docs read it
+    (:func:`config_help`), so a default or a meaning is written in one place."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class OctreeConfig:
     """Sparse multi-level octree (Section 3.1). Levels are counted so that ``levels[-1]`` is
     the finest, with voxel edge ``leaf_size``; each coarser level doubles the edge."""
 
-    levels: tuple[int, ...] = (8, 9, 10)
-    leaf_size: float = 0.05  # metres, finest level
-    feature_size: int = 16  # m, corner feature dimension
+    levels: tuple[int, ...] = documented((8, 9, 10), "Octree levels, finest last")
+    leaf_size: float = documented(0.05, "Finest voxel edge in metres")
+    feature_size: int = documented(16, "Corner feature size m")
 
     def voxel_sizes(self) -> list[float]:
         finest = max(self.levels)
@@ -36,21 +42,24 @@ class OctreeConfig:
 
 @dataclass
 class DecoderConfig:
-    kind: str = "full"  # a name in lilmaps_cli.mapping.decoders.DECODERS
-    f_size: int = 512  # L
-    hidden_size: int = 64  # width of FC1 (full) / hidden layers (simple)
-    simple_feature_size: int = 96  # m for the simple decoder (paper Table 2)
+    kind: str = documented("full", "The language decoder (mapping/decoders)")
+    f_size: int = documented(512, "F vector size L")
+    hidden_size: int = documented(64, "Width of FC1 (full) or of the hidden layers (simple)")
+    simple_feature_size: int = documented(96, "with the simple decoder (paper Table 2)")
 
 
 @dataclass
 class InputConfig:
     """How a frame becomes a language point cloud (``lilmaps map --input``)."""
 
-    variant: InputVariant = "gt"
-    pixel_stride: int = 2  # back-project every n-th pixel in both directions
-    gt_cutoff: float = 0.05  # metres: nearest GT point farther than this -> no feature
-    encoder: str = "simulated"  # per-pixel encoder spec for variant "encoder"
-    max_depth: float = 10.0  # metres, farther pixels are ignored
+    variant: InputVariant = documented("gt", "Input features: gt (the label of the nearest GT "
+                                       "point), sem (the semantic image) or encoder (a "
+                                       "per-pixel encoder)")
+    pixel_stride: int = documented(2, "Back-project every n-th pixel in both directions")
+    gt_cutoff: float = documented(0.05, "--input gt: a nearest GT point farther than this "
+                                  "(metres) gives no feature")
+    encoder: str = documented("simulated", "Per-pixel encoder of --input encoder")
+    max_depth: float = documented(10.0, "Farther pixels (metres) are ignored")
 
 
 @dataclass
@@ -60,30 +69,71 @@ class MappingConfig:
     octree: OctreeConfig = field(default_factory=OctreeConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     inputs: InputConfig = field(default_factory=InputConfig)
-    tau: float = 0.02  # cosine DISTANCE threshold of Algorithm 1
-    decoder_iters: int = 100  # N_opt
-    map_iters: int = 100  # iterations of eq. (1) per frame
-    batch_size: int = 384  # points per mapping iteration (>= 1 frame/s on 2 CPU cores)
-    lr_features: float = 3e-2  # corner features (and F vectors) in eq. (1); README "Convergence"
-    lr_decoder: float = 1e-3  # decoder, new encodings and new F (Algorithm 1)
-    lr_fvectors: float | None = None  # F vectors in eq. (1); None: lr_features
-    encoding_std: float = 1.0  # scale of Algorithm 1's random encodings of new features
-    corner_init: str = "replay"  # new corners: "replay" (mapping/warmstart.py) | "zero"
-    update: UpdateRule = "ema"
-    decoder_init: str = "adaptive"  # "adaptive" | "pretrained" | path to a MAP.h5
-    unique_samples: int = 4096  # features per frame considered by Unique (sampled)
-    device: str = "auto"
-    seed: int = 0
-    max_frames: int | None = None
-    frame_step: int = 1
-    checkpoint_every: int = 0  # frames; 0 = only at the end
-    threads: int = 0  # torch CPU threads while mapping; 0 = torch's default (all cores)
-    # decoder arithmetic while mapping: "auto" (bf16 where the CPU has AMX/AVX512-BF16 or the
-    # GPU supports it, else fp32) | "fp32" | "bf16" (autocast); device.resolve_precision
-    precision: str = "auto"
-    # precision of the stored corner features, F vectors and decoder weights: "fp32" | "fp16"
-    # (the map is decoded from what is stored; Algorithm 1's replay memory stays fp32)
-    storage: str = "fp32"
+    tau: float = documented(0.02, "Cosine-distance threshold of Algorithm 1's Unique and "
+                            "Unknown")
+    decoder_iters: int = documented(100, "N_opt, Algorithm 1's iterations per step")
+    map_iters: int = documented(100, "Eq. (1) iterations per frame")
+    batch_size: int = documented(384, "Points per eq. (1) iteration")
+    lr_features: float = documented(3e-2, "Adam learning rate of the corner features (and F "
+                                    "vectors) in eq. (1)")
+    lr_decoder: float = documented(1e-3, "Adam learning rate of Algorithm 1 (decoder, new "
+                                   "encodings, new F vectors)")
+    lr_fvectors: float | None = documented(None, "F vectors' learning rate in eq. (1); unset: "
+                                           "lr_features")
+    encoding_std: float = documented(1.0, "Scale of Algorithm 1's random encodings of new "
+                                     "features")
+    corner_init: str = documented("replay", "replay | zero: new corners start at the replay "
+                                  "encoding of the nearest known feature (mapping/warmstart.py), "
+                                  "or at 0")
+    update: UpdateRule = documented("ema", "Measurement update: ema | ema-printed | mean | none")
+    decoder_init: str = documented("adaptive", "adaptive | pretrained | MAP.h5 (a frozen "
+                                   "decoder from another map)")
+    unique_samples: int = documented(4096, "Features per frame that Unique considers "
+                                     "(sampled)")
+    device: str = documented("auto", "auto | cpu | cuda")
+    seed: int = documented(0, "Random seed")
+    max_frames: int | None = documented(None, "Map at most this many frames (unset: all)")
+    frame_step: int = documented(1, "Use every n-th frame")
+    checkpoint_every: int = documented(0, "Checkpoint every N frames into MAP.h5.partial; 0: "
+                                       "none")
+    threads: int = documented(0, "Torch CPU threads while mapping; 0: torch's default (all "
+                              "cores); 1 per job when jobs share the CPUs")
+    precision: str = documented("auto", "auto | fp32 | bf16: the decoder's arithmetic while "
+                                "mapping; auto is bf16 on CPUs with AMX/AVX512-BF16 and on "
+                                "bf16 GPUs, else fp32 (an Algorithm 1 step of fewer than 64 "
+                                "features stays fp32)")
+    storage: str = documented("fp32", "fp32 | fp16: precision of the stored corner features, "
+                              "F vectors and decoder weights (the map is decoded from what "
+                              "is stored; Algorithm 1's replay memory stays fp32)")
+
+
+def _default_text(value: Any) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)):
+        return ",".join(str(v) for v in value)
+    return str(value)
+
+
+def config_help(*paths: str, cls: type = MappingConfig) -> str:
+    """The description and default of a config field by dotted path (``"octree.levels"``),
+    as option help: ``"Octree levels, finest last (default 8,9,10)."``. Further paths add
+    ``"; <their help>: <their default>"`` (one option setting one of several fields)."""
+    parts = []
+    for i, path in enumerate(paths):
+        obj: Any = cls()
+        *parents, name = path.split(".")
+        for parent in parents:
+            obj = getattr(obj, parent)
+        meta = {f.name: f for f in dataclasses.fields(obj)}[name].metadata
+        default = _default_text(getattr(obj, name))
+        if default is None:
+            parts.append(meta["help"])
+        elif i == 0:
+            parts.append(f"{meta['help']} (default {default})")
+        else:
+            parts.append(f"{meta['help']}: {default}")
+    return "; ".join(parts) + "."
 
 
 @dataclass

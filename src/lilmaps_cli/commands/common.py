@@ -4,8 +4,9 @@ Errors: :func:`guarded` turns a :class:`LilmapsError` into one ``error:`` line a
 code (:mod:`lilmaps_cli.errors`), Ctrl-C into 130 and SIGTERM into 143 (both raise in the
 main thread, so temporary files are removed on the way out; a request swallowed by a
 finaliser is raised again at the next safe point, :mod:`lilmaps_cli.signals`); :class:`OneLineErrorsGroup`
-does the same for typer/click's usage errors (exit 2, no usage box). Progress: a rich bar
-on a terminal, plain lines every 10 % (and at least every 30 s) otherwise.
+does the same for typer/click's usage errors (exit 2, no usage box). Help: every command's
+``--help`` reads the same way (:class:`ReadableHelpCommand`). Progress: a rich bar on a
+terminal, plain lines every 10 % (and at least every 30 s) otherwise.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import signal
 import sys
 import threading
 import time
+import typing
 from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
@@ -94,9 +97,110 @@ def guarded(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+#: the metavar of each value type, so that help reads ``--out PATH``, not ``<path>``
+METAVARS: dict[Any, str] = {Path: "PATH", int: "N", float: "X", str: "TEXT"}
+
+
+def value_metavar(param: Any) -> str:
+    """PATH, N, X or TEXT for a parameter's value type ('' for a flag, which takes none);
+    a lower bound joins it (``N>=1``), since typer's own range note reads ``[x>=1]``."""
+    if getattr(param, "is_bool_flag", False):
+        return ""
+    annotation = param.type_descriptor.annotation
+    element = typing.get_args(annotation)[0] if typing.get_origin(annotation) is list \
+        else annotation
+    name = METAVARS.get(element, "TEXT")
+    low, high = getattr(param, "min", None), getattr(param, "max", None)
+    if low is not None and high is None:
+        name += f">={low}"
+    elif high is not None:
+        name += f" in [{'' if low is None else low}, {high}]"
+    return name
+
+
+def default_text(param: Any) -> str | None:
+    """The default as help states it, or None where there is none worth stating (no
+    default, an unset flag); a flag pair names its default side (``--sweep-full-runs``)."""
+    default = param.default
+    if getattr(param, "is_bool_flag", False):
+        if default is None or not param.secondary_opts:
+            return None
+        return param.opts[-1] if default else param.secondary_opts[-1]
+    if default is None or default == () or callable(default):
+        return None
+    if isinstance(default, (list, tuple)):
+        return ",".join(str(v) for v in default)
+    return str(default)
+
+
+def with_default(help_text: str, default: str | None) -> str:
+    """``help_text`` ending in the one default style: ``... (default X).``"""
+    if default is None or "(default" in help_text:
+        return help_text
+    text = help_text.rstrip()
+    stop = "." if text.endswith(".") else ""
+    return f"{text.rstrip('.')} (default {default}){stop}"
+
+
+class _ReadableArgument(typer.core.TyperArgument):
+    """An argument named by its metavar (``DATASET``) in usage and help, typed ``PATH``."""
+
+    def display_type_rich(self, ctx: Any) -> str | None:
+        return value_metavar(self)
+
+    def _usage_display_name(self) -> str:
+        name = self.display_name_raw if self.required else f"[{self.display_name_raw}]"
+        return name + ("..." if self.nargs != 1 else "")
+
+
+class _ReadableOption(typer.core.TyperOption):
+    def _get_number_range_help_str(self) -> str | None:
+        return None  # the bound is in the metavar (N>=1)
+
+
+def make_readable(param: Any) -> None:
+    """One parameter's help in the project's style: a readable metavar, help text shown as
+    written (never read as rich markup: ``[--ablation]`` stays), the default stated once."""
+    if getattr(param, "_lilmaps_readable", False):
+        return
+    param._lilmaps_readable = True
+    if isinstance(param, typer.core.TyperArgument):
+        if param.metavar is None:
+            param.metavar = (param.name or "").upper()
+        param.__class__ = _ReadableArgument
+    elif isinstance(param, typer.core.TyperOption):
+        if param.metavar is None:
+            param.metavar = value_metavar(param)
+        param.help = with_default(param.help or "", default_text(param))
+        param.show_default = False
+        param.__class__ = _ReadableOption
+    if param.help:
+        param.help = escape(param.help)
+
+
+class ReadableHelpCommand(typer.core.TyperCommand):
+    """A command whose ``--help`` reads as the project's style says: flags without a type,
+    PATH / N / X / TEXT metavars, each default once as ``(default X)``, text as written."""
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        params = super().get_params(ctx)
+        for param in params:  # --help itself is made here, on each call
+            make_readable(param)
+        return params
+
+
 class OneLineErrorsGroup(typer.core.TyperGroup):
     """The app's group: a usage error (unknown option, a value typer cannot convert, a
-    missing argument) is one ``error:`` line and exit 2, like every other error."""
+    missing argument) is one ``error:`` line and exit 2, like every other error. Every
+    command in it gets :class:`ReadableHelpCommand`'s help."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for command in self.commands.values():
+            if type(command) is typer.core.TyperCommand:
+                command.__class__ = ReadableHelpCommand
+                if command.help:
+                    command.help = escape(command.help)
 
     def main(self, args: Any = None, prog_name: str | None = None,
              complete_var: str | None = None, standalone_mode: bool = True,

@@ -51,7 +51,7 @@ def eval_command(
         "common-support columns."),
     storage: str | None = typer.Option(
         None, "--storage", help="[--ablation] fp32 | fp16: storage precision of every map "
-        "(LiLMaps and the baselines alike) [fp32]."),
+        "(LiLMaps and the baselines alike) (default fp32)."),
     common_with: list[Path] | None = typer.Option(
         None, "--common-with",
         help="Also report A / mIoU on the GT points inside the map AND this map "
@@ -63,15 +63,15 @@ def eval_command(
     quick: bool = typer.Option(False, "--quick",
                                help="[--ablation] Smoke run: few frames and iterations."),
     jobs: int | None = typer.Option(None, "--jobs", "-j",
-                                    help="[--ablation] Local worker processes [default: 1]."),
+                                    help="[--ablation] Local worker processes (default 1)."),
     executor: str | None = typer.Option(None, "--executor",
-                                        help="[--ablation] local | ray [default: local]."),
+                                        help="[--ablation] local | ray (default local)."),
     ray_address: str | None = typer.Option(
         None, "--ray-address", help="[--ablation] Ray cluster address (e.g. auto, ray://...)."),
     ray_num_cpus: float | None = typer.Option(None, "--ray-num-cpus",
-                                              help="[--ablation] CPUs per Ray task [1]."),
+                                              help="[--ablation] CPUs per Ray task (default 1)."),
     ray_num_gpus: float | None = typer.Option(None, "--ray-num-gpus",
-                                              help="[--ablation] GPUs per Ray task [0]."),
+                                              help="[--ablation] GPUs per Ray task (default 0)."),
     taus: str | None = typer.Option(
         None, "--taus", help="[--ablation] Tau sweep, e.g. 0.005,0.01,0.02,0.05,0.1."),
     max_frames: int | None = typer.Option(None, "--max-frames",
@@ -81,14 +81,15 @@ def eval_command(
     decoder_iters: int | None = typer.Option(None, "--decoder-iters",
                                              help="[--ablation] Decoder iterations (N_opt)."),
     device: str | None = typer.Option(None, "--device",
-                                      help="[--ablation] auto | cpu | cuda[:N] [auto]."),
-    seed: int | None = typer.Option(None, "--seed", help="[--ablation] Seed [0]."),
+                                      help="[--ablation] auto | cpu | cuda[:N] (default auto)."),
+    seed: int | None = typer.Option(None, "--seed", help="[--ablation] Seed (default 0)."),
     encoder: str | None = typer.Option(
         None, "--encoder", help="[--ablation] Per-pixel encoder spec of the ENC rows."),
     sweep_counts_only: bool | None = typer.Option(
         None, "--sweep-counts-only/--sweep-full-runs",
         help="[--ablation] Tau-sweep cells off the default tau only count the stored "
-        "features (no iterations, no evaluation; the count is the same) [--quick: on]."),
+        "features (no iterations, no evaluation; the count is the same) (default "
+        "--sweep-counts-only with --quick, else --sweep-full-runs)."),
     other_labels: list[str] | None = typer.Option(
         None, "--other-labels",
         help="[--ablation] Other vocabulary for the pretrained-decoder row: a built-in "

@@ -7,6 +7,7 @@ from typing import Any
 
 import typer
 
+from ..config import config_help
 from ..encoders.per_pixel import check_pixel_encoder, features_file, pixel_usages
 from ..errors import InputFormatError, LilmapsError
 from ..mapping.decoders import DECODERS
@@ -132,49 +133,36 @@ def map_command(
     output: Path = typer.Option(..., "-o", "--out", help="Map file (.h5) to write."),
     config: Path | None = typer.Option(None, "--config",
                                        help="TOML file of MappingConfig fields (options win)."),
-    tau: float | None = typer.Option(None, help="Cosine-distance threshold of Algorithm 1 "
-                                     "(default 0.02)."),
-    levels: str | None = typer.Option(None, help="Octree levels, finest last (default 8,9,10)."),
-    leaf_size: float | None = typer.Option(None, help="Finest voxel edge in m (default 0.05)."),
-    feature_size: int | None = typer.Option(None, help="Corner feature size m (default 16; "
-                                            "the simple decoder's: 96)."),
-    f_size: int | None = typer.Option(None, help="F vector size L (default 512)."),
-    decoder_iters: int | None = typer.Option(None, help="N_opt of Algorithm 1 (default 100)."),
-    map_iters: int | None = typer.Option(None, help="Eq. (1) iterations per frame (default 100)."),
-    batch_size: int | None = typer.Option(None, help="Points per mapping iteration (default 384)."),
-    lr_features: float | None = typer.Option(None, help="Adam lr of corner features and F."),
-    lr_decoder: float | None = typer.Option(None, help="Adam lr of Algorithm 1."),
-    input: str | None = typer.Option(None, "--input", help="gt | sem | encoder (default gt)."),
-    encoder: str | None = typer.Option(None, help="Per-pixel encoder for --input encoder: "
-                                       f"{pixel_usages()} (default simulated)."),
-    pixel_stride: int | None = typer.Option(None, help="Use every n-th pixel (default 2)."),
-    update: str | None = typer.Option(None, help="ema | ema-printed | mean | none "
-                                      "(default ema)."),
-    decoder: str | None = typer.Option(None, help=f"{DECODERS.choices(' | ')} "
-                                       "(default full)."),
-    decoder_init: str | None = typer.Option(None, help="adaptive | pretrained | MAP.h5 "
-                                            "(default adaptive)."),
-    device: str | None = typer.Option(None, help="auto | cpu | cuda (default auto)."),
-    seed: int | None = typer.Option(None, help="Random seed (default 0)."),
-    max_frames: int | None = typer.Option(None, help="Map at most this many frames."),
-    frame_step: int | None = typer.Option(None, help="Use every n-th frame (default 1)."),
-    checkpoint_every: int | None = typer.Option(None, help="Checkpoint every N frames "
-                                                "(default 0: at the end only)."),
-    threads: int | None = typer.Option(None, help="Torch CPU threads (default 0: all cores; "
-                                       "1 is much faster when other jobs share the CPUs)."),
-    precision: str | None = typer.Option(None, help="auto | fp32 | bf16: the decoder's "
-                                         "arithmetic while mapping (default auto: bf16 on "
-                                         "CPUs with AMX/AVX512-BF16 and bf16 GPUs, else "
-                                         "fp32; an Algorithm 1 step of fewer than 64 "
-                                         "features stays fp32)."),
-    corner_init: str | None = typer.Option(None, help="replay | zero: new corners start at the "
-                                           "replay encoding of the nearest known feature, "
-                                           "or at 0 (default replay)."),
-    storage: str | None = typer.Option(None, help="fp32 | fp16: precision of the stored "
-                                       "corner features, F vectors and decoder weights "
-                                       "(default fp32)."),
+    tau: float | None = typer.Option(None, help=config_help("tau")),
+    levels: str | None = typer.Option(None, help=config_help("octree.levels")),
+    leaf_size: float | None = typer.Option(None, help=config_help("octree.leaf_size")),
+    feature_size: int | None = typer.Option(
+        None, help=config_help("octree.feature_size", "decoder.simple_feature_size")),
+    f_size: int | None = typer.Option(None, help=config_help("decoder.f_size")),
+    decoder_iters: int | None = typer.Option(None, help=config_help("decoder_iters")),
+    map_iters: int | None = typer.Option(None, help=config_help("map_iters")),
+    batch_size: int | None = typer.Option(None, help=config_help("batch_size")),
+    lr_features: float | None = typer.Option(None, help=config_help("lr_features")),
+    lr_decoder: float | None = typer.Option(None, help=config_help("lr_decoder")),
+    input: str | None = typer.Option(None, "--input", help=config_help("inputs.variant")),
+    encoder: str | None = typer.Option(None, help=f"{pixel_usages()}. "
+                                       + config_help("inputs.encoder")),
+    pixel_stride: int | None = typer.Option(None, help=config_help("inputs.pixel_stride")),
+    update: str | None = typer.Option(None, help=config_help("update")),
+    decoder: str | None = typer.Option(None, help=f"{DECODERS.choices(' | ')}. "
+                                       + config_help("decoder.kind")),
+    decoder_init: str | None = typer.Option(None, help=config_help("decoder_init")),
+    device: str | None = typer.Option(None, help=config_help("device")),
+    seed: int | None = typer.Option(None, help=config_help("seed")),
+    max_frames: int | None = typer.Option(None, help=config_help("max_frames")),
+    frame_step: int | None = typer.Option(None, help=config_help("frame_step")),
+    checkpoint_every: int | None = typer.Option(None, help=config_help("checkpoint_every")),
+    threads: int | None = typer.Option(None, help=config_help("threads")),
+    precision: str | None = typer.Option(None, help=config_help("precision")),
+    corner_init: str | None = typer.Option(None, help=config_help("corner_init")),
+    storage: str | None = typer.Option(None, help=config_help("storage")),
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint "
-                                "(MAP.partial, else MAP itself) to the end or a new "
+                                "(MAP.h5.partial, else MAP.h5 itself) to the end or a new "
                                 "--max-frames (settings kept; given options must agree)."),
     record_track: Path | None = typer.Option(
         None, "--record-track", help="Also write Algorithm 1's decoder track (.h5): runs "

@@ -84,8 +84,8 @@ def prepare_command(
     output: Path = typer.Option(..., "-o", "--out", help="Dataset file (.h5) to write."),
     seed: int = typer.Option(0, help="Random seed (trajectory, GT sampling, semantic noise; "
                              "the layout of synthetic:random)."),
-    frames: int | None = typer.Option(None, help="Number of frames [synthetic: 300; real "
-                                      "datasets: all]."),
+    frames: int | None = typer.Option(None, help="Number of frames (default 300 for synthetic, "
+                                      "all for the other sources)."),
     resolution: str = typer.Option("640x480", help="Rendered image size WIDTHxHEIGHT."),
     hfov: float = typer.Option(90.0, help="Horizontal field of view of rendered frames (deg)."),
     text_encoder: str = typer.Option(

@@ -14,13 +14,13 @@ from .common import console, guarded, out
 def query_command(
     map_path: Path = typer.Argument(..., help="Map file (LiLMaps, fusion3d or vlmaps2d)."),
     text: str = typer.Argument(..., help="What to look for, e.g. 'sofa' or 'a place to sit'."),
-    output: Path = typer.Option(..., "-o", "--output", help="PLY point cloud coloured by score."),
+    output: Path = typer.Option(..., "-o", "--out", help="PLY point cloud coloured by score."),
     top: int | None = typer.Option(None, "--top",
-                                   help="Number of best points shown in red [default: top 2%]."),
+                                   help="Best points shown in red (default the top 2 %)."),
     png: Path | None = typer.Option(None, "--png", help="Also write a top-down PNG."),
     text_encoder: str | None = typer.Option(
         None, "--text-encoder",
-        help="Text encoder for text that is not a label name (default: the map's own)."),
+        help="Text encoder for text that is not a label name (default the map's own)."),
     clusters: int = typer.Option(10, "--clusters", help="Clusters to list (>= 1)."),
     json_out: Path | None = typer.Option(
         None, "--json", help="Also write the result as JSON: the clusters (size, centroid, "
