@@ -1,14 +1,14 @@
 """End to end: ``lilmaps demo --quick`` (prepare the apartment, the reduced ablation, the
-report, the query example) and the issue's expected results at that size.
+report, the query example) and the expected results at that size.
 
-The expected results (issues 4 and 11) on the built-in apartment:
+The expected results (the paper's claims) on the built-in apartment:
 LiLMaps_GT accuracy >= 95 %; the measurement update gives LiLMaps_SEM >= +4 A over
 LiLMaps*_SEM and a better mIoU; LiLMaps beats VLMaps2D on every metric for every input; the
 LiLMaps map needs at least 10x fewer bytes than Fusion3D at comparable accuracy; the full
 decoder at least as good as the simple one at the same settings. Each is
 its own test so that a miss names itself with its numbers.
 
-At the ``--quick`` size some of the paper's claims are not reached (README, "Results":
+At the ``--quick`` size some of the paper's claims are not reached (docs/results.md:
 the numbers are reported there, not tuned away). Those claims stay here as strict xfails,
 so the day they hold the test says so; next to each, a plain test pins what this
 implementation does reach, so a regression fails.
@@ -91,8 +91,8 @@ def test_demo_writes_everything(demo: dict[str, Any]) -> None:
     assert (ablation / "map_quality.csv").read_text() == before
 
 
-QUICK_DISAGREES = ("disagrees with the paper at the --quick size; reported in README "
-                   "'Results' (not tuned away)")
+QUICK_DISAGREES = ("disagrees with the paper at the --quick size; reported in "
+                   "docs/results.md (not tuned away)")
 
 
 def test_lilmaps_gt_accuracy_quality_threshold(demo: dict[str, Any]) -> None:
@@ -110,10 +110,10 @@ def test_lilmaps_gt_accuracy_at_least_95(demo: dict[str, Any]) -> None:
 
 
 def test_full_decoder_at_least_the_simple_decoder(demo: dict[str, Any]) -> None:
-    # issue 11 §1: at the demo's iteration count, the full decoder (16-float corners and an
+    # at the demo's iteration count, the full decoder (16-float corners and an
     # F vector per coarse voxel) >= the simple one (96-float corners), same input and
-    # settings. At this size 97.7 / 95.1 against 97.5 / 94.9 (A / mIoU, fp32 and bf16 alike);
-    # the reduced demo's near tie (0.02-0.04 mIoU behind) is reported in its expected results
+    # settings; the reduced demo's near tie is reported in its expected results
+    # (docs/results.md)
     full, simple = demo["rows"]["LiLMaps_GT"], demo["rows"]["LiLMaps^simple_Adaptive"]
     for key in ("accuracy", "miou"):
         assert metric(full, key) >= metric(simple, key), (key, full[key], simple[key])

@@ -402,14 +402,15 @@ def test_encode_command(tmp_path: Path) -> None:
     assert r.exit_code == 3 and "2 frames, the dataset has 3" in r.output, r.output
 
 
-def test_the_readme_example_writes_a_features_file_that_maps(tmp_path: Path) -> None:
-    """The README's 15-line export from any torch model returning (D, h, w) maps."""
+def test_the_docs_example_writes_a_features_file_that_maps(tmp_path: Path) -> None:
+    """docs/formats.md's 15-line export from any torch model returning (D, h, w) maps."""
     import torch
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "formats.md").read_text(
+        encoding="utf-8")
     code = next(b for b in readme.split("```python")[1:] if "lilmaps-features example" in b)
     namespace: dict = {}
-    exec(code.split("```")[0], namespace)  # the README's own example
+    exec(code.split("```")[0], namespace)  # the page's own example
     scene = _scene(tmp_path, frames=3, rgb=True)
     conv = torch.nn.Conv2d(3, 16, 8, stride=8)  # a stand-in encoder: (16, 6, 8) per image
     torch.nn.init.normal_(conv.weight, generator=torch.Generator().manual_seed(0))

@@ -1,4 +1,4 @@
-"""Fuzz suite (issue 9): generated bad inputs across every command, run in-process through
+"""Fuzz suite: generated bad inputs across every command, run in-process through
 the real ``lilmaps`` app (typer's CliRunner; signals in a subprocess: test_fuzz_signals.py).
 
 Every case asserts: the documented exit code (2 usage/option, 3 bad or missing file,

@@ -1,4 +1,4 @@
-"""Fuzz suite, signals (issue 9): SIGTERM and SIGINT in the middle of ``lilmaps map`` (a
+"""Fuzz suite, signals: SIGTERM and SIGINT in the middle of ``lilmaps map`` (a
 subprocess) leave every existing file byte-identical and no temporary file; SIGTERM exits
 143 and SIGINT 130, and the run's last checkpoint (MAP.h5.partial) resumes to the same map
 as an uninterrupted run. A signal whose exception a finaliser swallows still stops the run

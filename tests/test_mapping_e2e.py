@@ -421,7 +421,7 @@ def test_gram_form_maps_what_the_plain_decoder_maps(scene, tmp_path, monkeypatch
              for la, lb in zip(sa.octree.levels, sb.octree.levels, strict=True)]
     pairs.append((sa.octree.fvectors.data, sb.octree.fvectors.data))
     for a, b in pairs:  # a gradient near 0 may flip its sign: up to a step apart
-        apart = (a - b).abs()  # (measured in fp32: at most 0.01 % of the values beyond 1e-3)
+        apart = (a - b).abs()  # fp32 rounding leaves a few values beyond 1e-3
         if precision == "fp32":
             assert float((apart > 1e-3).float().mean()) < 1e-3
         assert float(apart.max()) < 2 * 3 * sa.cfg.lr_features

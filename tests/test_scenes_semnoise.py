@@ -172,7 +172,7 @@ def test_simulated_errors_combine_segments_and_edges():
 
 
 def test_default_model_on_the_apartment_views():
-    """The default model's error level on real rendered views (README reports it): a few
+    """The default model's error level on real rendered views (docs/commands.md reports it): a few
     percent of the labelled pixels, some views untouched, no view mostly wrong on average."""
     from lilmaps_cli.config import PrepareOptions
     from lilmaps_cli.datasets.synthetic import load_synthetic_source

@@ -3,14 +3,13 @@
 Each mapped frame allocates and frees hundreds of MB of short-lived arrays (the frame's
 tables, targets, gradients, Adam's state over them) of sizes that change from frame to
 frame. glibc's allocator keeps most of what is freed in its arenas, fragmented, so a
-process's resident memory grows frame by frame far beyond what it uses (measured: about
-300 MiB held after 40 frames at 640x480, returned by one ``malloc_trim``).
+process's resident memory grows frame by frame far beyond what it uses (one ``malloc_trim``
+returns it).
 :func:`release_free_memory` returns it. Elsewhere (macOS, Windows, musl) it does nothing.
 
 Trimming is not free: every page it returns faults back in (zeroed by the kernel) when
-the next frame allocates there. Trimmed after every frame, 150 frames at 640x480 paid
-2.6 M minor page faults (0.43 M with :class:`MemoryCap`) and about 10 ms a frame for the
-trim itself, to save a tenth of the peak. :class:`MemoryCap` trims only when the resident
+the next frame allocates there, so trimming after every frame costs more page faults and
+trim time than the memory it saves. :class:`MemoryCap` trims only when the resident
 memory has grown by ``margin_mib`` since the last trim, which bounds the growth without
 most of the faults.
 """

@@ -38,12 +38,8 @@ class DemoSize:
     map_iters: int | None  # None: the paper's defaults (MappingConfig)
     decoder_iters: int | None
     pixel_stride: int | None  # None: MappingConfig's default (2)
-    # the tau sweep starts at 0.01: tau = 0.005 lies below the simulated encoder's own
-    # cell-to-cell distance (noise^2 = 0.01), where nearly every cell of every frame is a
-    # new feature (80 cells across at any resolution: about 2800 a frame at 640x480, over
-    # 100000 after 37 frames; 142000 over the reduced demo's 48 frames, 235 s of counting),
-    # and its ENC count alone takes longer than the rest of the run (README, "demo
-    # --full"); ``eval --ablation --taus 0.005,...`` runs it
+    # from 0.01: below the simulated encoder's own cell-to-cell distance nearly every cell
+    # is a new feature, and that count alone outlasts the run (eval --ablation --taus runs it)
     taus: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1)
     other_vocabularies: tuple[str, ...] = ("scannet20", "nuscenes16")
     sweep_counts_only: bool = True
@@ -52,7 +48,7 @@ class DemoSize:
     updates: tuple[str, ...] = ("none", "ema")
 
 
-#: the default demo (sizes measured on the 2-core development machine, see README)
+#: the default demo (sized to run in minutes on two CPU cores; docs/results.md)
 REDUCED = DemoSize(name="reduced", frames=48, width=160, height=120, density=400.0,
                    map_iters=30, decoder_iters=50, pixel_stride=1)
 #: a smoke run (the end-to-end test)
@@ -170,7 +166,7 @@ def demo_command(
     checks = expected_checks(grid, report.results, report.views)
     from rich.table import Table
 
-    table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
+    table = Table(title="Expected results (LiLMaps vs the paper's claims)",
                   title_justify="left")
     for col in ("check", "result", "numbers"):
         table.add_column(col)

@@ -1,4 +1,4 @@
-"""Common-support metrics of the ablation (issue 11, §3): A / mR / mP / mIoU of each map of
+"""Common-support metrics of the ablation: A / mR / mP / mIoU of each map of
 the quality table on the GT points that every compared map of the same scene and input
 answers for.
 

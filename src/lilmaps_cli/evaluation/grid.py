@@ -75,8 +75,8 @@ PREREQUISITES = ("vocab-decoder", "encode")
 
 
 def run_rank(spec: CellSpec) -> int:
-    """Where a cell goes in the hand-out order, by what it costs (measured on the demo's
-    cells, see README): 0 a prerequisite (seconds; other cells wait for it); 1 a LiLMaps
+    """Where a cell goes in the hand-out order, by what it costs (as the demo's
+    cells cost): 0 a prerequisite (seconds; other cells wait for it); 1 a LiLMaps
     cell on encoder features that runs Algorithm 1 (it replays hundreds of known features
     every step: about twice any other cell); 2 any other LiLMaps cell that optimises the
     map (also an ENC cell that replays another's decoder track); 3 the rest (the explicit

@@ -61,7 +61,7 @@ class AblationReport:
 
 @dataclass
 class Check:
-    """One of the issue's expected results, on one scene."""
+    """One of the expected results (a claim of the paper), on one scene."""
 
     name: str
     passed: bool
@@ -81,7 +81,7 @@ def _pct(x: float) -> str:
 
 def expected_checks(grid: Grid, results: Mapping[str, CellResult],
                     views: Mapping[str, ViewStats] | None = None) -> list[Check]:
-    """The paper's claims on a scene, each with its numbers (issue 11, §4):
+    """The paper's claims on a scene, each with its numbers:
 
     - LiLMaps_GT accuracy >= 95 %;
     - the measurement update: LiLMaps_SEM >= LiLMaps*_SEM + 4 A, and better in mIoU;

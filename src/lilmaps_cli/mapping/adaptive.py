@@ -28,8 +28,7 @@ ENCODING_INIT_STD = 1.0
 #: fewest replayed features (known + new) for which ``bf16`` runs Algorithm 1's products in
 #: bfloat16. Below it the step stays in float32: a few dozen rows make products too small to
 #: gain from bfloat16, and casting the decoder's weights every iteration costs more than they
-#: save (measured with 2 threads on an AVX512-BF16 CPU, ms per iteration of the full decoder,
-#: D = 512: 32 rows 1.40 fp32 / 1.61 bf16, 64 rows 1.91 / 1.84, 256 rows 5.4 / 2.5).
+#: save (the break-even row count on an AVX512-BF16 CPU with the full decoder).
 BF16_MIN_ROWS = 64
 
 

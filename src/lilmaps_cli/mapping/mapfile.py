@@ -53,7 +53,7 @@ from .scratch import Scratch
 
 VERSION = 1
 #: rows per decoder call when decoding: the (rows, L) intermediates of 2048 rows stay in
-#: the CPU's cache (the full decoder 1.7x faster than in one call of 16384 rows, one core)
+#: the CPU's cache (faster than one call over every row)
 DECODE_BLOCK = 2048
 
 

@@ -31,16 +31,14 @@ with the same map as an uninterrupted run with the same seed
 deterministic on CPU: every random draw comes from the state's numpy / torch generators, and
 gathers use ``index_select`` (whose backward is deterministic, unlike advanced indexing's).
 
-Speed (2-core CPU, 640x480 at stride 2, D = 512): the decoder's last layer (L x D) dominates;
-the decoder is frozen during eq. (1) (no weight gradients), so eq. (1) runs that layer in
-its Gram form (:mod:`.gram`: one L x L product an iteration for the cosines and their
-gradient, the targets projected once per frame). ``batch_size`` 384 keeps the
-paper's 100 iterations per frame above 1 frame/s; ``precision="auto"`` (the default) runs
+Speed: the decoder's last layer (L x D) dominates; the decoder is frozen during eq. (1) (no
+weight gradients), so eq. (1) runs that layer in its Gram form (:mod:`.gram`: one L x L product an iteration for the cosines and their
+gradient, the targets projected once per frame). ``precision="auto"`` (the default) runs
 the decoder's products in bfloat16 where the CPU has AMX/AVX512-BF16 or the GPU supports it
 (:func:`lilmaps_cli.device.resolve_precision`; eq. (1) through a frozen bfloat16 copy of the
-decoder per frame, Algorithm 1's replay as :func:`.adaptive.optimize` does it; the same
-accuracy as fp32 in our runs and in the tests), ``"fp32"`` everywhere. ``threads=1`` avoids the 2-10x slow-down of 2 torch threads when
-other jobs share the cores.
+decoder per frame, Algorithm 1's replay as :func:`.adaptive.optimize` does it), ``"fp32"``
+everywhere. ``threads=1`` avoids torch's threads waiting on each other when other jobs share
+the cores (docs/speed.md has the numbers).
 """
 
 from __future__ import annotations

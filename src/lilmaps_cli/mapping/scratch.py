@@ -1,11 +1,10 @@
 """Work arrays that outlive a frame.
 
 A frame's largest arrays have the same shape from frame to frame: eq. (1)'s targets are
-(sample, D) floats, 78 MB at the paper's settings (38400 points, D = 512). An array that
+(sample, D) floats, tens of MB at the paper's settings. An array that
 large is mapped fresh from the operating system on every allocation (glibc serves anything
 above 32 MB with its own ``mmap``), and touching its new pages costs far more than the work
-done on it: about 30 ms a frame for a 78 MB array on the 2-core CPUs here, against 2-4 ms to
-refill one that stays mapped. :class:`Scratch` keeps such arrays from one frame to the next;
+done on it, many times what refilling one that stays mapped costs. :class:`Scratch` keeps such arrays from one frame to the next;
 a frame overwrites what it uses, so nothing carries over but the memory.
 """
 

@@ -8,7 +8,7 @@ generator before Algorithm 1 has run on a frame. The candidates are drawn with t
 numpy generator, which otherwise draws only each frame's sample permutation, whose length
 is the frame's point count. So LiLMaps*, LiLMaps and LiLMaps^mean of one input (runs whose
 settings differ only in ``update``) run the same Algorithm 1, to the bit; for the ENC input
-it is most of a frame's time (README, "Speed").
+it is most of a frame's time.
 
 A *recording* run (:class:`TrackRecorder`) writes, for every frame with points, the
 candidates' digest, the number of new features, the torch generator's state after the step

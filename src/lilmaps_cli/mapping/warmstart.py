@@ -1,4 +1,4 @@
-"""Warm start of new corner features: the encoding a point starts from (issue 11, §1).
+"""Warm start of new corner features: the encoding a point starts from.
 
 New voxel corners used to start at zero, so a newly observed point decoded to the constant
 ``decoder(0, F)`` and eq. (1) had to move its 16-d encoding from 0 to the scale of
@@ -15,8 +15,8 @@ the trilinear-weighted mean, over the frame's points around them, of the residua
 minus the encoding so far (old corners and the levels already set). The coarse level thus
 decodes the measured features on its own (points whose finest voxel is never observed
 decode from the coarse levels alone), and the finer levels start at what is left.
-Sharing the residual equally among the levels instead gave 94.3 A / 85.5 mIoU against this
-order's 94.8 / 88.1 on the demo's GT input (README, "Convergence").
+Coarse to fine, not the residual shared equally among the levels: the coarse level alone
+then decodes the measured feature, which the other order's start leaves to eq. (1).
 """
 
 from __future__ import annotations
