@@ -231,7 +231,7 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray | None, 
 
     Vertices are stored as float32, vertex indices as ``list uchar int``; every other
     property keeps its array's type (e.g. ``np.int32`` -> ``int``). plyfile writes list
-    properties record by record (about 13 s per million faces): meant for fixtures and
+    properties record by record (slow for millions of faces): meant for fixtures and
     small exports; point clouds (no lists) are written in one step."""
     from plyfile import PlyData, PlyElement
 

@@ -15,7 +15,7 @@ indices go into the dataset's ``extra``.
 
 The dataset's world frame is the scene's design frame moved by :data:`WORLD_OFFSET`. The
 design puts large planes on round coordinates: the floor at z = 0 and the ceiling at
-2.6 m hold 36 % of the apartment's GT points, and table and bed tops lie at 0.55, 0.75,
+2.6 m hold a third of the apartment's GT points, and table and bed tops lie at 0.55, 0.75,
 0.9 m. On a multiple of the 5 cm voxel, a plane's back-projected points fall on either side
 of a voxel face by the last bit of the depth's rounding, which the ray caster's SIMD path
 decides: a map's coverage of those GT points then moves by up to 12 points when the depth

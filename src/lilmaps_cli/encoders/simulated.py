@@ -53,11 +53,9 @@ Per frame (deterministic for a seed and frame index):
    about ``drift^2`` = 0.04, so it stores a few new features per label every few frames,
    while a drifted embedding stays ``drift^2 / 2`` = 0.02 from its label, well inside the
    label's own region of the embedding space. Most stored features are edge mixtures, so
-   the count depends on how far apart the label embeddings are. Measured with Algorithm 1
-   (tau = 0.02): about 550 features over 120 frames of a 20-object test room with the CLIP
-   ViT-B/32 label table (0.17 % of the pixels of one 640x480 image; the paper reports
-   < 0.5 % for LSeg), about 3700 over 150 frames of the synthetic apartment with ``minilm``
-   embeddings, whose labels sit much farther apart (1.2 %).
+   the count depends on how far apart the label embeddings are: CLIP's sit close together,
+   ``minilm``'s much farther apart, so its mixtures count as more features (the numbers:
+   docs/results.md, "Stored encoder features").
 5. **Coherence**: an object misread in one frame tends to be misread in the next ones, as
    with a real network. Each draw is ``u = Phi(sqrt(c) z_obj + sqrt(1 - c) z_frame)``
    (``c = coherence``): ``z_obj`` is hashed from the seed, the true label and the segment's

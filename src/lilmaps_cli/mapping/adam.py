@@ -4,8 +4,8 @@ Both optimisations of a frame step an Adam optimiser hundreds of times: eq. (1) 
 frame's corner features and F vectors (``map_iters`` steps), Algorithm 1 over the decoder,
 the new encodings and the new F (``decoder_iters`` steps per decoder step). ``torch.optim.Adam``
 costs twice outside its kernel: its first construction in a process imports
-``torch._dynamo`` (about 2 s, for the ``disable`` decorators on its methods; paid by every
-``lilmaps map`` run and every ablation worker), and each ``step()`` runs 60-100 us of Python
+``torch._dynamo`` (seconds, for the ``disable`` decorators on its methods; paid by every
+``lilmaps map`` run and every ablation worker), and each ``step()`` runs tens of microseconds of Python
 (hooks, the per-group bookkeeping, grouping tensors by device) around one kernel call.
 
 :class:`FusedAdam` keeps what ``torch.optim.Adam(params, lr, fused=True)`` computes, bit for

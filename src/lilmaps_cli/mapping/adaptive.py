@@ -51,7 +51,7 @@ _HASH = np.random.default_rng(20250101).integers(1, 2**63, size=4096, dtype=np.u
 def _first_of_equal_rows(x: np.ndarray) -> np.ndarray:
     """Indices (ascending) of the first of each group of bitwise-equal rows of ``x``: a
     64-bit hash of each row's bits sorted once (as ``np.unique(x, axis=0)``, which sorts
-    whole rows, but ~10x faster), every row then checked equal to its group's first (a
+    whole rows, but much faster), every row then checked equal to its group's first (a
     hash collision falls back to the row sort)."""
     bits = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
     if bits.shape[1] > len(_HASH):

@@ -4,7 +4,7 @@ A point's encoding is ``sum_k weights[k] * table[rows[k]]`` over its corners (8 
 every level stacked). Written as a gather (``index_select``, multiply, sum over k) it moves
 K copies of every picked row through memory; as the product ``W @ table`` of a CSR matrix
 ``W`` (N x R, the K weights of row n at columns ``rows[n]``) it reads each weight and row
-once: 4-14x faster on one CPU core for the map's shapes (m = 16 and 96, K = 24), and
+once, several times faster on a CPU core for the map's shapes (m = 16 and 96, K = 24), and
 cuSPARSE on a GPU. The sum runs over each point's corners in the same order either way;
 only float rounding differs from the gather's.
 
