@@ -33,3 +33,9 @@ def test_readme_links_resolve() -> None:
 
 def test_readme_is_short() -> None:
     assert len((ROOT / "README.md").read_text().splitlines()) <= 300
+
+
+def test_ci_runs_the_readme_test_command() -> None:
+    command = (ROOT / ".ci" / "run").read_text().strip().splitlines()[-1]
+    assert command.startswith("bash setup.sh && .venv/bin/nox -s ")
+    assert f"```bash\n{command}\n```" in (ROOT / "README.md").read_text()

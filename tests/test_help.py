@@ -99,3 +99,34 @@ def test_map_options_are_documented_once_in_mapping_config() -> None:
         assert any(h in (p.help or "") for h in helps), (p.name, p.help)
     tau = next(p for p in help_params(COMMANDS["map"]) if p.name == "tau")
     assert f"(default {cfg.tau})" in tau.help
+
+
+def _documented_calls() -> list[tuple[str, str, list[str]]]:
+    """``(page, command, options)`` of every ``lilmaps CMD ...`` line in a code block of the
+    README and docs/ (continuation lines joined)."""
+    pages = [COMMANDS_MD.parents[1] / "README.md", *sorted(COMMANDS_MD.parent.glob("*.md"))]
+    calls = []
+    for page in pages:
+        blocks_ = re.findall(r"^```[a-z]*\n(.*?)^```", page.read_text(), re.S | re.M)
+        for block in blocks_:
+            for line in block.replace("\\\n", " ").splitlines():
+                m = re.match(r"\s*(?:\.venv/bin/)?lilmaps\s+([a-z]+)(.*)", line)
+                if m:
+                    code = m.group(2).split("#")[0]
+                    calls.append((page.name, m.group(1), re.findall(r"(?<![\w-])--?[a-z][\w-]*",
+                                                                   code)))
+    return calls
+
+
+def test_the_docs_examples_use_options_the_commands_have() -> None:
+    """README and docs/ call each command only with options its --help lists."""
+    calls = _documented_calls()
+    assert any(c == "map" for _, c, _ in calls)
+    wrong = []
+    for page, name, options in calls:
+        if name not in COMMANDS:  # a command another part adds (its own tests check it)
+            continue
+        known = {o for p in COMMANDS[name].params for o in (*p.opts, *p.secondary_opts)}
+        known |= {"--help", "--debug"}
+        wrong += [f"{page}: lilmaps {name} {o}" for o in options if o not in known]
+    assert not wrong, wrong
