@@ -62,7 +62,10 @@ def option_row(param: Any) -> str:
     if param.required:
         default = "required"
     cell = "" if default is None else f"`{default}`" if default != "required" else default
-    return f"| {shown} | {cell} | {text.replace('|', '&#124;')} |"
+    text = text.replace("|", "&#124;").replace("<", "&lt;")  # table cells, not HTML
+    if "|" in shown:  # a code span cannot hold "|" in a table cell; HTML code can
+        shown = re.sub(r"`([^`]*)`", r"<code>\1</code>", shown).replace("|", "&#124;")
+    return f"| {shown} | {cell} | {text} |"
 
 
 def options_table(command: Any) -> str:

@@ -46,6 +46,13 @@ def test_help_reads_at_80_columns(name: str, helps: dict[str, str]) -> None:
     assert "[default" not in text and "[x>" not in text, text
 
 
+def test_top_level_help_reads_too() -> None:
+    r = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "80", "NO_COLOR": "1"})
+    assert r.exit_code == 0 and "<bool>" not in r.output, r.output
+    for name in COMMANDS:  # each command's line of the list, its first paragraph reflowed
+        assert f"│ {name} " in r.output, r.output
+
+
 @pytest.mark.parametrize("name", sorted(COMMANDS))
 def test_each_default_once_flags_without_value(name: str) -> None:
     for p in help_params(COMMANDS[name]):

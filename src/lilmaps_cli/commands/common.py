@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import inspect
 import os
 import signal
 import sys
@@ -201,6 +202,15 @@ class OneLineErrorsGroup(typer.core.TyperGroup):
                 command.__class__ = ReadableHelpCommand
                 if command.help:
                     command.help = escape(command.help)
+                    if command.short_help is None:  # the list of commands: one paragraph,
+                        first = inspect.cleandoc(command.help).split("\n\n")[0]  # reflowed
+                        command.short_help = " ".join(first.split())
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        params = super().get_params(ctx)
+        for param in params:  # lilmaps --debug, --version, --help
+            make_readable(param)
+        return params
 
     def main(self, args: Any = None, prog_name: str | None = None,
              complete_var: str | None = None, standalone_mode: bool = True,

@@ -134,7 +134,7 @@ def demo_command(
                                 help="Where the scene, maps, tables and plots go."),
     full: bool = typer.Option(False, "--full",
                               help="The paper's settings (300 frames 640x480, 100 iterations)"
-                              ": about an hour on 2 CPU cores."),
+                              ": under an hour on 2 CPU cores."),
     quick: bool = typer.Option(False, "--quick",
                                help="A smaller smoke run (12 frames 160x120, 16 iterations)."),
     jobs: int = typer.Option(2, "--jobs", "-j",
