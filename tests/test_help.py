@@ -78,7 +78,8 @@ def test_defaults_in_help_are_the_real_defaults() -> None:
 def test_every_command_writing_a_file_takes_o_out() -> None:
     for name, command in COMMANDS.items():
         for p in help_params(command):
-            if p.name in ("output", "out", "outdir", "out_dir"):
+            # (an argument such as report's OUTDIR names the folder it reads, not an output)
+            if p.name in ("output", "out", "outdir", "out_dir") and p.param_type_name == "option":
                 assert "-o" in p.opts and "--out" in p.opts, (name, p.opts)
 
 
