@@ -16,7 +16,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .fileio import open_h5
+from .fileio import create_array, open_h5
 
 MAP_FORMAT = "lilmaps-map"
 LILMAPS_KIND = "lilmaps"  # the kind of a LiLMaps map; baselines use their registry names
@@ -48,9 +48,9 @@ def write_map_header(f: h5py.File, header: MapHeader) -> None:
     f.attrs["stats"] = json.dumps(header.stats, sort_keys=True)
     if "labels" in f:
         del f["labels"]
-    f.create_dataset("labels/names",
-                     data=np.array(header.label_names, dtype=h5py.string_dtype()))
-    f.create_dataset("labels/embeddings", data=np.asarray(header.label_embeddings, np.float32))
+    create_array(f, "labels/names",
+                 data=np.array(header.label_names, dtype=h5py.string_dtype()))
+    create_array(f, "labels/embeddings", data=np.asarray(header.label_embeddings, np.float32))
 
 
 def read_map_header(f: h5py.File, path: str | Path = "", *, validate: bool = True

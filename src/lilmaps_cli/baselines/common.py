@@ -23,7 +23,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import scipy.sparse
 
@@ -32,10 +31,11 @@ from ..datasets.schedule import frame_schedule
 from ..datasets.store import Dataset, Frame
 from ..encoders.pointcloud import LanguagePointCloud
 from ..errors import InputFormatError, LilmapsError
-from ..fileio import atomic_path, open_h5
+from ..fileio import H5Output, atomic_path, create_array, open_h5
 from ..keys import pack_keys, unpack_keys
 from ..mapheader import MapHeader, read_map_header, write_map_header
 from ..progress import ProgressCallback, report
+from ..validate.core import read_array
 from ..vectors import normalize_rows
 
 
@@ -215,17 +215,17 @@ class SparseGridMap:
     # -- file ---------------------------------------------------------------------------
     def save(self, path: str | Path) -> None:
         """Write the map file atomically (header + ``grid/{keys,counts,features,heights}``)."""
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        with atomic_path(path) as tmp, H5Output(tmp, path) as f:
             write_map_header(f, self.header)
             g = f.create_group("grid")
             g.attrs["cell_size"] = float(self.cell_size)
             g.attrs["ndim"] = int(self.ndim)
-            g.create_dataset("keys", data=self.keys)
-            g.create_dataset("counts", data=self.counts)
+            create_array(g, "keys", data=self.keys)
+            create_array(g, "counts", data=self.counts)
             # mean features hardly compress: stored raw (gzip would only cost time)
-            g.create_dataset("features", data=self.features)
+            create_array(g, "features", data=self.features)
             if self.heights is not None:
-                g.create_dataset("heights", data=self.heights)
+                create_array(g, "heights", data=self.heights)
 
 
 def _stored_float(a: np.ndarray) -> np.ndarray:
@@ -246,11 +246,11 @@ def load_grid_map(path: str | Path, kind: str) -> SparseGridMap:
                 raise InputFormatError("missing dataset", path=p, field=name)
         g = f["grid"]
         ndim = int(g.attrs.get("ndim", 3))
-        heights = g["heights"][()].astype(np.float32) if "heights" in g else None
+        heights = read_array(g["heights"], p).astype(np.float32) if "heights" in g else None
         return SparseGridMap(header=header, cell_size=float(g.attrs["cell_size"]), ndim=ndim,
-                             keys=g["keys"][()].astype(np.int64),
-                             counts=g["counts"][()].astype(np.int64),
-                             features=_stored_float(g["features"][()]), heights=heights)
+                             keys=read_array(g["keys"], p).astype(np.int64),
+                             counts=read_array(g["counts"], p).astype(np.int64),
+                             features=_stored_float(read_array(g["features"], p)), heights=heights)
 
 
 # -- the frame loop ---------------------------------------------------------------------

@@ -38,6 +38,7 @@ from rich.text import Text
 
 from .. import signals
 from ..errors import LilmapsError
+from ..fileio import storage_errno, storage_error
 from ..signals import Terminated
 
 try:  # typer >= 0.24 carries its own copy of click
@@ -62,7 +63,8 @@ def print_error(message: str) -> None:
 
 def guarded(fn: F) -> F:
     """Turn a :class:`LilmapsError` into one red line and the error's exit code; a traceback
-    only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130, SIGTERM 143."""
+    only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130, SIGTERM 143; an
+    OSError of the storage (disk full, quota, EIO) that no writer translated exits 6."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -80,6 +82,14 @@ def guarded(fn: F) -> F:
                 console.print_exception()
             print_error(str(e))
             raise typer.Exit(e.exit_code) from None
+        except (OSError, RuntimeError) as e:
+            if storage_errno(e) is None:
+                raise
+            if debug_enabled():  # a storage fault no writer translated: one line still
+                console.print_exception()
+            err = storage_error(e, getattr(e, "filename", None), writing=None)
+            print_error(str(err))
+            raise typer.Exit(err.exit_code) from None
         except Terminated:
             console.print("[yellow]terminated[/]")
             raise typer.Exit(143) from None

@@ -11,6 +11,7 @@ import typer
 
 from ..errors import InputFormatError
 from ..validate import shown
+from ..validate.core import checksum_integrity
 from .common import guarded, out
 
 
@@ -69,6 +70,7 @@ def describe_dataset(path: Path) -> dict[str, Any]:
             "text_encoder": ds.text_encoder, "prompt": ds.prompt,
             "embedding_dim": ds.embedding_dim, "has_semantic": ds.has_semantic,
             "has_rgb": ds.has_rgb, "extra": ds.extra, "file_bytes": path.stat().st_size,
+            "integrity": checksum_integrity(ds._f, path),
         }
 
 
@@ -80,12 +82,14 @@ def describe_map(path: Path) -> dict[str, Any]:
 
     with h5py.File(path, "r") as f:
         h = read_map_header(f, path)
+        integrity = checksum_integrity(f, path)
     d: dict[str, Any] = {
         "file": str(path), "type": "map", "kind": h.kind, "dataset_source": h.dataset_source,
         "dataset_path": h.dataset_path, "text_encoder": h.text_encoder, "prompt": h.prompt,
         "labels": len(h.label_names), "label_names": h.label_names,
         "embedding_dim": int(h.label_embeddings.shape[1]) if h.label_embeddings.ndim == 2
         else 0, "config": h.config, "stats": h.stats, "file_bytes": path.stat().st_size,
+        "integrity": integrity,
     }
     if "map_bytes" in h.stats:
         d["map_bytes"] = int(h.stats["map_bytes"])
@@ -141,6 +145,7 @@ def _print_dataset(d: dict[str, Any]) -> None:
 
         _row(t, "SEM views", describe(ViewStats(**d["sem_views"]), coverage=True))
     _row(t, "file size", _mb(d["file_bytes"]))
+    _row(t, "integrity", d["integrity"])
     out.print(t)
     lt = Table(title="labels", title_justify="left")
     lt.add_column("#", justify="right")
@@ -171,6 +176,7 @@ def _print_map(d: dict[str, Any]) -> None:
     if "map_bytes" in d:
         _row(t, "map size", _mb(d["map_bytes"]))
     _row(t, "file size", _mb(d["file_bytes"]))
+    _row(t, "integrity", d["integrity"])
     for k, v in sorted(d["stats"].items()):
         _row(t, f"stats.{k}", f"{v:.4g}" if isinstance(v, float) else str(v))
     _row(t, "config", json.dumps(d["config"], sort_keys=True))

@@ -11,7 +11,7 @@ import typer
 from ..datasets.sources import source_usages
 from ..encoders.text import BUILTIN_TABLES
 from ..errors import LilmapsError
-from .common import guarded, out, progress_task
+from .common import console, guarded, out, progress_task
 
 BUILTIN_CLIP_HELP = ", ".join(f"clip:{n}" for n in BUILTIN_TABLES)
 
@@ -175,3 +175,7 @@ def prepare_command(
     with progress_task("preparing", unit="frames") as on_progress:
         summary = prepare_dataset(source, output, opts, on_progress=on_progress)
     out.print(_summary_table(summary))
+    from rich.markup import escape
+
+    for caution in summary.cautions:
+        console.print(f"[yellow]caution:[/] {escape(caution)}", highlight=False)

@@ -42,6 +42,7 @@ from ..geometry import Y_UP_TO_Z_UP, camera_matrix
 from ..labels import natural_name
 from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
+from ..validate.mesh import check_mesh_geometry
 from .source import SceneSource
 from .source_options import CAMERA_HEIGHT, MeshOptions
 from .store import Frame
@@ -196,13 +197,18 @@ def load_labelled_mesh_file(path: str | Path, opts: PrepareOptions) -> LabelledM
     if names is None:
         raise InputFormatError("the mesh's labels need a names file: pass --label-names FILE",
                                path=path, field="label_names")
+    vertices = np.asarray(vertices, np.float64)
+    keep, caution = check_mesh_geometry(vertices, faces, path)
     labels, label_names = ids_to_label_set(ids, names, path, field)
     if not label_names:
         raise InputFormatError("no face carries a named label", path=path, field=field)
-    vertices = np.asarray(vertices, np.float64)
+    if caution is not None:
+        faces, labels = np.asarray(faces)[keep], labels[keep]
+        colors = None if colors is None else np.asarray(colors)[keep]
     if mo.y_up:
         vertices = vertices @ Y_UP_TO_Z_UP.T
-    return LabelledMesh(vertices, faces, labels, label_names, colors)
+    return LabelledMesh(vertices, faces, labels, label_names, colors,
+                        cautions=[caution] if caution else [])
 
 
 def _no_labels(path: Path, wanted: str | None, fprops: list[str], vprops: list[str]
@@ -304,7 +310,8 @@ def rendered_source(spec: str, mesh: LabelledMesh, opts: PrepareOptions, extra: 
         intrinsics=intr, width=opts.width, height=opts.height, n_frames=len(poses),
         frames=rendered_frames(mesh, poses, intr, opts.width, opts.height, opts.with_rgb),
         has_semantic=True, has_rgb=opts.with_rgb,
-        extra={**extra, "rendered": True, "camera_height": height})
+        extra={**extra, "rendered": True, "camera_height": height},
+        cautions=list(mesh.cautions))
 
 
 def load_mesh_source(path: str | Path, opts: PrepareOptions) -> SceneSource:

@@ -21,7 +21,7 @@ queries by name find them; the names a reader gave, when different, are kept in
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +52,7 @@ class PrepareSummary:
     embedding_dim: int = 0
     fps: float = 0.0  # frames per second of rendering/reading + writing
     label_set: str = ""  # the label set the categories were mapped onto ("" = none)
+    cautions: list[str] = field(default_factory=list)  # e.g. degenerate mesh faces dropped
 
 
 def make_encoder(spec: str, prompt: str):
@@ -142,7 +143,7 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         n_gt_points=int(len(src.gt_points) if seen is None else seen.sum()), labels=names,
         seconds=seconds, text_encoder=encoder.spec, embedding_dim=int(encoder.dim),
         fps=count / max(time.perf_counter() - t_frames, 1e-9),
-        label_set=header.label_set)
+        label_set=header.label_set, cautions=list(src.cautions))
 
 
 def _check_frame(frame, src: SceneSource, k: int) -> None:

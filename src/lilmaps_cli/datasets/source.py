@@ -30,6 +30,7 @@ class SceneSource:
     has_semantic: bool = True
     has_rgb: bool = True
     extra: dict[str, Any] = field(default_factory=dict)  # provenance stored in the dataset
+    cautions: list[str] = field(default_factory=list)  # one line each, shown by `prepare`
 
 
 def moved_world(src: SceneSource, offset: Any) -> SceneSource:

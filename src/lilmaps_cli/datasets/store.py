@@ -21,6 +21,7 @@ at a time, each checked as it is read (:mod:`lilmaps_cli.validate.dataset`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..fileio import atomic_path, open_h5
+from ..fileio import H5Output, atomic_path, create_array, open_h5
 from ..vectors import normalize_rows
 
 FORMAT = "lilmaps-dataset"
@@ -84,14 +85,21 @@ class DatasetWriter:
         self.with_semantic = with_semantic
         self.with_rgb = with_rgb
         self._count = 0
-        self._atomic = None
+        self._stack = contextlib.ExitStack()
+        self._output: H5Output
+        self._header_bytes = 0
         self._file: h5py.File | None = None
 
     def __enter__(self) -> DatasetWriter:
-        self._atomic = atomic_path(self.path)
-        tmp = self._atomic.__enter__()
-        self._file = h5py.File(tmp, "w")
-        self._write_header()
+        self._stack = contextlib.ExitStack()
+        with self._stack:
+            tmp = self._stack.enter_context(atomic_path(self.path))
+            self._output = H5Output(tmp, self.path)
+            self._file = self._stack.enter_context(self._output)
+            self._write_header()
+            self._file.flush()
+            self._header_bytes = self._output.size
+            self._stack = self._stack.pop_all()
         return self
 
     def _write_header(self) -> None:
@@ -107,25 +115,25 @@ class DatasetWriter:
         emb = normalize_rows(h.label_embeddings)
         if emb.shape[0] != len(h.label_names):
             raise ValueError("label_embeddings and label_names disagree in length")
-        f.create_dataset("labels/names", data=np.array(h.label_names, dtype=h5py.string_dtype()))
-        f.create_dataset("labels/embeddings", data=emb)
-        f.create_dataset("gt/points", data=np.asarray(h.gt_points, np.float32),
-                         compression="gzip", compression_opts=1)
-        f.create_dataset("gt/labels", data=np.asarray(h.gt_labels, np.int32),
-                         compression="gzip", compression_opts=1)
-        cam = f.create_dataset("camera/intrinsics", data=np.asarray(h.intrinsics, np.float64))
+        create_array(f, "labels/names", data=np.array(h.label_names, dtype=h5py.string_dtype()))
+        create_array(f, "labels/embeddings", data=emb)
+        create_array(f, "gt/points", data=np.asarray(h.gt_points, np.float32),
+                     compression="gzip", compression_opts=1)
+        create_array(f, "gt/labels", data=np.asarray(h.gt_labels, np.int32),
+                     compression="gzip", compression_opts=1)
+        cam = create_array(f, "camera/intrinsics", data=np.asarray(h.intrinsics, np.float64))
         cam.attrs["width"] = int(h.width)
         cam.attrs["height"] = int(h.height)
         t, hh, ww = self.n_frames, int(h.height), int(h.width)
-        f.create_dataset("frames/pose", shape=(t, 4, 4), dtype=np.float64)
-        f.create_dataset("frames/depth", shape=(t, hh, ww), dtype=np.float32,
-                         chunks=(1, hh, ww), compression="gzip", compression_opts=1)
+        create_array(f, "frames/pose", shape=(t, 4, 4), dtype=np.float64)
+        create_array(f, "frames/depth", shape=(t, hh, ww), dtype=np.float32,
+                     chunks=(1, hh, ww), compression="gzip", compression_opts=1)
         if self.with_semantic:
-            f.create_dataset("frames/semantic", shape=(t, hh, ww), dtype=np.int32,
-                             chunks=(1, hh, ww), compression="gzip", compression_opts=1)
+            create_array(f, "frames/semantic", shape=(t, hh, ww), dtype=np.int32,
+                         chunks=(1, hh, ww), compression="gzip", compression_opts=1)
         if self.with_rgb:
-            f.create_dataset("frames/rgb", shape=(t, hh, ww, 3), dtype=np.uint8,
-                             chunks=(1, hh, ww, 3), compression="gzip", compression_opts=1)
+            create_array(f, "frames/rgb", shape=(t, hh, ww, 3), dtype=np.uint8,
+                         chunks=(1, hh, ww, 3), compression="gzip", compression_opts=1)
 
     def add_frame(self, frame: Frame) -> None:
         f = self._file
@@ -140,6 +148,10 @@ class DatasetWriter:
         if self.with_rgb and frame.rgb is not None:
             f["frames/rgb"][i] = frame.rgb
         self._count += 1
+        if self._output.failed:  # stop at the first refused write, not at the last frame
+            per_frame = max(0, self._output.size - self._header_bytes) / self._count
+            self._output.check(needed=int(self._header_bytes + per_frame * self.n_frames),
+                               about=True)
 
     def replace_gt(self, points: np.ndarray, labels: np.ndarray,
                    extra: dict[str, Any] | None = None) -> None:
@@ -148,22 +160,20 @@ class DatasetWriter:
         f = self._file
         assert f is not None, "use DatasetWriter as a context manager"
         del f["gt/points"], f["gt/labels"]
-        f.create_dataset("gt/points", data=np.asarray(points, np.float32),
-                         compression="gzip", compression_opts=1)
-        f.create_dataset("gt/labels", data=np.asarray(labels, np.int32),
-                         compression="gzip", compression_opts=1)
+        create_array(f, "gt/points", data=np.asarray(points, np.float32),
+                     compression="gzip", compression_opts=1)
+        create_array(f, "gt/labels", data=np.asarray(labels, np.int32),
+                     compression="gzip", compression_opts=1)
         if extra is not None:
             f.attrs["extra"] = json.dumps(extra)
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        assert self._file is not None and self._atomic is not None
+        assert self._file is not None
         if exc_type is None and self._count != self.n_frames:
-            self._file.close()
             err = ValueError(f"wrote {self._count} frames, announced {self.n_frames}")
-            self._atomic.__exit__(type(err), err, None)
+            self._stack.__exit__(type(err), err, None)
             raise err
-        self._file.close()
-        self._atomic.__exit__(exc_type, exc, tb)
+        self._stack.__exit__(exc_type, exc, tb)  # closes the file, then renames or removes
 
 
 def write_dataset(path: str | Path, header: DatasetHeader, frames: list[Frame]) -> None:

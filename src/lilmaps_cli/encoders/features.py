@@ -29,7 +29,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import InputFormatError, LilmapsError
+from ..fileio import H5Output, create_array
 from ..signals import raise_if_stopped
+from ..validate.core import read_array
 from ..validate.features import STORED_DTYPES, VERSION
 
 if TYPE_CHECKING:
@@ -96,10 +98,10 @@ class FeaturesFile:
         if not 0 <= index < self.info.frames:
             raise InputFormatError(f"frame {index} out of range 0..{self.info.frames - 1}",
                                    path=self.path, field="features")
-        feats = np.asarray(self._feats[index], dtype=np.float32)
+        feats = read_array(self._feats, self.path, index, frame=index).astype(np.float32)
         ok = np.isfinite(feats).all(axis=-1)
         if self._valid is not None:
-            ok &= np.asarray(self._valid[index], dtype=bool)
+            ok &= read_array(self._valid, self.path, index, frame=index).astype(bool)
         feats[~ok] = 0.0
         ok &= np.any(feats != 0.0, axis=-1)
         return feats, ok
@@ -170,8 +172,6 @@ class FeaturesWriter:
 
     def __init__(self, path: str | Path, *, frames: int, key: str, encoder: str,
                  dtype: str = "float16", attrs: dict[str, Any] | None = None) -> None:
-        import h5py
-
         if np.dtype(dtype) not in STORED_DTYPES:
             raise LilmapsError(f"features dtype must be float16 or float32, got {dtype!r}")
         self.path = Path(path)
@@ -183,20 +183,24 @@ class FeaturesWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         f = self._reopen() if self.partial.exists() else None
         if f is None:
-            f = h5py.File(self.partial, "w")
-            f.attrs["format"] = PARTIAL_FORMAT
-            f.attrs["version"] = VERSION
-            f.attrs["key"] = key
-            f.create_dataset("done", shape=(self.frames,), dtype=bool, fillvalue=False)
+            self._output = H5Output(self.partial, self.path)
+            f = self._output.__enter__()
+            try:
+                f.attrs["format"] = PARTIAL_FORMAT
+                f.attrs["version"] = VERSION
+                f.attrs["key"] = key
+                create_array(f, "done", shape=(self.frames,), dtype=bool, fillvalue=False)
+            except BaseException:
+                self._abandon()
+                raise
         self._f = f
 
     def _reopen(self) -> h5py.File | None:
         """The partial file of an interrupted run with the same key, or None (a partial file
         of something else, or one a kill left unreadable, is started afresh)."""
-        import h5py
-
+        self._output = H5Output(self.partial, self.path, mode="r+")
         try:
-            f = h5py.File(self.partial, "r+")
+            f = self._output.__enter__()
         except OSError:
             return None
         try:
@@ -209,7 +213,7 @@ class FeaturesWriter:
         except Exception:
             ok = False
         if not ok:
-            f.close()
+            self._output.close()
             return None
         self.resumed = True
         return f
@@ -229,10 +233,10 @@ class FeaturesWriter:
 
     def _create(self, h: int, w: int, d: int) -> None:
         f = self._f
-        f.create_dataset("features", shape=(self.frames, h, w, d), dtype=self.dtype,
-                         chunks=(1, h, w, d), fillvalue=0)
-        f.create_dataset("valid", shape=(self.frames, h, w), dtype=bool,
-                         chunks=(1, h, w), fillvalue=False)
+        create_array(f, "features", shape=(self.frames, h, w, d), dtype=self.dtype,
+                     chunks=(1, h, w, d), fillvalue=0)
+        create_array(f, "valid", shape=(self.frames, h, w), dtype=bool, chunks=(1, h, w),
+                     fillvalue=False)
 
     def write(self, index: int, features: np.ndarray, valid: np.ndarray | None = None) -> None:
         """Store frame ``index``: ``features (h, w, D)``; ``valid (h, w)`` defaults to the
@@ -258,6 +262,7 @@ class FeaturesWriter:
         self._f["valid"][index] = ok
         self._f["done"][index] = True
         self._f.flush()
+        self._check()
 
     def finish(self) -> Path:
         """Close the file as a features file and rename it to its final name."""
@@ -272,12 +277,25 @@ class FeaturesWriter:
         del f.attrs["key"]
         for k, v in self.attrs.items():
             f.attrs[k] = v
-        f.close()
+        self._output.close()
+        self._check()
         raise_if_stopped()
         os.replace(self.partial, self.path)
         return self.path
 
+    def _check(self) -> None:
+        """A write the storage refused: the partial file is not a consistent state to
+        continue from, so it goes (one :class:`StorageError` naming the output)."""
+        if self._output.failed:
+            try:
+                self._output.check(needed=self._output.size)
+            finally:
+                self._abandon()
+
+    def _abandon(self) -> None:
+        self._output.close()
+        self.partial.unlink(missing_ok=True)
+
     def close(self) -> None:
         """Stop without finishing (the partial file stays for a rerun to continue)."""
-        if self._f.id.valid:
-            self._f.close()
+        self._output.close()

@@ -36,9 +36,10 @@ import torch
 from ..config import STORAGE_BYTES, DecoderConfig, MappingConfig, OctreeConfig, from_dict, to_dict
 from ..device import resolve_device
 from ..errors import InputFormatError, LilmapsError
-from ..fileio import atomic_path, open_h5
+from ..fileio import H5Output, atomic_path, create_array, open_h5
 from ..keys import pack_keys, unpack_keys
 from ..mapheader import LILMAPS_KIND, MapHeader, read_map_header, write_map_header
+from ..validate.core import read_array
 from .adaptive import AdaptiveMemory
 from .decoders import encoding_size, f_size
 from .decoders.common import (
@@ -147,7 +148,7 @@ class MapState:
     # -- file ------------------------------------------------------------------------------
     def save(self, path: str | Path, header: MapHeader) -> None:
         """Write the whole state to ``path`` atomically (a kill never leaves a half file)."""
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        with atomic_path(path) as tmp, H5Output(tmp, path) as f:
             header.config = to_dict(self.cfg)
             write_map_header(f, header)
             g = f.create_group("lilmaps")
@@ -165,7 +166,7 @@ class MapState:
             }
             for k, v in attrs.items():
                 g.attrs[k] = v
-            g.create_dataset("rng_torch", data=self.torch_gen.get_state().numpy())
+            create_array(g, "rng_torch", data=self.torch_gen.get_state().numpy())
             tree = self.octree
             stored = np.float16 if self.cfg.storage == "fp16" else np.float32
             og = f.create_group("octree")
@@ -173,21 +174,21 @@ class MapState:
                 lg = og.create_group(f"level_{i}")
                 lg.attrs["level"] = lv.level
                 lg.attrs["voxel_size"] = lv.voxel_size
-                lg.create_dataset("voxel_keys", data=lv.voxels.keys)
-                lg.create_dataset("corner_keys", data=lv.corners.keys)
-                lg.create_dataset("corner_features",
-                                  data=lv.features.data.cpu().numpy().astype(stored))
-            og.create_dataset("fine_counts", data=self.counts.data)
+                create_array(lg, "voxel_keys", data=lv.voxels.keys)
+                create_array(lg, "corner_keys", data=lv.corners.keys)
+                create_array(lg, "corner_features",
+                             data=lv.features.data.cpu().numpy().astype(stored))
+            create_array(og, "fine_counts", data=self.counts.data)
             if tree.f_size:
-                og.create_dataset("fvectors",
-                                  data=tree.fvectors.data.cpu().numpy().astype(stored))
+                create_array(og, "fvectors",
+                             data=tree.fvectors.data.cpu().numpy().astype(stored))
             dg = f.create_group("decoder")
             dcfg = self.cfg.decoder
             dg.attrs.update({"kind": dcfg.kind, "feature_size": tree.feature_size,
                              "hidden_size": dcfg.hidden_size, "f_size": tree.f_size,
                              "out_dim": self.embedding_dim})
             for k, v in decoder_arrays(self.decoder).items():
-                dg.create_dataset(k, data=v.astype(stored))
+                create_array(dg, k, data=v.astype(stored))
             _write_memory(f.create_group("memory"), self.memory)
 
     @classmethod
@@ -202,11 +203,12 @@ class MapState:
                 dim = int(g.attrs["embedding_dim"])
                 state = cls.new(cfg, dim, device)
                 _read_octree(f["octree"], state.octree, path)
-                state.counts.append(f["octree/fine_counts"][()].astype(np.int64))
-                load_decoder_arrays(state.decoder, _read_decoder(f["decoder"]))
-                state.memory = _read_memory(f["memory"], device)
+                state.counts.append(read_array(f["octree/fine_counts"], path).astype(np.int64))
+                load_decoder_arrays(state.decoder, _read_decoder(f["decoder"], path))
+                state.memory = _read_memory(f["memory"], device, path)
                 state.rng.bit_generator.state = json.loads(g.attrs["numpy_rng"])
-                state.torch_gen.set_state(torch.from_numpy(g["rng_torch"][()].astype(np.uint8)))
+                state.torch_gen.set_state(torch.from_numpy(
+                    read_array(g["rng_torch"], path).astype(np.uint8)))
                 state.decoder_frozen = bool(g.attrs["decoder_frozen"])
                 for k in ("frames_done", "next_frame", "decoder_steps", "map_iterations"):
                     setattr(state, k, int(g.attrs[k]))
@@ -246,21 +248,22 @@ def _open_map(path: Path) -> tuple[h5py.File, MapHeader]:
 
 
 def _write_memory(g: h5py.Group, mem: AdaptiveMemory) -> None:
-    g.create_dataset("features", data=mem.features.cpu().numpy())
-    g.create_dataset("encodings", data=mem.encodings.cpu().numpy())
-    g.create_dataset("fvectors", data=mem.fvectors.cpu().numpy())
-    g.create_dataset("f_index", data=mem.f_index.cpu().numpy())
+    create_array(g, "features", data=mem.features.cpu().numpy())
+    create_array(g, "encodings", data=mem.encodings.cpu().numpy())
+    create_array(g, "fvectors", data=mem.fvectors.cpu().numpy())
+    create_array(g, "f_index", data=mem.f_index.cpu().numpy())
 
 
-def _read_memory(g: h5py.Group, device: torch.device | str) -> AdaptiveMemory:
+def _read_memory(g: h5py.Group, device: torch.device | str, path: Path) -> AdaptiveMemory:
     def t(name: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(g[name][()])).to(device=device, dtype=dtype)
+        data = np.ascontiguousarray(read_array(g[name], path))
+        return torch.from_numpy(data).to(device=device, dtype=dtype)
 
     return AdaptiveMemory(t("features"), t("encodings"), t("fvectors"), t("f_index", torch.int64))
 
 
-def _read_decoder(g: h5py.Group) -> dict[str, np.ndarray]:
-    return {k: g[k][()] for k in g}
+def _read_decoder(g: h5py.Group, path: Path) -> dict[str, np.ndarray]:
+    return {k: read_array(g[k], path) for k in g}
 
 
 def _read_octree(g: h5py.Group, tree: SparseOctree, path: Path) -> None:
@@ -269,9 +272,9 @@ def _read_octree(g: h5py.Group, tree: SparseOctree, path: Path) -> None:
         if int(lg.attrs["level"]) != lv.level:
             raise InputFormatError("octree levels do not match the config", path=path,
                                    field=f"octree/level_{i}")
-        lv.voxels = KeyIndex.from_keys(lg["voxel_keys"][()])
-        lv.corners = KeyIndex.from_keys(lg["corner_keys"][()])
-        feats = lg["corner_features"][()].astype(np.float32)
+        lv.voxels = KeyIndex.from_keys(read_array(lg["voxel_keys"], path))
+        lv.corners = KeyIndex.from_keys(read_array(lg["corner_keys"], path))
+        feats = read_array(lg["corner_features"], path).astype(np.float32)
         if feats.shape != (len(lv.corners), lv.features.width):
             raise InputFormatError("corner features do not match the corner keys", path=path,
                                    field=f"octree/level_{i}/corner_features")
@@ -283,7 +286,7 @@ def _read_octree(g: h5py.Group, tree: SparseOctree, path: Path) -> None:
             raise InputFormatError("a voxel lacks a corner", path=path, field=f"octree/level_{i}")
         lv.voxel_corners.append(crow.reshape(-1, 8))
     if tree.f_size:
-        fv = g["fvectors"][()].astype(np.float32)
+        fv = read_array(g["fvectors"], path).astype(np.float32)
         if fv.shape != (len(tree.levels[tree.coarse].voxels), tree.f_size):
             raise InputFormatError("F vectors do not match the coarse voxels", path=path,
                                    field="octree/fvectors")
@@ -314,8 +317,8 @@ def load_decoder_from_map(path: str | Path, cfg: MappingConfig, embedding_dim: i
                              simple_feature_size=cfg.decoder.simple_feature_size)
         dec = make_decoder(dcfg, want["feature_size"], embedding_dim,
                            torch.Generator().manual_seed(0))
-        load_decoder_arrays(dec, _read_decoder(dg))
-        memory = _read_memory(f["memory"], device)
+        load_decoder_arrays(dec, _read_decoder(dg, path))
+        memory = _read_memory(f["memory"], device, path)
     dec = dec.to(device)
     set_trainable(dec, False)
     return dec, memory

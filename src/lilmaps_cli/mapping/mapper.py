@@ -57,7 +57,7 @@ from ..config import MappingConfig, to_dict
 from ..datasets.schedule import frame_schedule
 from ..datasets.store import Dataset
 from ..device import resolve_device, resolve_precision
-from ..errors import InputFormatError, LilmapsError, NumericalError
+from ..errors import InputFormatError, LilmapsError, NumericalError, StorageError
 from ..mapheader import LILMAPS_KIND, MapHeader
 from ..memory import MemoryCap
 from ..progress import ProgressCallback, report
@@ -199,6 +199,17 @@ def _decoder_stage(stack: contextlib.ExitStack, state: MapState, ds: Dataset,
     return stack.enter_context(track.TrackReplay(replay, state, precision, ds.source))
 
 
+def _save_or_stop(state: MapState, path: Path, header: MapHeader, part: Path) -> None:
+    """Save ``state`` to ``path``; a write the storage refuses stops the run, and the error
+    says what is kept: the last good checkpoint ``part`` (the save is atomic)."""
+    try:
+        state.save(path, header)
+    except StorageError as e:
+        kept = (f"; the run stops, the last good checkpoint {part} is kept (--resume "
+                "continues from it)" if part.exists() else "; the run stops, nothing was written")
+        raise StorageError(e.message + kept, path=e.path) from None
+
+
 def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: torch.device,
          on_progress: ProgressCallback | None, resume: bool, allow_empty: bool,
          record_track: str | Path | None = None, replay_track: str | Path | None = None
@@ -268,7 +279,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
             last = pos + 1 == total
             if cfg.checkpoint_every and state.frames_done % cfg.checkpoint_every == 0 and not last:
                 t_ck = time.perf_counter()
-                state.save(part, _header(ds, state))
+                _save_or_stop(state, part, _header(ds, state), part)
                 state.elapsed_seconds += time.perf_counter() - t_ck
             frame_points.append(st.points)
             report(on_progress, pos + 1, total, loss=st.loss, known=len(state.memory),
@@ -280,7 +291,7 @@ def _run(dataset_path: str | Path, out_path: Path, cfg: MappingConfig, device: t
                 f"{cfg.inputs.max_depth:g} m, or no label for any): nothing to map",
                 path=ds.path, field="frames/depth")
         if frame_seconds or resumed_from == 0 or src != out_path:
-            state.save(out_path, _header(ds, state))  # the complete map, atomically
+            _save_or_stop(state, out_path, _header(ds, state), part)  # atomically
         part.unlink(missing_ok=True)
     return MappingSummary(
         frames=state.frames_done, seconds=state.elapsed_seconds,

@@ -54,7 +54,8 @@ import torch
 
 from ..config import MappingConfig, to_dict
 from ..errors import InputFormatError, LilmapsError
-from ..fileio import atomic_path
+from ..fileio import H5Output, atomic_path, create_array
+from ..validate.core import read_array
 from .adaptive import AdaptiveMemory
 from .mapfile import MapState
 from .resume import RUN_FIELDS
@@ -134,10 +135,8 @@ class TrackRecorder:
         self._state = state  # its memory is written at the end
 
     def __enter__(self) -> TrackRecorder:
-        import h5py
-
         tmp = self._stack.enter_context(atomic_path(self.path))
-        self._h5 = self._stack.enter_context(h5py.File(tmp, "w"))
+        self._h5 = self._stack.enter_context(H5Output(tmp, self.path))
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -172,8 +171,8 @@ class TrackRecorder:
             a = t.detach().float().cpu().numpy()
             key = f"decoder/{name}"
             if key not in self._h5:
-                self._h5.create_dataset(key, shape=(0, *a.shape), maxshape=(None, *a.shape),
-                                        dtype=np.float32, chunks=(1, *a.shape))
+                create_array(self._h5, key, shape=(0, *a.shape), maxshape=(None, *a.shape),
+                             dtype=np.float32, chunks=(1, *a.shape))
             ds = self._h5[key]
             ds.resize(self._steps + 1, axis=0)
             ds[self._steps] = a
@@ -197,10 +196,10 @@ class TrackRecorder:
             "torch_gen": np.asarray(rows["torch_gen"], np.uint8).reshape(-1, gen_size),
         }
         for k, v in arrays.items():
-            f.create_dataset(f"calls/{k}", data=v)
+            create_array(f, f"calls/{k}", data=v)
         for k in ("features", "encodings", "fvectors", "f_index"):
-            f.create_dataset(f"memory/{k}",
-                             data=getattr(self._state.memory, k).detach().cpu().numpy())
+            create_array(f, f"memory/{k}",
+                         data=getattr(self._state.memory, k).detach().cpu().numpy())
 
 
 class TrackReplay:
@@ -255,7 +254,8 @@ class TrackReplay:
         if step >= 0:
             with torch.no_grad():
                 for name, t in state.decoder.state_dict().items():
-                    t.copy_(torch.from_numpy(np.asarray(self._f[f"decoder/{name}"][step])))
+                    stored = read_array(self._f[f"decoder/{name}"], self.path, step)
+                    t.copy_(torch.from_numpy(stored))
         k, j = int(calls["known"][row]), int(calls["fcount"][row])
         m = self._memory
         state.memory = AdaptiveMemory(m["features"][:k], m["encodings"][:k], m["fvectors"][:j],

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -14,6 +14,7 @@ class LabelledMesh:
     face_labels: np.ndarray  # (F,) int32 index into label_names, -1 = unlabelled
     label_names: list[str]
     face_colors: np.ndarray | None = None  # (F, 3) uint8 albedo for shaded RGB
+    cautions: list[str] = field(default_factory=list)  # what reading it dropped, one line each
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, np.float64)

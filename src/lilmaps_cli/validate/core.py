@@ -250,12 +250,11 @@ class Checked:
                 text = node.asstr()
                 data = np.asarray(text[()] if index is None else text[index], dtype=object)
             else:
-                data = np.asarray(node[()] if index is None else node[index])
+                data = read_array(node, self.path, index, frame=frame)
         except UnicodeDecodeError:
             self.fail("text is not UTF-8", field=key)
         except (OSError, RuntimeError, ValueError, TypeError) as e:
-            self.fail(f"cannot read the data, the file is corrupt or truncated "
-                      f"({type(e).__name__}: {_first_line(e)})", field=key, frame=frame)
+            raise read_error(e, self.path, key, frame, node=node) from None
         if isinstance(index, int):
             self._apply(arr, data, frame=frame, whole=False)
         else:
@@ -297,6 +296,68 @@ class Checked:
                 continue
             for s in range(0, n, step):
                 self.read(key, slice(s, s + step))
+
+
+def read_array(node: Any, path: str | Path, index: Any = None, *, frame: int | None = None
+               ) -> np.ndarray:
+    """``node[()]`` (or ``node[index]``) of an HDF5 array; a chunk whose checksum fails, a
+    corrupt or truncated file is an :class:`InputFormatError` naming the file and the array
+    (exit 3), a failing device (EIO) a :class:`~lilmaps_cli.errors.StorageError` (exit 6)."""
+    try:
+        return np.asarray(node[()] if index is None else node[index])
+    except (OSError, RuntimeError, ValueError, TypeError) as e:
+        raise read_error(e, path, node.name.lstrip("/"), frame, node=node) from None
+
+
+def checksum_integrity(f: Any, path: str | Path, chunk_bytes: int = 64 << 20) -> str:
+    """Read every array that carries a checksum once, in slices (a mismatch raises, see
+    :func:`read_array`), and say what that covers: ``"verified: fletcher32"`` when every
+    array that can carry one does, ``"unverified"`` for a file written without checksums
+    (before they were added), ``"partly verified: ..."`` in between."""
+    import h5py
+
+    from ..fileio import checksummable
+
+    nodes: list[Any] = []
+    f.visititems(lambda _, node: nodes.append(node) if isinstance(node, h5py.Dataset)
+                 else None)
+    can = [n for n in nodes if checksummable(n.shape, n.dtype)]
+    summed = [n for n in can if n.fletcher32]
+    for node in summed:
+        row = max(1, int(np.prod(node.shape[1:], dtype=np.int64)) * node.dtype.itemsize)
+        step = max(1, chunk_bytes // row)
+        for s in range(0, int(node.shape[0]), step):
+            read_array(node, path, slice(s, s + step))
+    if not summed:
+        return "unverified"
+    if len(summed) == len(can):
+        return "verified: fletcher32"
+    return f"partly verified: fletcher32 on {len(summed)} of {len(can)} arrays"
+
+
+def is_checksum_error(e: BaseException, node: Any = None) -> bool:
+    """The read failed on a chunk whose checksum does not match (HDF5 names the filter only
+    in its error stack: on an array with the checksum, a filter failure is that)."""
+    text = str(e).lower()
+    if "fletcher32" in text or "data error detected" in text:
+        return True
+    return "filter returned failure" in text and bool(getattr(node, "fletcher32", False))
+
+
+def read_error(e: BaseException, path: str | Path, key: str, frame: int | None = None, *,
+               node: Any = None) -> Exception:
+    """The one-line error for a failed read of array ``key`` (see :func:`read_array`)."""
+    from ..fileio import storage_errno, storage_error
+
+    if is_checksum_error(e, node):
+        return InputFormatError("checksum mismatch: the array's data is corrupt (flipped "
+                                "bytes on the disk or in transfer); restore the file or make "
+                                "it again", path=path, field=key, frame=frame)
+    if storage_errno(e) is not None:
+        return storage_error(e, path, writing=False)
+    return InputFormatError(f"cannot read the data, the file is corrupt or truncated "
+                            f"({type(e).__name__}: {_first_line(e)})", path=path, field=key,
+                            frame=frame)
 
 
 def _first_line(e: BaseException) -> str:
