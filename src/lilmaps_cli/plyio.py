@@ -164,8 +164,11 @@ def read_ply(path: str | Path) -> PlyMesh:
         faces, owner = _triangulate(frec[key], path)
         fprops = {k: v[owner] for k, v in scalars.items()}
         if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+            tri = int(np.argmax(((faces < 0) | (faces >= len(vertices))).any(axis=1)))
             raise InputFormatError(
-                f"face vertex index out of range (0..{len(vertices) - 1})", path=path,
+                f"face {int(owner[tri])} has a vertex index out of range "
+                f"({', '.join(str(int(x)) for x in faces[tri])}; the mesh has "
+                f"{len(vertices)} vertices, 0..{len(vertices) - 1})", path=path,
                 field="face.vertex_indices")
     return PlyMesh(path, _format(data), vertices, faces, vprops, fprops, elements,
                    list(data.comments))

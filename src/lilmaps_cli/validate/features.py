@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import rules as r
-from .core import Array, Attr, Checked, Spec
+from .core import Array, Attr, Checked, Spec, read_array
 
 VERSION = 1
 STORED_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
@@ -55,9 +55,9 @@ def validate_features(f: Any, path: str | Path, *, frames: int | None = None,
     if check_values:
         valid = f["valid"] if chk.has("valid") else None
         for i in range(t):
-            bad = ~np.isfinite(np.asarray(feats[i]))
+            bad = ~np.isfinite(read_array(feats, path, i, frame=i))
             if valid is not None:
-                bad &= np.asarray(valid[i], dtype=bool)[..., None]
+                bad &= read_array(valid, path, i, frame=i).astype(bool)[..., None]
             if bad.any():
                 chk.fail(f"non-finite feature (NaN or inf) in a cell not masked invalid: "
                          f"{chk.locate(bad)}", field="features", frame=i)
