@@ -69,7 +69,7 @@ def tests(session: nox.Session) -> None:
 def benchmarks(session: nox.Session) -> None:
     _install(session)
     for script in ("bench_prepare.py", "bench_mapping.py", "bench_unique.py",
-                   "bench_encoder.py"):
+                   "bench_encoder.py", "bench_integrity.py"):
         session.run("python", f"benchmarks/{script}", *session.posargs)
 
 
