@@ -25,6 +25,7 @@ from ..fileio import read_text
 from ..labels import MPCAT40, MPCAT40_UNLABELLED, natural_name
 from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
+from ..validate.mesh import check_mesh_geometry
 
 N_MPCAT40 = len(MPCAT40)  # 42: indices 0..41
 
@@ -115,6 +116,7 @@ def load_house_segmentation(ply_path: str | Path, mapping_path: str | Path) -> M
             f"faces have no 'category_id' property (face properties: "
             f"{', '.join(ply.face_properties) or 'none'})", path=ply_path,
             field="face.category_id")
+    check_mesh_geometry(ply.vertices, ply.faces, ply_path)  # no-area faces kept: harmless
     cat = ply.face_properties["category_id"].astype(np.int64)
     unlabelled = cat <= 0
     known = np.zeros_like(unlabelled)

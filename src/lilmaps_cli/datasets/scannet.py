@@ -34,6 +34,7 @@ from ..errors import InputFormatError
 from ..geometry import is_rigid
 from ..plyio import read_ply
 from ..scenes.mesh import LabelledMesh
+from ..validate.mesh import check_mesh_geometry
 from . import nyu40
 from .imageio import (
     check_same_indices,
@@ -87,6 +88,7 @@ def load_scannet_mesh(path: Path) -> LabelledMesh:
         raise InputFormatError(f"unknown label ids (nyu40 ids are 0..40): "
                                f"{', '.join(map(str, vals[:10]))} ({int(bad.sum())} vertices)",
                                path=path, field="vertex.label")
+    check_mesh_geometry(ply.vertices, ply.faces, path)  # its few no-area faces are harmless
     flab = vertex_to_face_labels(vlab, ply.faces)
     names, lut = nyu40.label_set(flab)
     if not names:
