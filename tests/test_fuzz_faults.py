@@ -355,3 +355,41 @@ def test_degenerate_faces_are_dropped_with_a_caution(tmp_path: Path) -> None:
     assert "caution:" in r.output and "1 degenerate face" in r.output
     assert "first face 6" in " ".join(r.output.split())
     assert out.exists()
+
+
+# -- the translation itself -------------------------------------------------------------------
+@pytest.mark.parametrize(("exc", "code"), [
+    (OSError(errno.ENOSPC, "No space left on device", "/x/a.h5"), errno.ENOSPC),
+    (OSError(errno.EDQUOT, "Disk quota exceeded"), errno.EDQUOT),
+    (OSError(errno.EIO, "Input/output error"), errno.EIO),
+    (RuntimeError("Can't decrement id ref count (file write failed: time = ..., filename = "
+                  "'/x/.a.h5.tmp', file descriptor = 3, errno = 28, error message = 'No "
+                  "space left on device', buf = 0x5)"), errno.ENOSPC),
+    (OSError("Can't close file (file write failed: ... error message = 'No space left on "
+             "device')"), errno.ENOSPC),
+    (OSError(errno.ENOENT, "No such file or directory"), None),
+    (OSError("Unable to open file (file signature not found)"), None),
+    (ValueError("errno = 28"), None),
+])
+def test_storage_errors_are_told_apart_from_other_errors(exc: BaseException, code: int | None
+                                                         ) -> None:
+    from lilmaps_cli.fileio import storage_errno
+
+    assert storage_errno(exc) == code
+
+
+def test_a_storage_oserror_no_writer_translated_is_one_line_exit_6() -> None:
+    import typer
+
+    from lilmaps_cli.commands.common import guarded
+
+    small = typer.Typer()
+
+    @small.command()
+    @guarded
+    def write() -> None:
+        raise OSError(errno.EIO, "Input/output error", "/data/out/x.h5")
+
+    r = runner.invoke(small, [])
+    line = _one_error(r.output, 6, r.exit_code, "/data/out/x.h5", "I/O error (EIO)")
+    assert "Traceback" not in r.output, line

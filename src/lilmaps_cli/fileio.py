@@ -78,6 +78,8 @@ def open_h5(path: str | os.PathLike[str], what: str) -> h5py.File:
     try:
         return h5py.File(p, "r")
     except OSError as e:
+        if storage_errno(e) is not None:  # the device failed, not the file's format
+            raise storage_error(e, p, writing=False) from None
         raise InputFormatError(f"not an HDF5 file ({e})", path=p) from e
 
 
