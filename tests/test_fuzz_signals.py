@@ -167,3 +167,64 @@ def test_a_swallowed_stop_prints_no_traceback_and_other_errors_still_do(
     finally:
         signals.clear()
         sys.unraisablehook = before
+
+
+def _signal_after(argv: list[str], prefix: str, sig: int) -> tuple[int, str]:
+    """Run ``lilmaps ARGV`` and send ``sig`` once a progress line starts with ``prefix``."""
+    env = {**os.environ, "LILMAPS_PROGRESS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "lilmaps_cli", *argv], stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True, env=env,
+                            preexec_fn=_default_sigint)
+    assert proc.stderr is not None
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if line.startswith(prefix):
+            proc.send_signal(sig)
+            break
+    rest = proc.stderr.read()
+    proc.wait(timeout=120)
+    return proc.returncode, "".join(lines) + rest
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_signal_mid_encode_keeps_the_partial_file_to_continue(tmp_path: Path, sig: int,
+                                                              code: int) -> None:
+    from fuzz_fixtures import N_FRAMES
+    from lilmaps_cli.datasets.store import open_dataset, write_dataset
+
+    small = make_dataset(tmp_path / "small.h5")
+    with open_dataset(small) as ds:  # the tiny frames many times over: a run of seconds
+        header, frames = ds.header(), list(ds.frames())
+    frames = [type(fr)(i, fr.pose, fr.depth, fr.semantic, fr.rgb)
+              for i, fr in enumerate(frames * (600 // N_FRAMES))]
+    write_dataset(tmp_path / "ds.h5", header, frames)
+    small.unlink()
+    (tmp_path / "f.h5").write_bytes(b"an earlier output")
+    before = snapshot(tmp_path)
+    argv = ["encode", str(tmp_path / "ds.h5"), "-o", str(tmp_path / "f.h5"), "--encoder",
+            "simulated:noise=0.05", "--batch-size", "1"]
+    rc, err = _signal_after(argv, "encoding: 60/600", sig)
+    assert rc == code and "Traceback" not in err, err
+    after = snapshot(tmp_path)
+    assert {k: v for k, v in after.items() if k in before} == before
+    assert set(after) - set(before) <= {"f.h5.partial"}, sorted(after)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    res = subprocess.run([sys.executable, "-m", "lilmaps_cli", *argv], capture_output=True,
+                         text=True, timeout=300)  # the rerun continues from the partial file
+    assert res.returncode == 0, res.stderr
+    assert not (tmp_path / "f.h5.partial").exists()
+
+
+@pytest.mark.slow
+def test_sigterm_mid_ablation_loses_nothing(tmp_path: Path) -> None:
+    from test_ablation import tiny_scene
+
+    scene = tiny_scene(tmp_path / "tiny.h5")
+    out = tmp_path / "abl"
+    rc, err = _signal_after(["eval", "--ablation", str(scene), "-o", str(out), "--quick",
+                             "--max-frames", "2", "--map-iters", "1", "--decoder-iters", "1",
+                             "--device", "cpu", "--taus", "0.02"], "ablation: 3/", signal.SIGTERM)
+    assert rc == 143 and "Traceback" not in err, err
+    assert not [p for p in out.rglob(".*") if p.is_file()], sorted(map(str, out.rglob("*")))
