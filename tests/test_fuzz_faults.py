@@ -276,6 +276,19 @@ def test_flipped_bytes_are_found_on_read(base: Path, tmp_path: Path, name: str, 
     assert snapshot(d) == before
 
 
+def test_a_changed_header_attribute_fails_its_digest(base: Path, tmp_path: Path) -> None:
+    d = tmp_path / "case"
+    d.mkdir()
+    for f in ("ds.h5", "map.h5"):
+        shutil.copyfile(base / f, d / f)
+    with h5py.File(d / "map.h5", "r+") as f:  # still valid JSON, one digit off
+        f.attrs["config"] = f.attrs["config"].replace('"tau": 0.', '"tau": 1.', 1)
+    before = snapshot(d)
+    r = runner.invoke(app, ["eval", str(d / "map.h5"), "--dataset", str(d / "ds.h5")])
+    _one_error(r.output, 3, r.exit_code, str(d / "map.h5"), "attrs[header_sha256]", "config")
+    assert snapshot(d) == before
+
+
 def _without_checksums(src: Path, dst: Path) -> Path:
     """``src`` rewritten as files were before checksums: the same arrays, no filter."""
     with h5py.File(src, "r") as a, h5py.File(dst, "w") as b:

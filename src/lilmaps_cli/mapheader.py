@@ -37,15 +37,29 @@ class MapHeader:
     stats: dict[str, Any] = field(default_factory=dict)  # frames, seconds, ...
 
 
+#: the text attributes :data:`HEADER_DIGEST` covers (arrays carry their own checksums)
+DIGESTED = ("kind", "dataset_source", "dataset_path", "text_encoder", "prompt", "config",
+            "stats")
+HEADER_DIGEST = "header_sha256"
+
+
+def header_digest(values: dict[str, str]) -> str:
+    """SHA-256 of the header's text attributes (``DIGESTED``), as stored."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps([values.get(k, "") for k in DIGESTED]).encode()
+                          ).hexdigest()
+
+
 def write_map_header(f: h5py.File, header: MapHeader) -> None:
+    values = {"kind": header.kind, "dataset_source": header.dataset_source,
+              "dataset_path": header.dataset_path, "text_encoder": header.text_encoder,
+              "prompt": header.prompt, "config": json.dumps(header.config, sort_keys=True),
+              "stats": json.dumps(header.stats, sort_keys=True)}
     f.attrs["format"] = MAP_FORMAT
-    f.attrs["kind"] = header.kind
-    f.attrs["dataset_source"] = header.dataset_source
-    f.attrs["dataset_path"] = header.dataset_path
-    f.attrs["text_encoder"] = header.text_encoder
-    f.attrs["prompt"] = header.prompt
-    f.attrs["config"] = json.dumps(header.config, sort_keys=True)
-    f.attrs["stats"] = json.dumps(header.stats, sort_keys=True)
+    for k, v in values.items():
+        f.attrs[k] = v
+    f.attrs[HEADER_DIGEST] = header_digest(values)
     if "labels" in f:
         del f["labels"]
     create_array(f, "labels/names",

@@ -192,6 +192,26 @@ def validate_map(f: Any, path: str | Path, *, values: bool = True, kind: str | N
         chk.fail("the map has no labels", field="labels/names")
     assert rules is not None
     rules(chk)
+    _check_header_digest(chk)
     if values:
         chk.check_values()
     return chk
+
+
+def _check_header_digest(chk: Checked) -> None:
+    """The header's text attributes against the digest written with them (a file written
+    before the digest has none: not checked)."""
+    from ..mapheader import DIGESTED, HEADER_DIGEST, header_digest
+
+    stored = chk.f.attrs.get(HEADER_DIGEST)
+    if stored is None:
+        return
+    stored = stored.decode("utf-8", "replace") if isinstance(stored, bytes) else str(stored)
+    values = {}
+    for k in DIGESTED:
+        v = chk.f.attrs.get(k, "")
+        values[k] = v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
+    if header_digest(values) != stored:
+        chk.fail("the header's attributes do not match their digest: one of "
+                 f"{', '.join(DIGESTED)} was changed or corrupted",
+                 field=f"attrs[{HEADER_DIGEST}]")
