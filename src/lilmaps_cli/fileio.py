@@ -194,7 +194,7 @@ class _H5Sink:
                     raise
                 self.error = self.error or e
         view[:len(data)] = data
-        view[len(data):n] = bytes(n - len(data))
+        view[len(data):] = bytes(len(view) - len(data))  # past the end reads as zeros
         for off, kept in self._kept:  # in write order: later writes win
             lo, hi = max(off, self.pos), min(off + len(kept), self.pos + n)
             if lo < hi:
