@@ -318,11 +318,6 @@ class H5Output:
             raise storage_error(exc, self.final) from None
 
 
-#: HDF5's checksum filter on every array that can carry one (not scalars, not
-#: variable-length strings); a flipped byte then fails the read of its chunk
-CHECKSUM = "fletcher32"
-
-
 def checksummable(shape: tuple[int, ...] | None, dtype: Any) -> bool:
     """HDF5 can put a checksum on the array: not a scalar, not variable-length (strings)."""
     import h5py
@@ -338,7 +333,8 @@ def checksummable(shape: tuple[int, ...] | None, dtype: Any) -> bool:
 def create_array(group: h5py.Group, name: str, data: Any = None, **kwargs: Any
                  ) -> h5py.Dataset:
     """``group.create_dataset`` with a fletcher32 checksum on each chunk where HDF5 allows
-    one (chunked: the given ``chunks`` or h5py's guess)."""
+    one (chunked: the given ``chunks`` or h5py's guess), so that a flipped byte fails the
+    read of its chunk."""
     import numpy as np
 
     dtype = kwargs.get("dtype", None if data is None else getattr(data, "dtype", None))
