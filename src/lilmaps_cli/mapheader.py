@@ -16,7 +16,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .fileio import open_h5
+from .fileio import create_array, open_h5
 
 MAP_FORMAT = "lilmaps-map"
 LILMAPS_KIND = "lilmaps"  # the kind of a LiLMaps map; baselines use their registry names
@@ -38,22 +38,35 @@ class MapHeader:
     dataset_digest: str = ""  # Dataset.content_digest() of the dataset ("": not recorded)
 
 
+#: the text attributes :data:`HEADER_DIGEST` covers (arrays carry their own checksums)
+DIGESTED = ("kind", "dataset_source", "dataset_path", "dataset_digest", "text_encoder",
+            "prompt", "config", "stats")
+HEADER_DIGEST = "header_sha256"
+
+
+def header_digest(values: dict[str, str]) -> str:
+    """SHA-256 of the header's text attributes (``DIGESTED``), as stored."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps([values.get(k, "") for k in DIGESTED]).encode()
+                          ).hexdigest()
+
+
 def write_map_header(f: h5py.File, header: MapHeader) -> None:
+    values = {"kind": header.kind, "dataset_source": header.dataset_source,
+              "dataset_path": header.dataset_path, "text_encoder": header.text_encoder,
+              **({"dataset_digest": header.dataset_digest} if header.dataset_digest else {}),
+              "prompt": header.prompt, "config": json.dumps(header.config, sort_keys=True),
+              "stats": json.dumps(header.stats, sort_keys=True)}
     f.attrs["format"] = MAP_FORMAT
-    f.attrs["kind"] = header.kind
-    f.attrs["dataset_source"] = header.dataset_source
-    f.attrs["dataset_path"] = header.dataset_path
-    if header.dataset_digest:
-        f.attrs["dataset_digest"] = header.dataset_digest
-    f.attrs["text_encoder"] = header.text_encoder
-    f.attrs["prompt"] = header.prompt
-    f.attrs["config"] = json.dumps(header.config, sort_keys=True)
-    f.attrs["stats"] = json.dumps(header.stats, sort_keys=True)
+    for k, v in values.items():
+        f.attrs[k] = v
+    f.attrs[HEADER_DIGEST] = header_digest(values)
     if "labels" in f:
         del f["labels"]
-    f.create_dataset("labels/names",
-                     data=np.array(header.label_names, dtype=h5py.string_dtype()))
-    f.create_dataset("labels/embeddings", data=np.asarray(header.label_embeddings, np.float32))
+    create_array(f, "labels/names",
+                 data=np.array(header.label_names, dtype=h5py.string_dtype()))
+    create_array(f, "labels/embeddings", data=np.asarray(header.label_embeddings, np.float32))
 
 
 def read_map_header(f: h5py.File, path: str | Path = "", *, validate: bool = True

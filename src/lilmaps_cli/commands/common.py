@@ -42,6 +42,7 @@ from rich.text import Text
 
 from .. import signals
 from ..errors import LilmapsError
+from ..fileio import storage_errno, storage_error
 from ..signals import Terminated
 
 try:  # typer >= 0.24 carries its own copy of click
@@ -81,7 +82,8 @@ def locked_output(out: Any) -> Iterator[Any]:
 
 def guarded(fn: F) -> F:
     """Turn a :class:`LilmapsError` into one red line and the error's exit code; a traceback
-    only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130, SIGTERM 143."""
+    only with ``--debug`` (or ``LILMAPS_DEBUG=1``). Ctrl-C exits 130, SIGTERM 143; an
+    OSError of the storage (disk full, quota, EIO) that no writer translated exits 6."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -99,6 +101,14 @@ def guarded(fn: F) -> F:
                 console.print_exception()
             print_error(str(e))
             raise typer.Exit(e.exit_code) from None
+        except (OSError, RuntimeError) as e:
+            if storage_errno(e) is None:
+                raise
+            if debug_enabled():  # a storage fault no writer translated: one line still
+                console.print_exception()
+            err = storage_error(e, getattr(e, "filename", None), writing=None)
+            print_error(str(err))
+            raise typer.Exit(err.exit_code) from None
         except Terminated:
             console.print("[yellow]terminated[/]")
             raise typer.Exit(143) from None

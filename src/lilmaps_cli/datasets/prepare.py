@@ -59,6 +59,7 @@ class PrepareSummary:
     label_set: str = ""  # the label set the categories were mapped onto ("" = none)
     has_gt: bool = True
     notes: dict[str, str] = field(default_factory=dict)  # the source's summary rows
+    cautions: list[str] = field(default_factory=list)  # e.g. degenerate mesh faces dropped
 
 
 def make_encoder(spec: str, prompt: str):
@@ -171,7 +172,8 @@ def prepare_dataset(source_spec: str, out_path: str | Path, opts: PrepareOptions
         n_gt_points=int(len(src.gt_points) if seen is None else seen.sum()), labels=names,
         seconds=seconds, text_encoder=encoder.spec, embedding_dim=int(encoder.dim),
         fps=count / max(time.perf_counter() - t_frames, 1e-9),
-        label_set=header.label_set, has_gt=src.has_gt, notes=dict(src.notes))
+        label_set=header.label_set, has_gt=src.has_gt, notes=dict(src.notes),
+        cautions=list(src.cautions))
 
 
 def _check_frame(frame, src: SceneSource, k: int) -> None:

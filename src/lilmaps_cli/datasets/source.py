@@ -37,6 +37,8 @@ class SceneSource:
     has_gt: bool = True  # False: an unlabelled recording (gt_points, gt_labels empty)
     #: rows of the prepare summary ("skipped": "3 without colour within 20 ms", ...)
     notes: dict[str, str] = field(default_factory=dict)
+    cautions: list[str] = field(default_factory=list)  # one line each, shown by `prepare`
+
 
 
 def no_gt() -> tuple[np.ndarray, np.ndarray]:
