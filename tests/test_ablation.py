@@ -157,7 +157,7 @@ def test_cell_ids_are_stable_and_follow_the_spec(scene: Path) -> None:
                for cid in a.cells)
     assert "lilmaps-sem-none-full-adaptive-tau0.02-" in " ".join(a.cells)
     # another seed or another dataset state gives other ids
-    c = build_grid([scene], GridOptions(seed=1))
+    c = build_grid([scene], GridOptions(seeds=(1,)))
     assert not set(a.cells) & set(c.cells)
     st = scene.stat()
     os.utime(scene, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
@@ -376,13 +376,21 @@ def test_quality_table_renderings_exact() -> None:
         "| LiLMaps\\*\\_GT | 97.0 | 92.0 | 87.0 | 93.0 | 99.0 |\n"
         "| LiLMaps\\_GT | 95.5 | 90.5 | 85.5 | 90.1 | 99.0 |\n"
         "| Fusion3D\\_GT | 96.0 | 91.0 | 86.0 | 91.0 | 99.0 |\n"
-        "| LiLMaps\\_SEM | - | - | - | - | - |\n")
+        "| LiLMaps\\_SEM | - | - | - | - | - |\n\n"
+        "region: support · seeds: 0 (n = 1) · 95 % CI: stratified bootstrap over seeds "
+        "within scenes, 2000 resamples\n")
+    # one seed: std 0 and the interval is the value itself
+    spread_cols = lambda m: f"apt {m},apt {m}_std,apt {m}_ci_low,apt {m}_ci_high"  # noqa: E731
     assert to_csv(t) == (
-        "Method,apt A,apt mR,apt mP,apt mIoU,apt Cov\n"
-        "LiLMaps*_GT,97.00,92.00,87.00,93.00,99.00\n"
-        "LiLMaps_GT,95.50,90.50,85.50,90.12,99.00\n"
-        "Fusion3D_GT,96.00,91.00,86.00,91.00,99.00\n"
-        "LiLMaps_SEM,,,,,\n")
+        ",".join(["Method", *(spread_cols(m) for m in ("A", "mR", "mP", "mIoU", "Cov"))])
+        + "\n"
+        "LiLMaps*_GT,97.00,0.00,97.00,97.00,92.00,0.00,92.00,92.00,87.00,0.00,87.00,87.00,"
+        "93.00,0.00,93.00,93.00,99.00,0.00,99.00,99.00\n"
+        "LiLMaps_GT,95.50,0.00,95.50,95.50,90.50,0.00,90.50,90.50,85.50,0.00,85.50,85.50,"
+        "90.12,0.00,90.12,90.12,99.00,0.00,99.00,99.00\n"
+        "Fusion3D_GT,96.00,0.00,96.00,96.00,91.00,0.00,91.00,91.00,86.00,0.00,86.00,86.00,"
+        "91.00,0.00,91.00,91.00,99.00,0.00,99.00,99.00\n"
+        "LiLMaps_SEM" + "," * 20 + "\n")
     assert to_latex(t) == (
         "% Map quality (A / mR / mP / mIoU / coverage in %)\n"
         "\\begin{table}[t]\n\\centering\n"
@@ -403,8 +411,10 @@ def test_quality_table_renderings_exact() -> None:
 def test_tau_and_cost_tables_and_results_csv() -> None:
     rows, results = hand_made()
     tau = tau_table(rows, results, {"apt": 9})
-    assert to_csv(tau) == ("Scene,tau,GT features,GT classes\n"
-                           "apt,0.020,12,9\napt,0.050,7,9\n")
+    assert to_csv(tau) == ("Scene,tau,GT features,GT features_std,GT features_ci_low,"
+                           "GT features_ci_high,GT classes\n"
+                           "apt,0.020,12,0.000,12.000,12.000,9\n"
+                           "apt,0.050,7,0.000,7.000,7.000,9\n")
     cost = cost_table(rows, results)
     assert to_markdown(cost).splitlines()[2:8] == [
         "| Scene | Variant | Frames | Seconds | Frames/s | Peak RSS (MB) | Map bytes "
@@ -417,11 +427,11 @@ def test_tau_and_cost_tables_and_results_csv() -> None:
     assert "LiLMaps_GT (tau=0.05) | 20 | 10.0" in to_markdown(cost).replace("\\", "")
     assert "3145.7$\\times$" in to_latex(cost)
     lines = results_csv(rows, results).splitlines()
-    assert lines[0] == ("scene,method,input,update,accuracy,mean_recall,mean_precision,miou,"
+    assert lines[0] == ("scene,seed,method,input,update,accuracy,mean_recall,mean_precision,miou,"
                         "coverage,seconds,map_bytes,label,accuracy_mapped,tables,decoder,"
                         "decoder_init,tau,known_features,frames,fps,peak_rss_mb,eval_seconds,"
                         "cell_id,accuracy_common,miou_common,common_coverage")
-    assert lines[2] == ("apt,LiLMaps,GT,ema,0.955000,0.905000,0.855000,0.901200,0.990000,"
+    assert lines[2] == ("apt,0,LiLMaps,GT,ema,0.955000,0.905000,0.855000,0.901200,0.990000,"
                         "10.000,2048,LiLMaps_GT,0.964646,quality;tau,,,0.02,12,20,2.000,512.4,"
                         "1.000,b,,,")  # no common support computed here
     assert len(lines) == 1 + 4  # a, b, c, e: one line per finished cell
@@ -493,7 +503,7 @@ def test_report_files(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
         contents = {"frames": ds.n_frames, "width": ds.width, "height": ds.height,
                     "gt_points": len(ds.gt_labels), "digest": ds.content_digest()}
     assert m["scene_contents"] == {"tiny": contents}
-    assert m["seed"] == 0 and m["command"] == ["lilmaps", "eval"]
+    assert m["seeds"] == [0] and m["command"] == ["lilmaps", "eval"]
     assert set(m["cells"]) == set(grid.cells)
     assert len((out / "results.csv").read_text().splitlines()) == 1 + len(grid.cells)
     assert not list(out.glob(".*.tmp"))
@@ -721,7 +731,7 @@ def test_eval_ablation_cli_runs_grid_and_resumes(eval_app, scene: Path, tmp_path
     monkeypatch.setattr(runs, "run_cell", fake)
     out = tmp_path / "abl"
     args = ["--ablation", str(scene), "-o", str(out), "--quick", "--taus", "0.02,0.1",
-            "--other-labels", "scannet20", "--seed", "3"]
+            "--other-labels", "scannet20", "--seeds", "3"]
     res = CliRunner().invoke(eval_app, args)
     assert res.exit_code == 0, res.output
     text = " ".join(res.output.split())
@@ -729,7 +739,7 @@ def test_eval_ablation_cli_runs_grid_and_resumes(eval_app, scene: Path, tmp_path
     assert "Map quality" in text and "Cost per variant" in text
     assert len(calls) == 22
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["options"]["seed"] == 3 and manifest["options"]["taus"] == [0.02, 0.1]
+    assert manifest["options"]["seeds"] == [3] and manifest["options"]["taus"] == [0.02, 0.1]
     assert manifest["options"]["sweep_counts_only"] is True
     calls.clear()
     res = CliRunner().invoke(eval_app, args)

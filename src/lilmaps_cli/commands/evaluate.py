@@ -25,7 +25,8 @@ _ABLATION_ONLY = (("outdir", "-o/--out"), ("quick", "--quick"), ("jobs", "--jobs
                   ("ray_num_cpus", "--ray-num-cpus"), ("ray_num_gpus", "--ray-num-gpus"),
                   ("taus", "--taus"), ("max_frames", "--max-frames"),
                   ("map_iters", "--map-iters"), ("decoder_iters", "--decoder-iters"),
-                  ("device", "--device"), ("seed", "--seed"), ("other_labels", "--other-labels"),
+                  ("device", "--device"), ("seeds", "--seeds"), ("seed", "--seeds"),
+                  ("other_labels", "--other-labels"),
                   ("encoder", "--encoder"), ("sweep_counts_only", "--sweep-counts-only"),
                   ("storage", "--storage"))
 
@@ -82,7 +83,10 @@ def eval_command(
                                              help="[--ablation] Decoder iterations (N_opt)."),
     device: str | None = typer.Option(None, "--device",
                                       help="[--ablation] auto | cpu | cuda[:N] [auto]."),
-    seed: int | None = typer.Option(None, "--seed", help="[--ablation] Seed [0]."),
+    seeds: str | None = typer.Option(
+        None, "--seeds", help="[--ablation] Seeds, comma-separated: every cell runs once "
+        "per seed; tables show mean ± std (n) and 95 % intervals [0]."),
+    seed: int | None = typer.Option(None, "--seed", hidden=True),  # one seed: --seeds N
     encoder: str | None = typer.Option(
         None, "--encoder", help="[--ablation] Per-pixel encoder spec of the ENC rows."),
     sweep_counts_only: bool | None = typer.Option(
@@ -140,7 +144,12 @@ def eval_command(
     integer("--max-frames", max_frames, low=1)
     integer("--map-iters", map_iters, low=1)
     integer("--decoder-iters", decoder_iters, low=1)
-    opt_seed("--seed", seed)
+    if seed is not None and seeds is not None:
+        raise LilmapsError("give the seeds once: --seeds 0,1,2")
+    run_seeds = parse_seeds(seeds) if seeds is not None else None
+    if seed is not None:
+        opt_seed("--seeds", seed)
+        run_seeds = (int(seed),)
     number("--ray-num-cpus", ray_num_cpus, low=0, low_open=True)
     number("--ray-num-gpus", ray_num_gpus, low=0)
     check_outputs({"-o": outdir}, {f"scene {p}": p for p in paths}, folders=["-o"])
@@ -151,7 +160,8 @@ def eval_command(
     if taus is not None:
         overrides["taus"] = parse_taus(taus)
     for name, value in (("max_frames", max_frames), ("map_iters", map_iters),
-                        ("decoder_iters", decoder_iters), ("device", device), ("seed", seed),
+                        ("decoder_iters", decoder_iters), ("device", device),
+                        ("seeds", run_seeds),
                         ("encoder", encoder), ("sweep_counts_only", sweep_counts_only)):
         if value is not None:
             overrides[name] = value
@@ -182,6 +192,21 @@ def parse_taus(text: str) -> tuple[float, ...]:
         raise LilmapsError(f"--taus must be comma-separated numbers, got {text!r}") from None
     if not values or any(not 0 < v < 2 for v in values):
         raise LilmapsError(f"--taus must be cosine distances in (0, 2), got {text!r}")
+    return values
+
+
+def parse_seeds(text: str, flag: str = "--seeds") -> tuple[int, ...]:
+    """``"0,1,2"`` -> ``(0, 1, 2)``: distinct non-negative integers, at least one."""
+    try:
+        values = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise LilmapsError(f"{flag} must be comma-separated integers, got {text!r}") from None
+    if not values:
+        raise LilmapsError(f"{flag} needs at least one seed, got {text!r}")
+    for v in values:
+        opt_seed(flag, v)
+    if len(set(values)) != len(values):
+        raise LilmapsError(f"{flag} lists a seed twice: {text!r}")
     return values
 
 

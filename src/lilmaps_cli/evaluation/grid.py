@@ -32,7 +32,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -100,7 +100,9 @@ class GridOptions:
     map_iters: int | None = None
     decoder_iters: int | None = None
     device: str = "auto"
-    seed: int = 0
+    # every cell runs once per seed (its cell id holds the seed; seed 0's ids are those of
+    # a one-seed run); cells whose result cannot depend on it run once, with the first
+    seeds: tuple[int, ...] = (0,)
     encoder: str | None = None  # per-pixel encoder spec of the ENC input (None: base's)
     inputs: tuple[str, ...] = ("gt", "sem", "encoder")
     updates: tuple[str, ...] = ("none", "ema", "mean")
@@ -130,7 +132,7 @@ class GridOptions:
 
     def mapping_config(self, variant: str, update: str, tau: float | None = None, *,
                        decoder: str = "full", decoder_init: str = "adaptive",
-                       sweep: bool = False) -> MappingConfig:
+                       sweep: bool = False, seed: int | None = None) -> MappingConfig:
         cfg = copy.deepcopy(self.base)
         cfg.inputs.variant = variant  # type: ignore[assignment]
         if self.encoder is not None:
@@ -140,7 +142,7 @@ class GridOptions:
         cfg.decoder.kind = decoder  # type: ignore[assignment]
         cfg.decoder_init = decoder_init
         cfg.device = self.device
-        cfg.seed = int(self.seed)
+        cfg.seed = int(self.seeds[0] if seed is None else seed)
         if self.max_frames is not None:
             cfg.max_frames = int(self.max_frames)
         if self.map_iters is not None:
@@ -167,6 +169,11 @@ class GridOptions:
             cfg.storage = self.storage
         return cfg
 
+    @property
+    def seed(self) -> int:
+        """The first seed: the one of the cells that do not depend on it."""
+        return int(self.seeds[0])
+
     def to_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k not in ("base", "baseline_base")}
         d = json.loads(json.dumps(d))
@@ -190,6 +197,7 @@ class RowRef:
     tau: float | None = None
     decoder: str = ""  # "full" | "simple"
     decoder_init: str = ""  # "adaptive" | "pretrained" | vocabulary name
+    seed: int = 0  # the run's seed (a cell that does not depend on it fills every seed's row)
 
 
 @dataclass
@@ -199,6 +207,7 @@ class Grid:
     rows: list[RowRef]
     notes: list[str] = field(default_factory=list)
     n_classes: dict[str, int] = field(default_factory=dict)  # scene -> GT classes present
+    seeds: tuple[int, ...] = (0,)
 
     def schedule(self) -> list[str]:
         """Cell ids in the order to hand them out (:func:`run_rank`, the grid's order within
@@ -280,7 +289,9 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             raise LilmapsError(f"unknown update rule {u!r} ({', '.join(UPDATE_MARKS)})")
     fingerprints = [scene_fingerprint(p) for p in scenes]
     names = _scene_names([f[0] for f in fingerprints])
-    grid = Grid(scenes={}, cells={}, rows=[])
+    if not opts.seeds or len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 0:
+        raise LilmapsError(f"seeds must be distinct non-negative integers, got {opts.seeds}")
+    grid = Grid(scenes={}, cells={}, rows=[], seeds=tuple(int(s) for s in opts.seeds))
 
     def add(spec: CellSpec) -> str:
         cid = cell_id(spec)
@@ -296,116 +307,132 @@ def build_grid(scenes: Sequence[str | Path], opts: GridOptions) -> Grid:
             caution = voxel_face_caution(ds.gt_points, path)
         if caution is not None:
             grid.notes.append(caution)
-
-        def spec(method: str, cfg: Any, requires: dict[str, str] | None = None,
-                 vocab: dict[str, Any] | None = None, *, evaluate: bool = True,
-                 record_track: bool = False,
-                 _p: str = path, _s: int = size, _m: int = mtime) -> CellSpec:
-            return CellSpec(scene=_p, scene_size=_s, scene_mtime_ns=_m, method=method,
-                            config=cfg if isinstance(cfg, dict) else to_dict(cfg),
-                            requires=dict(requires or {}), vocab=vocab,
-                            seed=int(opts.seed), evaluate=evaluate,
-                            record_track=record_track)
-
-        def usable(variant: str, _name: str = name, _has_sem: bool = has_sem) -> bool:
-            if variant == "sem" and not _has_sem:
-                note = f"{_name}: SEM rows skipped: the dataset has no semantic images"
-                if note not in grid.notes:
-                    grid.notes.append(note)
-                return False
-            return True
-
-        enc_requires: dict[str, str] | None = None
-
-        def needs(variant: str, _name: str = name) -> dict[str, str]:
-            """What a cell of this input requires: ENC cells read the scene's encoder
-            features, computed once by an ``encode`` cell (none with ``features:PATH``)."""
-            nonlocal enc_requires
-            if variant != "encoder":
-                return {}
-            if enc_requires is None:
-                enc = opts.encoder if opts.encoder is not None else opts.base.inputs.encoder
-                enc_requires = {}
-                if features_file(enc) is None:  # the encoder computes its features
-                    ecfg = {"encoder": enc.strip(), "frame_step": int(opts.base.frame_step),
-                            "max_frames": opts.max_frames if opts.max_frames is not None
-                            else opts.base.max_frames, "dtype": "float32",
-                            "device": opts.device}
-                    revision = encoder_revision(enc)
-                    if revision > 1:  # revision 1 leaves the ids of earlier runs as they were
-                        ecfg["encoder_revision"] = revision
-                    eid = add(spec("encode", ecfg, evaluate=False))
-                    enc_requires = {"features": eid}
-                    label = f"encoder features [{enc.strip().partition(':')[0]}]"
-                    grid.rows.append(RowRef("encoder", _name, label, label, eid, "encoder",
-                                            ""))
-            return dict(enc_requires)
-
-        # Table 1: map quality. The updates of one input share one Algorithm 1 (it never
-        # reads the map, mapping/track.py): the first records its decoder track, the
-        # others replay it
-        quality: dict[tuple[str, str], str] = {}
-        for variant in opts.inputs:
-            if not usable(variant):
-                continue
-            leader: str | None = None
-            for update in opts.updates:
-                requires = needs(variant)
-                if leader is not None:
-                    requires["decoder_track"] = leader
-                cid = add(spec("lilmaps", opts.mapping_config(variant, update), requires,
-                               record_track=leader is None and len(opts.updates) > 1))
-                leader = leader or cid
-                quality[variant, update] = cid
-                text, latex = lilmaps_label(update, variant)
-                grid.rows.append(RowRef("quality", name, text, latex, cid, "LiLMaps",
-                                        INPUT_NAMES[variant], update=update,
-                                        tau=opts.base.tau, decoder="full",
-                                        decoder_init="adaptive"))
-            for kind in opts.baselines:
-                cid = add(spec(kind, opts.baseline_config(variant), needs(variant)))
-                text, latex = baseline_label(kind, variant)
-                grid.rows.append(RowRef("quality", name, text, latex, cid,
-                                        text.split("_")[0], INPUT_NAMES[variant]))
-
-        # Table 2: decoders (simple decoder, GT input, ema update)
-        if opts.decoders:
-            inits: list[tuple[str, dict[str, str]]] = [("adaptive", {}), ("pretrained", {})]
-            for vocab in _vocab_specs(opts.other_vocabularies, text_encoder, grid.notes, name):
-                vcfg = opts.mapping_config("gt", "ema", decoder="simple",
-                                           decoder_init="pretrained")
-                vid = add(spec("vocab-decoder", vcfg, vocab=vocab))
-                inits.append((vocab["name"], {"decoder_init": vid}))
-                grid.rows.append(RowRef(
-                    "pretrain", name, f"decoder pretraining [{vocab['name']}]",
-                    f"decoder pretraining [{vocab['name']}]", vid, "LiLMaps", "GT",
-                    decoder="simple", decoder_init=vocab["name"]))
-            for init, requires in inits:
-                cfg = opts.mapping_config("gt", "ema", decoder="simple",
-                                          decoder_init="adaptive" if requires else init)
-                cid = add(spec("lilmaps", cfg, requires))
-                text, latex = decoder_label(init)
-                grid.rows.append(RowRef("decoders", name, text, latex, cid, "LiLMaps", "GT",
-                                        update="ema", tau=cfg.tau, decoder="simple",
-                                        decoder_init=init))
-
-        # the tau sweep
-        for variant in opts.sweep_inputs:
-            if not usable(variant):
-                continue
-            for tau in opts.taus:
-                sweep = abs(float(tau) - opts.base.tau) > 1e-12
-                cfg = opts.mapping_config(variant, "ema", tau, sweep=sweep)
-                cid = None if sweep else quality.get((variant, "ema"))  # the same cell
-                if cid is None:
-                    cid = add(spec("lilmaps", cfg, needs(variant),
-                                   evaluate=not (sweep and opts.sweep_counts_only)))
-                grid.rows.append(RowRef("tau", name, f"tau={tau:g}_{INPUT_NAMES[variant]}",
-                                        f"$\\tau={tau:g}$, {INPUT_NAMES[variant]}", cid,
-                                        "LiLMaps", INPUT_NAMES[variant], update="ema",
-                                        tau=float(tau), decoder="full",
-                                        decoder_init="adaptive"))
+        for seed in grid.seeds:
+            _add_scene_seed(grid, opts, add, name, (path, size, mtime), seed, has_sem=has_sem,
+                            text_encoder=text_encoder)
     # prerequisites first
     order = sorted(grid.cells, key=lambda c: grid.cells[c].method not in PREREQUISITES)
     grid.cells = {c: grid.cells[c] for c in order}
     return grid
+
+
+def _add_scene_seed(grid: Grid, opts: GridOptions, add: Callable[[CellSpec], str], name: str,
+                    fingerprint: tuple[str, int, int], seed: int, *, has_sem: bool,
+                    text_encoder: str) -> None:
+    """Every cell and row of one scene at one seed (``add`` registers a cell, returns its
+    id; a cell already there, the same spec, is shared)."""
+    path, size, mtime = fingerprint
+
+    def spec(method: str, cfg: Any, requires: dict[str, str] | None = None,
+             vocab: dict[str, Any] | None = None, *, evaluate: bool = True,
+             record_track: bool = False, cell_seed: int = seed) -> CellSpec:
+        return CellSpec(scene=path, scene_size=size, scene_mtime_ns=mtime, method=method,
+                        config=cfg if isinstance(cfg, dict) else to_dict(cfg),
+                        requires=dict(requires or {}), vocab=vocab,
+                        seed=int(cell_seed), evaluate=evaluate,
+                        record_track=record_track)
+
+    def usable(variant: str) -> bool:
+        if variant == "sem" and not has_sem:
+            note = f"{name}: SEM rows skipped: the dataset has no semantic images"
+            if note not in grid.notes:
+                grid.notes.append(note)
+            return False
+        return True
+
+    enc_requires: dict[str, str] | None = None
+
+    def needs(variant: str) -> dict[str, str]:
+        """What a cell of this input requires: ENC cells read the scene's encoder
+        features, computed once by an ``encode`` cell (none with ``features:PATH``)."""
+        nonlocal enc_requires
+        if variant != "encoder":
+            return {}
+        if enc_requires is None:
+            enc = opts.encoder if opts.encoder is not None else opts.base.inputs.encoder
+            enc_requires = {}
+            if features_file(enc) is None:  # the encoder computes its features
+                ecfg = {"encoder": enc.strip(), "frame_step": int(opts.base.frame_step),
+                        "max_frames": opts.max_frames if opts.max_frames is not None
+                        else opts.base.max_frames, "dtype": "float32",
+                        "device": opts.device}
+                revision = encoder_revision(enc)
+                if revision > 1:  # revision 1 leaves the ids of earlier runs as they were
+                    ecfg["encoder_revision"] = revision
+                eid = add(spec("encode", ecfg, evaluate=False))
+                enc_requires = {"features": eid}
+                label = f"encoder features [{enc.strip().partition(':')[0]}]"
+                grid.rows.append(RowRef("encoder", name, label, label, eid, "encoder", "",
+                                        seed=seed))
+        return dict(enc_requires)
+
+    # Table 1: map quality. The updates of one input share one Algorithm 1 (it never
+    # reads the map, mapping/track.py): the first records its decoder track, the
+    # others replay it
+    quality: dict[tuple[str, str], str] = {}
+    for variant in opts.inputs:
+        if not usable(variant):
+            continue
+        leader: str | None = None
+        for update in opts.updates:
+            requires = needs(variant)
+            if leader is not None:
+                requires["decoder_track"] = leader
+            cfg = opts.mapping_config(variant, update, seed=seed)
+            cid = add(spec("lilmaps", cfg, requires,
+                           record_track=leader is None and len(opts.updates) > 1))
+            leader = leader or cid
+            quality[variant, update] = cid
+            text, latex = lilmaps_label(update, variant)
+            grid.rows.append(RowRef("quality", name, text, latex, cid, "LiLMaps",
+                                    INPUT_NAMES[variant], update=update,
+                                    tau=opts.base.tau, decoder="full",
+                                    decoder_init="adaptive", seed=seed))
+        for kind in opts.baselines:
+            # on GT and SEM input a baseline draws nothing at random: one run serves
+            # every seed (ENC: the seeded encoder features)
+            cell_seed = seed if variant == "encoder" else grid.seeds[0]
+            cid = add(spec(kind, opts.baseline_config(variant), needs(variant),
+                           cell_seed=cell_seed))
+            text, latex = baseline_label(kind, variant)
+            grid.rows.append(RowRef("quality", name, text, latex, cid,
+                                    text.split("_")[0], INPUT_NAMES[variant], seed=seed))
+
+    # Table 2: decoders (simple decoder, GT input, ema update)
+    if opts.decoders:
+        inits: list[tuple[str, dict[str, str]]] = [("adaptive", {}), ("pretrained", {})]
+        for vocab in _vocab_specs(opts.other_vocabularies, text_encoder, grid.notes, name):
+            vcfg = opts.mapping_config("gt", "ema", decoder="simple",
+                                       decoder_init="pretrained", seed=seed)
+            vid = add(spec("vocab-decoder", vcfg, vocab=vocab))
+            inits.append((vocab["name"], {"decoder_init": vid}))
+            grid.rows.append(RowRef(
+                "pretrain", name, f"decoder pretraining [{vocab['name']}]",
+                f"decoder pretraining [{vocab['name']}]", vid, "LiLMaps", "GT",
+                decoder="simple", decoder_init=vocab["name"], seed=seed))
+        for init, requires in inits:
+            cfg = opts.mapping_config("gt", "ema", decoder="simple",
+                                      decoder_init="adaptive" if requires else init,
+                                      seed=seed)
+            cid = add(spec("lilmaps", cfg, requires))
+            text, latex = decoder_label(init)
+            grid.rows.append(RowRef("decoders", name, text, latex, cid, "LiLMaps", "GT",
+                                    update="ema", tau=cfg.tau, decoder="simple",
+                                    decoder_init=init, seed=seed))
+
+    # the tau sweep
+    for variant in opts.sweep_inputs:
+        if not usable(variant):
+            continue
+        for tau in opts.taus:
+            sweep = abs(float(tau) - opts.base.tau) > 1e-12
+            cfg = opts.mapping_config(variant, "ema", tau, sweep=sweep, seed=seed)
+            cid = None if sweep else quality.get((variant, "ema"))  # the same cell
+            if cid is None:
+                cid = add(spec("lilmaps", cfg, needs(variant),
+                               evaluate=not (sweep and opts.sweep_counts_only)))
+            grid.rows.append(RowRef("tau", name, f"tau={tau:g}_{INPUT_NAMES[variant]}",
+                                    f"$\\tau={tau:g}$, {INPUT_NAMES[variant]}", cid,
+                                    "LiLMaps", INPUT_NAMES[variant], update="ema",
+                                    tau=float(tau), decoder="full",
+                                    decoder_init="adaptive", seed=seed))

@@ -23,12 +23,11 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..device import cpu_description
 from ..errors import LilmapsError
 from ..fileio import write_text_atomic
 from ..progress import ProgressCallback
+from .claims import Check, expected_checks  # noqa: F401 (re-exported: the claims of the report)
 from .common_support import with_common_support
 from .grid import Grid, GridOptions
 from .plots import f1_per_class_plot, tau_counts, tau_sweep_plot
@@ -57,140 +56,6 @@ class AblationReport:
     notes: list[str] = field(default_factory=list)
     results: Mapping[str, CellResult] = field(default_factory=dict)  # with common support
     views: dict[str, ViewStats] = field(default_factory=dict)  # per scene, of its SEM input
-
-
-@dataclass
-class Check:
-    """One of the issue's expected results, on one scene."""
-
-    name: str
-    passed: bool
-    detail: str
-
-
-COMPARABLE_ACCURACY = 0.05  # "comparable accuracy": within 5 points of Fusion3D's
-GT_ACCURACY = 0.95  # LiLMaps_GT's accuracy (the paper: 95-98)
-UPDATE_GAIN = 0.04  # the measurement update's gain in A on SEM (the paper: +4 to +7)
-_KEYS = (("accuracy", "A"), ("mean_recall", "mR"), ("mean_precision", "mP"), ("miou", "mIoU"))
-_A_MIOU = (_KEYS[0], _KEYS[3])  # the decoder claims' two metrics
-
-
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f}"
-
-
-def expected_checks(grid: Grid, results: Mapping[str, CellResult],
-                    views: Mapping[str, ViewStats] | None = None) -> list[Check]:
-    """The paper's claims on a scene, each with its numbers (issue 11, §4):
-
-    - LiLMaps_GT accuracy >= 95 %;
-    - the measurement update: LiLMaps_SEM >= LiLMaps*_SEM + 4 A, and better in mIoU;
-    - LiLMaps beats VLMaps2D on A, mR, mP and mIoU, for every input;
-    - the adaptive decoder >= every decoder pretrained on another vocabulary (A and mIoU);
-    - the full decoder >= the simple one at the same settings (LiLMaps_GT against
-      LiLMaps^simple_Adaptive, both GT input and the ema update: A and mIoU);
-    - the tau sweep's shape: stored features never grow with tau, and GT input stores at
-      most its classes;
-    - the LiLMaps map needs >= 10x fewer bytes than Fusion3D's at comparable accuracy (at
-      most 5 points lower; on the common support where it was computed, else plain A).
-
-    Checks whose cells are missing are left out; a check that misses is reported. With
-    ``views`` (per scene, :mod:`.views`) the update's check also says how many views a
-    voxel has and what fusing them can gain."""
-    checks: list[Check] = []
-    for scene in grid.scenes:
-        cell: dict[str, CellResult] = {}
-        for r in grid.rows:
-            if (r.scene == scene and r.table in ("quality", "decoders")
-                    and r.cell_id in results and results[r.cell_id].metrics):
-                cell.setdefault(r.label, results[r.cell_id])
-        pre = f"{scene}: " if len(grid.scenes) > 1 else ""
-
-        def m(label: str, key: str, _cell: dict[str, CellResult] = cell) -> float:
-            return float(_cell[label].metrics.get(key, float("nan")))  # type: ignore[union-attr]
-
-        if "LiLMaps_GT" in cell:
-            a = m("LiLMaps_GT", "accuracy")
-            checks.append(Check(f"{pre}LiLMaps_GT accuracy >= {100 * GT_ACCURACY:.0f} %",
-                                a >= GT_ACCURACY, f"A {_pct(a)}"))
-        if "LiLMaps_SEM" in cell and "LiLMaps*_SEM" in cell:
-            da = m("LiLMaps_SEM", "accuracy") - m("LiLMaps*_SEM", "accuracy")
-            checks.append(Check(
-                f"{pre}measurement update >= +{100 * UPDATE_GAIN:.0f} A on SEM "
-                "(LiLMaps_SEM vs LiLMaps*_SEM)", da >= UPDATE_GAIN,
-                f"A {_pct(m('LiLMaps_SEM', 'accuracy'))} vs {_pct(m('LiLMaps*_SEM', 'accuracy'))}"
-                f" ({100 * da:+.1f})"
-                + (f"; SEM {describe(views[scene])}" if views and scene in views else "")))
-            a, b = m("LiLMaps_SEM", "miou"), m("LiLMaps*_SEM", "miou")
-            checks.append(Check(f"{pre}LiLMaps_SEM beats LiLMaps*_SEM in mIoU", a > b,
-                                f"mIoU {_pct(a)} vs {_pct(b)}"))
-        for inp in ("GT", "SEM", "ENC"):
-            ours, vl = f"LiLMaps_{inp}", f"VLMaps2D_{inp}"
-            if ours in cell and vl in cell:
-                worse = [n for k, n in _KEYS if not m(ours, k) > m(vl, k)]  # NaN: worse
-                detail = ", ".join(f"{n} {_pct(m(ours, k))} vs {_pct(m(vl, k))}"
-                                   for k, n in _KEYS)
-                checks.append(Check(f"{pre}{ours} beats {vl} on every metric", not worse,
-                                    detail))
-        adaptive = "LiLMaps^simple_Adaptive"
-        others = [r.label for r in grid.rows_of("decoders") if r.scene == scene
-                  and r.decoder_init not in ("adaptive", "pretrained") and r.label in cell]
-        if adaptive in cell and others:
-            worse = [o for o in others for k, _ in _A_MIOU if not m(adaptive, k) >= m(o, k)]
-            detail = "; ".join(f"{o.split('_', 1)[1]} A {_pct(m(o, 'accuracy'))} mIoU "
-                               f"{_pct(m(o, 'miou'))}" for o in others)
-            checks.append(Check(
-                f"{pre}adaptive decoder >= decoders pretrained on other vocabularies",
-                not worse, f"Adaptive A {_pct(m(adaptive, 'accuracy'))} mIoU "
-                           f"{_pct(m(adaptive, 'miou'))}; {detail}"))
-        if "LiLMaps_GT" in cell and adaptive in cell:  # two decimals: they lie close
-            pairs = [(n, m("LiLMaps_GT", k), m(adaptive, k)) for k, n in _A_MIOU]
-            checks.append(Check(
-                f"{pre}full decoder >= simple decoder at the same settings (GT)",
-                all(full >= simple for _, full, simple in pairs),
-                ", ".join(f"{n} {100 * full:.2f} vs {100 * simple:.2f}"
-                          for n, full, simple in pairs)))
-        checks += _tau_checks(grid, results, scene, pre)
-        for inp in ("GT", "SEM", "ENC"):
-            ours, fu = f"LiLMaps_{inp}", f"Fusion3D_{inp}"
-            if ours in cell and fu in cell:
-                ratio = cell[fu].map_bytes / max(1, cell[ours].map_bytes)
-                common = all(not np.isnan(m(x, "accuracy_common")) for x in (ours, fu))
-                key = "accuracy_common" if common else "accuracy"
-                da = m(fu, key) - m(ours, key)
-                ok = ratio >= 10 and da <= COMPARABLE_ACCURACY
-                checks.append(Check(
-                    f"{pre}{ours} map >= 10x smaller than {fu} at comparable accuracy", ok,
-                    f"{ratio:.1f}x smaller; A{' (common support)' if common else ''} "
-                    f"{_pct(m(ours, key))} vs {_pct(m(fu, key))}"))
-    return checks
-
-
-def _tau_checks(grid: Grid, results: Mapping[str, CellResult], scene: str, pre: str
-                ) -> list[Check]:
-    """The tau sweep's shape per input: counts never grow with tau; GT <= its classes."""
-    per_input: dict[str, list[tuple[float, int]]] = {}
-    for r in grid.rows_of("tau"):
-        res = results.get(r.cell_id)
-        if r.scene == scene and res is not None and res.known_features is not None \
-                and r.tau is not None:
-            per_input.setdefault(r.input, []).append((float(r.tau), int(res.known_features)))
-    if not per_input or all(len(v) < 2 for v in per_input.values()):
-        return []
-    bad, parts = [], []
-    n_classes = grid.n_classes.get(scene)
-    for inp, pairs in per_input.items():
-        counts = [c for _, c in sorted(pairs)]
-        parts.append(f"{inp} {' / '.join(str(c) for c in counts)}")
-        if any(b > a for a, b in zip(counts, counts[1:], strict=False)):
-            bad.append(inp)
-        if inp == "GT" and n_classes is not None and max(counts) > n_classes:
-            bad.append("GT > classes")
-    taus = sorted({t for pairs in per_input.values() for t, _ in pairs})
-    detail = (f"tau {' / '.join(f'{t:g}' for t in taus)}: " + "; ".join(parts)
-              + (f" (GT classes {n_classes})" if n_classes is not None else ""))
-    return [Check(f"{pre}tau sweep: features fall as tau grows, GT stores its classes",
-                  not bad, detail)]
 
 
 def versions() -> dict[str, str]:
@@ -227,7 +92,7 @@ def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequenc
                  "machine": platform.machine(), "cpus": os.cpu_count(),
                  "cpu": cpu_description()},
         "executor": executor,
-        "seed": opts.seed,
+        "seeds": [int(x) for x in opts.seeds],
         "options": opts.to_dict(),
         "scenes": grid.scenes,
         "scene_contents": {name: scene_contents(path) for name, path in grid.scenes.items()},
@@ -239,9 +104,12 @@ def make_manifest(grid: Grid, opts: GridOptions, *, executor: str, argv: Sequenc
     }
 
 
-def build_tables(grid: Grid, results: Mapping[str, CellResult]) -> list[Table]:
-    tables = [quality_table(grid.rows, results), decoders_table(grid.rows, results),
-              tau_table(grid.rows, results, grid.n_classes), cost_table(grid.rows, results)]
+def build_tables(grid: Grid, results: Mapping[str, CellResult], region: str = "support"
+                 ) -> list[Table]:
+    tables = [quality_table(grid.rows, results, region=region),
+              decoders_table(grid.rows, results, region=region),
+              tau_table(grid.rows, results, grid.n_classes, region=region),
+              cost_table(grid.rows, results, region=region)]
     return [t for t in tables if t.n_rows]
 
 
@@ -257,7 +125,7 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
     are in ``outdir/views.json`` already)."""
     out = Path(outdir)
     results = with_common_support(grid, results, out, region=region)
-    tables = build_tables(grid, results)
+    tables = build_tables(grid, results, region)
     report = AblationReport(tables=tables, notes=list(grid.notes), results=results)
     try:
         report.views = sem_view_stats_of_grid(grid, out / "views.json", on_progress)
@@ -308,9 +176,13 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
                for scene, v in report.views.items()] + [""]
     checks = expected_checks(grid, results, report.views)
     if checks:
-        md += ["## Expected results", ""] + [
-            f"- {'pass' if c.passed else '**FAIL**'}: {c.name} ({c.detail})" for c in checks
-        ] + [""]
+        md += ["## Expected results", "",
+               "Each claim is judged on the paired differences of its two rows' runs (same "
+               "scene, same seed): pass where the 95 % interval lies on the claimed side, "
+               "miss where it lies on the other, unresolved where it straddles the "
+               "threshold (`evaluation/claims.py`).", ""] + [
+            f"- {c.verdict if c.passed else '**' + c.verdict + '**'}: {c.name} "
+            f"({c.detail}; n = {c.n})" for c in checks] + [""]
     if report.notes:
         md += ["## Notes", ""] + [f"- {n}" for n in report.notes] + [""]
     if failed:

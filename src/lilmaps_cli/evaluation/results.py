@@ -6,6 +6,8 @@ result, the long ``results.csv`` and :func:`load_results` for a notebook.
   from it (:mod:`.tables`).
 - :func:`results_frame`: the long format, one line per finished cell (its first row's
   label; ``tables`` lists every table it fills), typed columns :data:`RESULT_COLUMNS`.
+  A cell runs once per seed, so each seed has its own line (``seed``); a cell whose result
+  does not depend on the seed (a baseline on GT or SEM input) runs once, with the first.
   Metrics are fractions in [0, 1] as in ``eval --json``; ``accuracy_mapped`` is the accuracy
   over the GT points inside the mapped region; ``accuracy_common``, ``miou_common`` and
   ``common_coverage`` are on the common support of the scene's and input's compared maps
@@ -35,7 +37,7 @@ QUALITY_KEYS = ("accuracy", "mean_recall", "mean_precision", "miou", "coverage")
 #: where not computed
 COMMON_KEYS = ("accuracy_common", "miou_common", "common_coverage")
 
-RESULT_COLUMNS = ("scene", "method", "input", "update", "accuracy", "mean_recall",
+RESULT_COLUMNS = ("scene", "seed", "method", "input", "update", "accuracy", "mean_recall",
                   "mean_precision", "miou", "coverage", "seconds", "map_bytes", "label",
                   "accuracy_mapped",
                   "tables", "decoder", "decoder_init", "tau", "known_features", "frames",
@@ -48,14 +50,15 @@ RESULT_DTYPES: dict[str, str] = {
     **{c: "float64" for c in (*QUALITY_KEYS, *COMMON_KEYS, "seconds", "accuracy_mapped",
                               "tau", "fps",
                               "peak_rss_mb", "eval_seconds")},
-    "map_bytes": "int64", "frames": "int64", "known_features": "Int64",
+    "map_bytes": "int64", "frames": "int64", "known_features": "Int64", "seed": "int64",
 }
 
 #: how results.csv writes each numeric column (missing values: empty)
 _CSV_FORMATS: dict[str, str] = {
     **{c: "{:.6f}" for c in (*QUALITY_KEYS, *COMMON_KEYS, "accuracy_mapped")},
     "seconds": "{:.3f}", "fps": "{:.3f}", "eval_seconds": "{:.3f}", "peak_rss_mb": "{:.1f}",
-    "tau": "{:g}", "map_bytes": "{:d}", "frames": "{:d}", "known_features": "{:d}",
+    "tau": "{:g}", "seed": "{:d}", "map_bytes": "{:d}", "frames": "{:d}",
+    "known_features": "{:d}",
 }
 
 _CELL_COLUMNS = ("cell_id", *QUALITY_KEYS, *COMMON_KEYS, "accuracy_mapped", "per_class", "seconds",
@@ -161,6 +164,8 @@ def load_results(outdir: str | Path) -> pd.DataFrame:
                 dtype={c: str for c, t in RESULT_DTYPES.items() if t == "string"})
         except (ValueError, pd.errors.ParserError) as e:
             raise InputFormatError(f"cannot read results.csv ({e})", path=csv_path) from e
+        if "seed" not in frame.columns:  # written before the runs had seeds: all seed 0
+            frame["seed"] = 0
         missing = [c for c in RESULT_COLUMNS if c not in frame.columns]
         if missing:
             raise InputFormatError(f"results.csv lacks columns {', '.join(missing)}",
@@ -195,10 +200,11 @@ def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef |
     method = str(spec.get("method", ""))
     variant = str((cfg.get("inputs") or {}).get("variant", "gt"))
     scene = Path(str(spec.get("scene", "?"))).stem
+    seed = int(spec.get("seed", 0))
     inp = INPUT_NAMES.get(variant, variant)
     if method in BASELINES:
         text, latex = baseline_label(method, variant)
-        return RowRef("", scene, text, latex, res.cell_id, text.split("_")[0], inp)
+        return RowRef("", scene, text, latex, res.cell_id, text.split("_")[0], inp, seed=seed)
     update = str(cfg.get("update", ""))
     decoder = str((cfg.get("decoder") or {}).get("kind", "full"))
     init = str(cfg.get("decoder_init", "adaptive"))
@@ -207,10 +213,10 @@ def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef |
         name = str((spec.get("vocab") or {}).get("name", "?"))
         label = f"decoder pretraining [{name}]"
         return RowRef("", scene, label, label, res.cell_id, "LiLMaps", inp, decoder=decoder,
-                      decoder_init=name)
+                      decoder_init=name, seed=seed)
     if method == "encode":
         label = f"encoder features [{str(cfg.get('encoder', '?')).partition(':')[0]}]"
-        return RowRef("", scene, label, label, res.cell_id, "encoder", "")
+        return RowRef("", scene, label, label, res.cell_id, "encoder", "", seed=seed)
     if method != "lilmaps":
         return None
     required = (spec.get("requires") or {}).get("decoder_init")
@@ -223,4 +229,4 @@ def _row_of_cell(res: CellResult, results: Mapping[str, CellResult]) -> RowRef |
         text, latex = lilmaps_label(update, variant) if variant in INPUT_NAMES else (
             f"LiLMaps_{variant}", f"LiLMaps_{variant}")
     return RowRef("", scene, text, latex, res.cell_id, "LiLMaps", inp, update=update,
-                  tau=tau, decoder=decoder, decoder_init=init)
+                  tau=tau, decoder=decoder, decoder_init=init, seed=seed)

@@ -10,6 +10,11 @@ missing values empty. Missing values (a cell that failed or has not run) show as
 (``--`` in LaTeX). CSV goes through ``DataFrame.to_csv``; markdown and LaTeX through the
 frame's ``Styler`` (``to_string`` / ``to_latex``, jinja2), which adds the markdown pipes and
 the booktabs rules between column groups and row groups.
+
+A number over several seeds is a :class:`~.stats.Spread`: ``mean ± std (n)`` in every
+rendering (the value alone where n = 1); markdown adds its 95 % interval ``[lo, hi]``, and
+CSV gives the mean with three more columns ``<column>_std``, ``<column>_ci_low`` and
+``<column>_ci_high``. A row of a cell that does not depend on the seed counts it once.
 """
 
 from __future__ import annotations
@@ -24,8 +29,9 @@ import pandas as pd
 from .grid import RowRef
 from .results import COMMON_KEYS, QUALITY_KEYS, grid_frame
 from .runs import CellResult
+from .stats import RESAMPLES, Spread, spread
 
-Value = str | int | float | None
+Value = str | int | float | Spread | None
 
 #: F1 ranges of the decoders table: (low, high, header); classes are named in a range
 #: whose upper edge is at most NAME_BELOW
@@ -105,9 +111,18 @@ def human_bytes(n: float) -> str:
     raise AssertionError("unreachable")
 
 
+def _spread_part(x: float, fmt: str) -> str:
+    return f"{100 * x:.1f}" if fmt == "pct" else f"{x:.1f}"
+
+
 def display(value: Value, fmt: str) -> str:
     if value is None:
         return "-"
+    if isinstance(value, Spread):
+        if value.n == 1:
+            return display(value.mean, fmt)
+        return (f"{_spread_part(value.mean, fmt)} ± {_spread_part(value.std, fmt)} "
+                f"({value.n})")
     if fmt == "pct":
         return f"{100 * float(value):.1f}"
     if fmt == "int":
@@ -121,9 +136,19 @@ def display(value: Value, fmt: str) -> str:
     return str(value)
 
 
+def with_interval(value: Value, fmt: str) -> str:
+    """:func:`display`, and a spread's 95 % interval ``[lo, hi]`` where n > 1."""
+    text = display(value, fmt)
+    if isinstance(value, Spread) and value.n > 1:
+        text += f" [{_spread_part(value.ci_low, fmt)}, {_spread_part(value.ci_high, fmt)}]"
+    return text
+
+
 def raw(value: Value, fmt: str) -> str:
     if value is None:
         return ""
+    if isinstance(value, Spread):
+        return f"{round(value.mean, 3):g}" if fmt == "int" else raw(value.mean, fmt)
     if fmt == "pct":
         return f"{100 * float(value):.2f}"
     if fmt in ("int", "bytes"):
@@ -151,7 +176,7 @@ def _md_escape(text: str) -> str:
 def to_markdown(table: Table) -> str:
     """A GitHub pipe table under a ``###`` title: the Styler's text rendering with
     ``|`` delimiters, framed, and the alignment row after the header."""
-    cells = _cells(table, lambda v, f: _md_escape(display(v, f)))
+    cells = _cells(table, lambda v, f: _md_escape(with_interval(v, f)))
     styler = cells.style.hide(axis="index").relabel_index(
         [_md_escape(h) for h in table.header()], axis="columns")
     body = [f"| {line} |" for line in styler.to_string(delimiter=" | ").splitlines()]
@@ -162,10 +187,25 @@ def to_markdown(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the CSV columns after a column of spreads, and what each holds
+_SPREAD_COLUMNS = ("std", "ci_low", "ci_high")
+
+
 def to_csv(table: Table) -> str:
+    """The raw values; after each column holding spreads, its std and 95 % interval."""
     text = _cells(table, raw)
     text.columns = table.header()
-    return text.to_csv(index=False, lineterminator="\n")
+    out: dict[str, list[str]] = {}
+    for j, head in enumerate(table.header()):
+        out[head] = list(text.iloc[:, j])
+        values = list(table.frame.iloc[:, j])
+        if not any(isinstance(v, Spread) for v in values):
+            continue
+        fmt = "f3" if table.formats[j] == "int" else table.formats[j]
+        for attr in _SPREAD_COLUMNS:
+            out[f"{head}_{attr}"] = [raw(getattr(v, attr), fmt) if isinstance(v, Spread)
+                                       else "" for v in values]
+    return pd.DataFrame(out).to_csv(index=False, lineterminator="\n")
 
 
 _LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
@@ -183,6 +223,8 @@ def _latex_value(value: Value, fmt: str) -> str:
     if value is None:
         return "--"
     text = display(value, fmt)
+    if isinstance(value, Spread):
+        return latex_escape(text).replace("±", r"$\pm$")
     if fmt == "ratio":
         return text[:-1] + r"$\times$"
     return latex_escape(text)
@@ -242,34 +284,95 @@ def _first_seen(values: Any) -> list[Any]:
     return list(dict.fromkeys(values))
 
 
-def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
+MEAN_GROUP = "mean over scenes"
+
+
+def protocol_note(seeds: Sequence[int], region: str = "support") -> str:
+    """The line every table's notes start with: region, seeds and how intervals are made."""
+    listed = ",".join(str(s) for s in seeds)
+    return (f"region: {region} · seeds: {listed} (n = {len(seeds)}) · 95 % CI: stratified "
+            f"bootstrap over seeds within scenes, {RESAMPLES} resamples")
+
+
+def _seeds(frame: pd.DataFrame) -> list[int]:
+    return sorted({int(s) for s in frame["seed"]}) if len(frame) else [0]
+
+
+def _spread_or_none(values_by_scene: Mapping[str, Sequence[float]]) -> Spread | None:
+    return spread(values_by_scene) if any(len(v) for v in values_by_scene.values()) else None
+
+
+def _runs(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows with each cell once per (scene, label): a cell that does not depend on the
+    seed fills every seed's row but is one run."""
+    return frame.drop_duplicates(["scene", "label", "cell_id"])
+
+
+def _once_note(frame: pd.DataFrame, seeds: Sequence[int]) -> list[str]:
+    """Which rows hold one run for every seed (cells that do not depend on the seed)."""
+    if len(seeds) < 2:
+        return []
+    runs = frame.groupby(["scene", "label"], sort=False)["cell_id"].nunique()
+    once = _first_seen(label for (_, label), n in runs.items() if n == 1)
+    if not once:
+        return []
+    return [f"{', '.join(once)}: nothing in them depends on the seed (no random draw on GT "
+            "or SEM input), so they ran once and show one value."]
+
+
+def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult], *,
+                  region: str = "support") -> Table:
     """Table 1: one line per method/input, A / mR / mP / mIoU in % per scene, and the
     coverage (Cov: GT points inside the mapped region; the others count as wrong in A);
     where computed, A and mIoU on the common support of the input's maps and its share of
-    the GT points (:mod:`.common_support`)."""
+    the GT points (:mod:`.common_support`). Each number is a :class:`~.stats.Spread` over
+    the seeds; with several scenes a last column group holds the mean over scenes (of the
+    per-scene means, with the stratified interval)."""
     g = grid_frame(rows, results)
     q = g[g["table"] == "quality"]
     scenes, labels = _first_seen(q["scene"]), _first_seen(q["label"])
     metrics = QUALITY_METRICS + (COMMON_METRICS if q["accuracy_common"].notna().any()
                                  else ())
-    keys = [k for k, _ in metrics]
     if q.empty:
         return Table(name="map_quality", title="Map quality", formats=["str"],
                      frame=pd.DataFrame(columns=pd.MultiIndex.from_tuples([("", "Method")])))
-    wide = (q.pivot(index="label", columns="scene", values=keys).swaplevel(axis=1)
-            .reindex(index=labels, columns=pd.MultiIndex.from_product([scenes, keys])))
-    wide.columns = pd.MultiIndex.from_tuples([(s, dict(metrics)[k])
-                                              for s, k in wide.columns])
-    wide.insert(0, ("", "Method"), labels)
+    runs = _runs(q)
+    groups = [*scenes, *([MEAN_GROUP] if len(scenes) > 1 else [])]
+    columns = [("", "Method")] + [(grp, name) for grp in groups for _, name in metrics]
+    lines = []
+    for label in labels:
+        mine = runs[runs["label"] == label]
+        line: list[Value] = [label]
+        per_key = {key: {sc: [float(v) for v in mine.loc[mine["scene"] == sc, key].dropna()]
+                         for sc in scenes} for key, _ in metrics}
+        for grp in groups:
+            for key, _ in metrics:
+                values = per_key[key]
+                if grp != MEAN_GROUP:
+                    line.append(_spread_or_none({grp: values[grp]}))
+                else:  # only where every scene has the number
+                    line.append(spread(values) if all(values.values()) else None)
+        lines.append(line)
+    frame = pd.DataFrame(lines, columns=pd.MultiIndex.from_tuples(columns))
     first = q.drop_duplicates("label").set_index("label")
     inputs = list(first.loc[labels, "input"])
     breaks = [i for i, inp in enumerate(inputs) if i == 0 or inp != inputs[i - 1]]
-    notes = (["(common): on the GT points every map of the same input answers for; the "
-              "plain A also counts each map's coverage."] if len(metrics) > 5 else [])
+    seeds = _seeds(q)
+    notes = [protocol_note(seeds, region)]
+    if len(seeds) > 1:
+        notes.append("Each cell: mean ± std (n) over the seeds (std with ddof = 1); the "
+                     "markdown adds the 95 % interval [lo, hi], the CSV its _std, _ci_low "
+                     "and _ci_high columns.")
+    if len(scenes) > 1:
+        notes.append(f"{MEAN_GROUP}: the mean of the per-scene means (each scene weighs "
+                     "the same); ± is the seed-to-seed std pooled over the scenes, n counts "
+                     "scenes x seeds, and its interval resamples seeds within each scene.")
+    notes += _once_note(q, seeds)
+    if len(metrics) > 5:
+        notes.append("(common): on the GT points every map of the same input answers for; "
+                     "the plain A also counts each map's coverage.")
     return Table(name="map_quality", title="Map quality (A / mR / mP / mIoU / coverage in %)",
-                 notes=notes,
-                 frame=wide.reset_index(drop=True),
-                 formats=["str"] + ["pct"] * (wide.shape[1] - 1),
+                 notes=notes, frame=frame, formats=["str"] + ["pct"] * (frame.shape[1] - 1),
                  latex_columns={0: list(first.loc[labels, "latex"])}, breaks=breaks)
 
 
@@ -289,61 +392,102 @@ def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
     return out
 
 
-def decoders_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
-    """Table 2: classes per F1 range for the simple decoder's variants."""
+def _mean_f1(per_class: Sequence[Mapping[str, Mapping[str, float]]]
+             ) -> dict[str, dict[str, float]]:
+    """Per class, the mean F1 over the seeds' runs (support and the rest: the first's)."""
+    out: dict[str, dict[str, float]] = {}
+    for name in dict.fromkeys(n for p in per_class for n in p):
+        runs = [p[name] for p in per_class if name in p]
+        out[name] = {**runs[0], "f1": float(sum(float(r["f1"]) for r in runs) / len(runs))}
+    return out
+
+
+def decoders_table(rows: Sequence[RowRef], results: Mapping[str, CellResult], *,
+                   region: str = "support") -> Table:
+    """Table 2: classes per F1 range for the simple decoder's variants (per class, the
+    mean F1 over the seeds)."""
     g = grid_frame(rows, results)
-    d = g[g["table"] == "decoders"].reset_index(drop=True)
+    d = _runs(g[g["table"] == "decoders"])
+    keys = _first_seen(zip(d["scene"], d["label"], strict=True))
     bins = [h for _, _, h in F1_BINS]
-    ranges = pd.DataFrame([f1_ranges(p) if isinstance(p, Mapping) else [None] * len(bins)
-                           for p in d["per_class"]], columns=bins, index=d.index)
-    frame = pd.concat([d[["scene", "label"]].set_axis(["Scene", "Decoder"], axis=1), ranges],
-                      axis=1)
+    lines, latex = [], []
+    for scene, label in keys:
+        mine = d[(d["scene"] == scene) & (d["label"] == label)]
+        per = [p for p in mine["per_class"] if isinstance(p, Mapping)]
+        lines.append([scene, label, *(f1_ranges(_mean_f1(per)) if per else [None] * len(bins))])
+        latex.append(mine["latex"].iloc[0])
+    frame = pd.DataFrame(lines, columns=["Scene", "Decoder", *bins])
+    seeds = _seeds(d)
+    notes = [protocol_note(seeds, region),
+             "Simple decoder (corner features only), GT input. Pretrained[X]: decoder "
+             "pretrained on vocabulary X and frozen during mapping."]
+    if len(seeds) > 1:
+        notes.append("Each class counts in the range of its mean F1 over the seeds.")
     return Table(name="decoders", title="Decoders: number of classes per F1 range (%)",
-                 frame=frame, formats=["str"] * frame.shape[1],
-                 latex_columns={1: list(d["latex"])},
-                 notes=["Simple decoder (corner features only), GT input. Pretrained[X]: "
-                        "decoder pretrained on vocabulary X and frozen during mapping."])
+                 frame=frame, formats=["str"] * frame.shape[1], latex_columns={1: latex},
+                 notes=notes)
 
 
 def tau_table(rows: Sequence[RowRef], results: Mapping[str, CellResult],
-              n_classes: Mapping[str, int]) -> Table:
-    """The tau sweep: known features at the end of mapping per tau and input."""
+              n_classes: Mapping[str, int], *, region: str = "support") -> Table:
+    """The tau sweep: known features at the end of mapping per tau and input (a spread
+    over the seeds)."""
     g = grid_frame(rows, results)
-    t = g[g["table"] == "tau"].assign(tau=lambda f: f["tau"].fillna(0.0))
+    t = _runs(g[g["table"] == "tau"].assign(tau=lambda f: f["tau"].fillna(0.0)))
     inputs = _first_seen(t["input"])
     keys = _first_seen(zip(t["scene"], t["tau"], strict=True))
-    wide = (t.pivot(index=["scene", "tau"], columns="input", values="known_features")
-            .reindex(index=pd.MultiIndex.from_tuples(keys, names=["scene", "tau"]),
-                     columns=inputs))
-    wide.columns = [f"{i} features" for i in inputs]
-    frame = wide.reset_index().rename(columns={"scene": "Scene"})
-    frame["GT classes"] = [n_classes.get(s) for s in frame["Scene"]]
+    lines = []
+    for scene, tau in keys:
+        here = t[(t["scene"] == scene) & (t["tau"] == tau)]
+        counts = [_spread_or_none({scene: [float(v) for v in here.loc[
+            here["input"] == inp, "known_features"].dropna()]}) for inp in inputs]
+        lines.append([scene, tau, *counts, n_classes.get(scene)])
+    frame = pd.DataFrame(lines, columns=["Scene", "tau", *(f"{i} features" for i in inputs),
+                                         "GT classes"])
+    seeds = _seeds(t)
+    notes = [protocol_note(seeds, region)]
+    if len(seeds) > 1:
+        notes.append("Features: mean ± std (n) over the seeds.")
     return Table(name="tau_sweep", title="Stored features at the end of mapping per tau",
-                 frame=frame, formats=["str", "f3", *(["int"] * len(inputs)), "int"])
+                 frame=frame, formats=["str", "f3", *(["int"] * len(inputs)), "int"],
+                 notes=notes)
 
 
-def cost_table(rows: Sequence[RowRef], results: Mapping[str, CellResult]) -> Table:
-    """Per variant: wall time, frames/s, peak memory, map bytes, and how many times smaller
-    the map is than Fusion3D's on the same scene and input."""
+def cost_table(rows: Sequence[RowRef], results: Mapping[str, CellResult], *,
+               region: str = "support") -> Table:
+    """Per variant: wall time, frames/s, peak memory, map bytes (means over the seeds'
+    runs), and how many times smaller the map is than Fusion3D's on the same scene and
+    input."""
     g = grid_frame(rows, results)
-    fusion = (g[(g["method"] == "Fusion3D") & g["done"]]
+    c = g.drop_duplicates("cell_id").copy()
+    c["variant"] = c["label"].where(c["table"] != "tau",
+                                    "LiLMaps_" + c["input"] + " (tau=" + c["tau"].map(
+                                        lambda t: f"{t:g}") + ")")
+    numbers = ["frames", "seconds", "fps", "peak_rss_mb", "map_bytes"]
+    per = (c.groupby(["scene", "variant"], sort=False)
+           .agg(**{k: (k, "mean") for k in numbers}, input=("input", "first"),
+                method=("method", "first"), done=("done", "any")).reset_index())
+    fusion = (per[(per["method"] == "Fusion3D") & per["done"]]
               .groupby(["scene", "input"], sort=False)["map_bytes"].last().rename("ref"))
-    c = g.drop_duplicates("cell_id").merge(fusion, on=["scene", "input"], how="left",
-                                           sort=False)
-    label = c["label"].where(c["table"] != "tau",
-                             "LiLMaps_" + c["input"] + " (tau=" + c["tau"].map(
-                                 lambda t: f"{t:g}") + ")")
-    ok = (c["ref"] > 0) & (c["map_bytes"] > 0)
+    per = per.merge(fusion, on=["scene", "input"], how="left", sort=False)
+    ok = (per["ref"] > 0) & (per["map_bytes"] > 0)
     frame = pd.DataFrame({
-        "Scene": c["scene"], "Variant": label, "Frames": c["frames"],
-        "Seconds": c["seconds"], "Frames/s": c["fps"],
-        "Peak RSS (MB)": [None if pd.isna(v) else round(v) for v in c["peak_rss_mb"]],
-        "Map bytes": c["map_bytes"],
-        "Fusion3D / map": (c["ref"] / c["map_bytes"]).where(ok)})
-    notes = ["Peak RSS: the job's own peak resident memory (Linux VmHWM reset at the job's "
+        "Scene": per["scene"], "Variant": per["variant"],
+        "Frames": [None if pd.isna(v) else round(v) for v in per["frames"]],
+        "Seconds": per["seconds"], "Frames/s": per["fps"],
+        "Peak RSS (MB)": [None if pd.isna(v) else round(v) for v in per["peak_rss_mb"]],
+        "Map bytes": [None if pd.isna(v) else round(v) for v in per["map_bytes"]],
+        "Fusion3D / map": (per["ref"] / per["map_bytes"]).where(ok)})
+    seeds = _seeds(c)
+    notes = [protocol_note(seeds, region),
+             "Peak RSS: the job's own peak resident memory (Linux VmHWM reset at the job's "
              "start). Map bytes: the map's stored representation."]
+    if len(seeds) > 1:
+        notes.append("Every number: the mean over the variant's runs (one per seed; one "
+                     "for a variant that does not depend on the seed).")
     replayed = []
-    for text, cid in zip(label, c["cell_id"], strict=True):
+    for text, cid in zip(per["variant"], c.drop_duplicates(["scene", "variant"])["cell_id"],
+                         strict=True):
         summary = results[cid].summary if cid in results else {}
         if summary.get("decoder_track") == "replayed":
             replayed.append(f"{text} ({float(summary.get('track_decoder_seconds', 0)):.1f} s)")
