@@ -90,16 +90,17 @@ def test_every_claim_passes_on_numbers_that_meet_it() -> None:
         "LiLMaps_ENC map >= 10x smaller than Fusion3D_ENC at comparable accuracy"]
     assert [n for n, c in checks.items() if not c.passed] == []
     assert checks["measurement update >= +4 A on SEM (LiLMaps_SEM vs LiLMaps*_SEM)"].detail \
-        == "A 96.0 vs 90.0 (+6.0)"
-    assert checks[FULL_VS_SIMPLE].detail == "A 96.00 vs 95.50, mIoU 85.00 vs 85.00"
+        == "A 96.0 vs 90.0: +6.0"
+    assert checks[FULL_VS_SIMPLE].detail == "A 96.00 vs 95.50: +0.50, mIoU 85.00 vs 85.00: +0.00"
     # the scene's own labels are not "another vocabulary": only scannet20 is compared
     assert checks["adaptive decoder >= decoders pretrained on other vocabularies"].detail \
-        == "Adaptive A 95.5 mIoU 85.0; Pretrained[scannet20] A 80.0 mIoU 50.0"
+        == ("Pretrained[scannet20] A 95.5 vs 80.0: +15.5; "
+            "Pretrained[scannet20] mIoU 85.0 vs 50.0: +35.0")
     assert checks["tau sweep: features fall as tau grows, GT stores its classes"].detail \
         == "tau 0.01 / 0.05: ENC 900 / 40 (GT classes 30)"
     # on the common support (97 vs 99: comparable), 12x fewer bytes
     assert checks["LiLMaps_GT map >= 10x smaller than Fusion3D_GT at comparable accuracy"
-                  ].detail == "12.0x smaller; A (common support) 97.0 vs 99.0"
+                  ].detail == "12.0x smaller; A (common support) 97.0 vs 99.0: -2.0"
 
 
 @pytest.mark.parametrize(("label", "key", "value", "failing"), [
@@ -132,7 +133,7 @@ def test_map_size_and_tau_sweep_fail_on_their_own_numbers() -> None:
         "tau sweep: features fall as tau grows, GT stores its classes":
             "tau 0.01 / 0.05: ENC 900 / 901 (GT classes 30)",
         "LiLMaps_ENC map >= 10x smaller than Fusion3D_ENC at comparable accuracy":
-            "9.2x smaller; A (common support) 97.0 vs 99.0"}
+            "9.2x smaller; A (common support) 97.0 vs 99.0: -2.0"}
 
 
 @pytest.mark.parametrize(("label", "key", "failing"), [
@@ -161,3 +162,97 @@ def test_claims_whose_cells_are_missing_are_left_out() -> None:
     assert "adaptive decoder >= decoders pretrained on other vocabularies" not in names
     assert "LiLMaps_SEM beats VLMaps2D_SEM on every metric" not in names
     assert "LiLMaps_GT beats VLMaps2D_GT on every metric" in names
+
+
+# -- several seeds and scenes: judged on paired differences and their 95 % interval --------
+
+SHARED = ("Fusion3D_GT", "Fusion3D_SEM", "VLMaps2D_GT", "VLMaps2D_SEM")  # one run, every seed
+
+
+def _seeded(scenes: tuple[str, ...] = (SCENE,), seeds: tuple[int, ...] = (0, 1, 2)
+            ) -> tuple[Grid, dict[str, CellResult]]:
+    """The passing cells once per (scene, seed), ids ``label@scene@seed``; the baselines on
+    GT and SEM input once per scene, filling every seed's row (as build_grid does)."""
+    base = _grid()
+    rows, cells = [], {}
+    for scene in scenes:
+        for seed in seeds:
+            for r in base.rows:
+                cid = f"{r.label}@{scene}@{0 if r.label in SHARED else seed}"
+                rows.append(RowRef(r.table, scene, r.label, r.latex, cid, r.method, r.input,
+                                   update=r.update, tau=r.tau, decoder=r.decoder,
+                                   decoder_init=r.decoder_init, seed=seed))
+                cells.setdefault(cid, _passing()[r.label])
+    grid = Grid(scenes={s: f"/{s}.h5" for s in scenes}, cells={}, rows=rows,
+                n_classes={s: 30 for s in scenes}, seeds=seeds)
+    return grid, {cid: CellResult.from_dict({**c.to_dict(), "cell_id": cid})
+                  for cid, c in cells.items()}
+
+
+def _set(cells: dict[str, CellResult], label: str, key: str, by_seed: dict[int, float],
+         scene: str = SCENE) -> None:
+    for seed, value in by_seed.items():
+        cells[f"{label}@{scene}@{seed}"].metrics[key] = value  # type: ignore[index]
+
+
+UPDATE = "measurement update >= +4 A on SEM (LiLMaps_SEM vs LiLMaps*_SEM)"
+MIOU = "LiLMaps_SEM beats LiLMaps*_SEM in mIoU"
+
+
+def test_three_seeds_clear_pass_clear_miss_and_straddle() -> None:
+    grid, cells = _seeded()
+    # A: +5.5 / +6.0 / +6.5 over LiLMaps*: the whole interval above +4
+    _set(cells, "LiLMaps_SEM", "accuracy", {0: 0.955, 1: 0.96, 2: 0.965})
+    # mIoU: 2 to 4 points below LiLMaps* on every seed: wholly on the wrong side
+    _set(cells, "LiLMaps_SEM", "miou", {0: 0.67, 1: 0.68, 2: 0.66})
+    # the full decoder against the simple one: +0.3 / -0.2 / +0.1 A, straddling zero
+    _set(cells, "LiLMaps_GT", "accuracy", {0: 0.958, 1: 0.953, 2: 0.956})
+    checks = _by_name(expected_checks(grid, cells))
+    assert checks[UPDATE].verdict == "pass" and checks[UPDATE].n == 3
+    assert checks[UPDATE].detail == "A 96.0 vs 90.0: +6.0 [+5.5, +6.5]"
+    assert checks[MIOU].verdict == "miss" and not checks[MIOU].passed
+    assert checks[MIOU].detail == "mIoU 67.0 vs 70.0: -3.0 [-4.0, -2.0]"
+    assert checks[FULL_VS_SIMPLE].verdict == "unresolved (n = 3)"
+    assert not checks[FULL_VS_SIMPLE].passed
+    assert checks[FULL_VS_SIMPLE].detail.startswith("A 95.57 vs 95.50: +0.07 [-0.20, +0.30]")
+    # a baseline that ran once pairs with every seed of LiLMaps
+    assert checks["LiLMaps_GT beats VLMaps2D_GT on every metric"].n == 3
+    assert checks["LiLMaps_GT beats VLMaps2D_GT on every metric"].passed
+
+
+def test_a_gap_that_one_seed_shows_is_unresolved_with_three() -> None:
+    # the single-seed judgement passes on seed 0 alone; the other two seeds disagree
+    one, cells1 = _seeded(seeds=(0,))
+    _set(cells1, "LiLMaps_SEM", "miou", {0: 0.71})
+    assert _by_name(expected_checks(one, cells1))[MIOU].verdict == "pass"
+    grid, cells = _seeded()
+    _set(cells, "LiLMaps_SEM", "miou", {0: 0.71, 1: 0.69, 2: 0.705})
+    assert _by_name(expected_checks(grid, cells))[MIOU].verdict == "unresolved (n = 3)"
+
+
+def test_count_claims_pass_only_where_every_seed_passes() -> None:
+    grid, cells = _seeded()
+    cells[f"tau=0.05_ENC@{SCENE}@2"].known_features = 901
+    cells[f"LiLMaps_ENC@{SCENE}@1"].map_bytes = 1300  # 9.2x on one seed
+    checks = _by_name(expected_checks(grid, cells))
+    tau = checks["tau sweep: features fall as tau grows, GT stores its classes"]
+    assert tau.verdict == "miss" and tau.n == 3
+    assert tau.detail.startswith("2 of 3 runs hold it: apt seed 0: tau 0.01 / 0.05: ENC 900")
+    size = checks["LiLMaps_ENC map >= 10x smaller than Fusion3D_ENC at comparable accuracy"]
+    assert size.verdict == "miss"
+    assert size.detail == ("9.2x to 12.0x smaller; A (common support) 97.0 vs 99.0: -2.0 "
+                           "[-2.0, -2.0]")
+    assert checks["LiLMaps_GT map >= 10x smaller than Fusion3D_GT at comparable accuracy"
+                  ].passed
+
+
+def test_several_scenes_pool_into_one_claim_per_scene_and_seed_pair() -> None:
+    grid, cells = _seeded(scenes=("apt", "house"), seeds=(0, 1))
+    _set(cells, "LiLMaps_SEM", "accuracy", {0: 0.96, 1: 0.98}, scene="apt")
+    _set(cells, "LiLMaps_SEM", "accuracy", {0: 0.93, 1: 0.93}, scene="house")
+    checks = _by_name(expected_checks(grid, cells))
+    assert UPDATE in checks and not any(n.startswith(("apt:", "house:")) for n in checks)
+    # per-scene means +7 and +3, their mean +5; resampled: apt in {6, 7, 8}, house 3
+    assert checks[UPDATE].n == 4
+    assert checks[UPDATE].detail == "A 95.0 vs 90.0: +5.0 [+4.5, +5.5]"
+    assert checks[UPDATE].verdict == "pass"
