@@ -12,7 +12,7 @@ frame's ``Styler`` (``to_string`` / ``to_latex``, jinja2), which adds the markdo
 the booktabs rules between column groups and row groups.
 
 A number over several seeds is a :class:`~.stats.Spread`: ``mean ± std (n)`` in every
-rendering (the value alone where n = 1); markdown adds its 95 % interval ``[lo, hi]``, and
+rendering (the value alone where each scene has one run); markdown adds its 95 % interval ``[lo, hi]``, and
 CSV gives the mean with three more columns ``<column>_std``, ``<column>_ci_low`` and
 ``<column>_ci_high``. A row of a cell that does not depend on the seed counts it once.
 """
@@ -119,7 +119,7 @@ def display(value: Value, fmt: str) -> str:
     if value is None:
         return "-"
     if isinstance(value, Spread):
-        if value.n == 1:
+        if value.n <= value.scenes:  # one run per scene: no seed-to-seed spread measured
             return display(value.mean, fmt)
         return (f"{_spread_part(value.mean, fmt)} ± {_spread_part(value.std, fmt)} "
                 f"({value.n})")
@@ -139,7 +139,7 @@ def display(value: Value, fmt: str) -> str:
 def with_interval(value: Value, fmt: str) -> str:
     """:func:`display`, and a spread's 95 % interval ``[lo, hi]`` where n > 1."""
     text = display(value, fmt)
-    if isinstance(value, Spread) and value.n > 1:
+    if isinstance(value, Spread) and value.n > value.scenes:
         text += f" [{_spread_part(value.ci_low, fmt)}, {_spread_part(value.ci_high, fmt)}]"
     return text
 
