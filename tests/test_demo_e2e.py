@@ -38,7 +38,10 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     assert res.exit_code == 0, res.output
     ablation = out / "ablation_quick_s0"
     rows = list(csv.DictReader((ablation / "results.csv").open()))
-    by_label = {r["label"]: r for r in rows}
+    # the quick demo runs seeds 0 and 1; the per-claim tests below read seed 0's runs (a
+    # run that does not depend on the seed is seed 0's too)
+    by_label = {r["label"]: r for r in rows if r["seed"] == "0"}
+    assert {r["seed"] for r in rows} == {"0", "1"}
     return {"out": out, "ablation": ablation, "output": res.output, "rows": by_label}
 
 
@@ -72,12 +75,25 @@ def test_demo_writes_everything(demo: dict[str, Any]) -> None:
     assert not [r for r in rows if "^mean" in r]  # eq. (2)'s rows only with --full
     tau = list(csv.DictReader((ablation / "tau_sweep.csv").open()))
     assert [float(r["tau"]) for r in tau] == [0.01, 0.02, 0.05]
-    gt_counts = [int(r["GT features"]) for r in tau]
+    gt_counts = [float(r["GT features"]) for r in tau]  # means over the seeds
     assert gt_counts == sorted(gt_counts, reverse=True)  # a larger tau merges more
     n_classes = int(tau[0]["GT classes"])
     assert 0 < gt_counts[-1] <= n_classes + 2
     manifest = json.loads((ablation / "manifest.json").read_text())
-    assert manifest["seed"] == 0 and manifest["failed"] == {}
+    assert manifest["seeds"] == [0, 1] and manifest["failed"] == {}
+    # every number over the two seeds carries its spread; every claim a verdict with n
+    report = (ablation / "report.md").read_text()
+    assert "LiLMaps\\_GT | " in report and " ± " in report and "(2) [" in report
+    assert "seeds: 0,1 (n = 2)" in report
+    quality = list(csv.DictReader((ablation / "map_quality.csv").open()))
+    lil = next(r for r in quality if r["Method"] == "LiLMaps_GT")
+    assert float(lil["apartment A_ci_low"]) <= float(lil["apartment A"]) \
+        <= float(lil["apartment A_ci_high"])
+    verdicts = [line for line in report.splitlines() if line.startswith("- ")
+                and "n = 2)" in line]
+    assert len(verdicts) >= 10, report
+    assert all(v[2:].lstrip("*").startswith(("pass", "miss", "unresolved (n = 2)"))
+               for v in verdicts)
     # a rerun computes nothing and reproduces the tables
     from typer.testing import CliRunner
 

@@ -459,7 +459,8 @@ case("option-query-missing-text", ["query", "{map}"], 2, ("text",))
 E = ["eval", "--ablation", "{ds}", "-o", "{d}/abl"]
 for _opt, _value in [("--jobs", "0"), ("--jobs", "-2"), ("--max-frames", "0"),
                      ("--map-iters", "0"), ("--decoder-iters", "0"), ("--seed", "-1"),
-                     ("--taus", "0"), ("--taus", "0.02,5"), ("--taus", "x"),
+                     ("--seeds", "-1"), ("--seeds", "1,1"), ("--seeds", "0,x"),
+                     ("--seeds", ","), ("--taus", "0"), ("--taus", "0.02,5"), ("--taus", "x"),
                      ("--taus", "nan"), ("--executor", "slurm")]:
     case(f"option-ablation{_opt}={_value}", [*E, _opt, _value], 2, (_opt,))
 case("option-ablation-ray-cpus", [*E, "--executor", "ray", "--ray-num-cpus", "0"], 2,
@@ -485,7 +486,8 @@ for _opt, _value in [("--frames", "0"), ("--frames", "-1"), ("--hfov", "0"), ("-
 for _spec in ("bogus:x", "vlmaps:", "scannet", "mesh:"):
     case(f"option-prepare-source-{_spec}", ["prepare", _spec, "-o", "{d}/p.h5"], 2,
          (_spec.rstrip(":"),))
-for _opt, _value in [("--jobs", "0"), ("--seed", "-1")]:
+for _opt, _value in [("--jobs", "0"), ("--seeds", "-1"), ("--seeds", "2,2"),
+                     ("--scenes", "0")]:
     case(f"option-demo{_opt}={_value}", ["demo", "-o", "{d}/demo", _opt, _value], 2, (_opt,))
 case("option-demo-full-quick", ["demo", "-o", "{d}/demo", "--full", "--quick"], 2, ("--full",))
 case("option-unknown-command", ["mapp", "{ds}"], 2, ("mapp",))

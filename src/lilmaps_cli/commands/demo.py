@@ -6,8 +6,11 @@ surfaces no camera sees, a scanned dataset like the paper's Matterport3D has not
 reduced ablation (every row of the paper's tables, the tau sweep and the cost table, with fewer
 frames and iterations), prints the tables, checks the expected results, writes the plots
 and a query example, and says where everything is. ``--full`` runs the paper's settings
-(300 frames of 640x480, 100 mapping and decoder iterations per frame). Rerunning the same
-command reuses what is already done (the scene and every finished cell).
+(300 frames of 640x480, 100 mapping and decoder iterations per frame). Every cell runs once
+per seed (``--seeds``; three by default), so each number carries its spread and each claim
+is judged against its noise (:mod:`lilmaps_cli.evaluation.claims`); ``--scenes N`` adds the
+procedural layouts ``random-1`` .. ``random-(N-1)`` beside the apartment. Rerunning the same
+command reuses what is already done (the scenes and every finished cell).
 """
 
 from __future__ import annotations
@@ -22,7 +25,6 @@ from rich.markup import escape
 from ..errors import LilmapsError
 from ..fileio import check_outputs
 from ..validate.options import integer
-from ..validate.options import seed as opt_seed
 from .common import console, guarded, out
 
 
@@ -50,6 +52,7 @@ class DemoSize:
     # the measurement updates mapped: the paper's Table 1 rows (none: LiLMaps*, ema:
     # LiLMaps); the running mean of eq. (2) (LiLMaps^mean) only at the paper's settings
     updates: tuple[str, ...] = ("none", "ema")
+    seeds: tuple[int, ...] = (0, 1, 2)  # the runs' seeds (the scenes are fixed)
 
 
 #: the default demo (sizes measured on the 2-core development machine, see README)
@@ -58,18 +61,19 @@ REDUCED = DemoSize(name="reduced", frames=48, width=160, height=120, density=400
 #: a smoke run (the end-to-end test)
 QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
                  map_iters=16, decoder_iters=40, pixel_stride=1, taus=(0.01, 0.02, 0.05),
-                 other_vocabularies=("nuscenes16",))
+                 other_vocabularies=("nuscenes16",), seeds=(0, 1))
 #: the paper's settings (300 frames of 640x480, 100 iterations): about an hour on a 2-core
 #: CPU. The tau sweep's off-default cells only count features, which gives exactly the
 #: counts of full iterations (see GridOptions.sweep_counts_only)
 FULL = DemoSize(name="full", frames=None, width=640, height=480, density=2500.0,
                 map_iters=None, decoder_iters=None, pixel_stride=None,
-                updates=("none", "ema", "mean"))
+                updates=("none", "ema", "mean"), seeds=(0,))
 
 QUERY_TEXT = "a sofa"
 
 
-def demo_grid_options(size: DemoSize, *, device: str = "auto", seed: int = 0) -> Any:
+def demo_grid_options(size: DemoSize, *, device: str = "auto",
+                      seeds: tuple[int, ...] | None = None) -> Any:
     from ..config import InputConfig, MappingConfig
     from ..evaluation.grid import GridOptions
 
@@ -77,20 +81,28 @@ def demo_grid_options(size: DemoSize, *, device: str = "auto", seed: int = 0) ->
     if size.pixel_stride is not None:
         base.inputs = InputConfig(pixel_stride=size.pixel_stride)
     return GridOptions(taus=size.taus, map_iters=size.map_iters,
-                       decoder_iters=size.decoder_iters, device=device, seed=seed,
+                       decoder_iters=size.decoder_iters, device=device,
+                       seeds=tuple(seeds if seeds is not None else size.seeds),
                        sweep_counts_only=size.sweep_counts_only,
                        other_vocabularies=size.other_vocabularies, updates=size.updates,
                        base=base)
 
 
-def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
-    """The apartment under ``outdir`` with its GT restricted to what the frames observe
-    (``--gt-region observed``; named by its size; reused when it is there)."""
+def demo_scene_names(n: int) -> list[str]:
+    """The demo's built-in scenes: the apartment, then the random layouts 1 .. n-1."""
+    return ["apartment", *(f"random-{k}" for k in range(1, n))]
+
+
+def prepare_demo_scene(outdir: Path, size: DemoSize, *, name: str = "apartment",
+                       seed: int = 0) -> Path:
+    """A built-in scene (``synthetic:NAME``) under ``outdir`` with its GT restricted to what
+    the frames observe (``--gt-region observed``; named by its size; reused when it is
+    there)."""
     from ..config import PrepareOptions
     from ..datasets.prepare import prepare_dataset
     from .common import progress_task
 
-    path = outdir / f"scene_{size.name}_s{seed}" / "apartment.h5"
+    path = outdir / f"scene_{size.name}_s{seed}" / f"{name}.h5"
     opts = PrepareOptions(seed=seed, frames=size.frames, width=size.width, height=size.height,
                           density=size.density, gt_region="observed")
     if path.exists():
@@ -100,9 +112,9 @@ def prepare_demo_scene(outdir: Path, size: DemoSize, *, seed: int = 0) -> Path:
         console.print(escape(f"scene: {path} was prepared by an earlier version (its GT "
                              "visibility test or its place on the voxel grid); preparing it "
                              "again"), highlight=False)
-    with progress_task("preparing the apartment", unit="frames") as on_progress:
-        summary = prepare_dataset("synthetic:apartment", path, opts, on_progress=on_progress)
-    console.print(f"scene: {summary.frames} frames {summary.width}x{summary.height}, "
+    with progress_task(f"preparing {name}", unit="frames") as on_progress:
+        summary = prepare_dataset(f"synthetic:{name}", path, opts, on_progress=on_progress)
+    console.print(f"scene {name}: {summary.frames} frames {summary.width}x{summary.height}, "
                   f"{summary.n_gt_points} GT points observed by the frames, "
                   f"{len(summary.labels)} labels, {summary.seconds:.1f} s -> {path}",
                   highlight=False)
@@ -144,7 +156,12 @@ def demo_command(
     jobs: int = typer.Option(2, "--jobs", "-j",
                              help="Local worker processes (each with cores/jobs threads)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the scene and the runs."),
+    seeds: str | None = typer.Option(
+        None, "--seeds", help="Seeds of the runs, comma-separated: every cell runs once per "
+        "seed [0,1,2; --quick 0,1; --full 0]."),
+    scenes: int = typer.Option(
+        1, "--scenes", help="Scenes: the apartment and the random layouts random-1 .. "
+        "random-(N-1); the quality table gets one column group per scene and their mean."),
 ) -> None:
     """Prepare a built-in apartment, run a reduced ablation (every row of the paper's
     tables), print the tables, write the plots and a query example."""
@@ -152,30 +169,37 @@ def demo_command(
 
     from ..evaluation.report import expected_checks
     from ..query import query_summary, run_query
-    from .evaluate import run_ablation_cli
+    from .evaluate import parse_seeds, run_ablation_cli
 
     t0 = time.perf_counter()
     if full and quick:
         raise LilmapsError("--full and --quick exclude each other")
     integer("--jobs", jobs, low=1)
-    opt_seed("--seed", seed)
+    integer("--scenes", scenes, low=1, high=50)
+    run_seeds = parse_seeds(seeds) if seeds is not None else None
     check_outputs({"-o": outdir}, folders=["-o"])
     size = FULL if full else QUICK if quick else REDUCED
     outdir.mkdir(parents=True, exist_ok=True)
-    scene = prepare_demo_scene(outdir, size, seed=seed)
-    results_dir = outdir / f"ablation_{size.name}_s{seed}"
-    grid, outcome, report = run_ablation_cli([scene], results_dir,
-                                             demo_grid_options(size, device=device, seed=seed),
-                                             jobs=jobs)
+    scene_files = [prepare_demo_scene(outdir, size, name=n) for n in demo_scene_names(scenes)]
+    # "_s0": the scenes' seed, so a folder of an earlier one-seed demo resumes
+    results_dir = outdir / f"ablation_{size.name}_s0"
+    grid, outcome, report = run_ablation_cli(
+        scene_files, results_dir, demo_grid_options(size, device=device, seeds=run_seeds),
+        jobs=jobs)
     checks = expected_checks(grid, report.results, report.views)
     from rich.table import Table
 
-    table = Table(title="Expected results (issue: LiLMaps vs the paper's claims)",
-                  title_justify="left")
-    for col in ("check", "result", "numbers"):
-        table.add_column(col)
+    table = Table(title="Expected results: the paper's claims, judged on paired (scene, seed) "
+                  "differences", title_justify="left",
+                  caption="numbers: the rows' means, their mean difference and its 95 % "
+                  "interval [lo, hi] (stratified bootstrap); pass / miss: the interval lies "
+                  "wholly on the claimed / the other side", caption_justify="left")
+    for col in ("check", "verdict", "n", "numbers"):
+        table.add_column(col, justify="right" if col == "n" else "left")
+    colour = {"pass": "green", "miss": "red"}
     for c in checks:
-        table.add_row(c.name, "[green]pass[/]" if c.passed else "[red]FAIL[/]", c.detail)
+        table.add_row(escape(c.name), f"[{colour.get(c.verdict, 'yellow')}]"
+                      f"{escape(c.verdict)}[/]", str(c.n), escape(c.detail))
     out.print(table)
 
     query_files: list[Path] = []
@@ -204,7 +228,8 @@ def demo_command(
     minutes = (time.perf_counter() - t0) / 60
     console.print(f"\n[bold]demo finished in {minutes:.1f} min.[/] Everything is under "
                   f"{outdir}/:", highlight=False)
-    lines = [("scene", scene), ("report (all tables)", report.files.get("report.md")),
+    lines = [("scene", f) for f in scene_files]
+    lines += [("report (all tables)", report.files.get("report.md")),
              ("results (long CSV)", report.files.get("results.csv")),
              ("LaTeX tables", report.files.get("tables.tex")),
              ("tau-sweep plot", report.files.get("tau_sweep.png")),
@@ -216,7 +241,12 @@ def demo_command(
             console.print(escape(f"  {what:<26} {path}"), highlight=False)
     console.print(f"  try: lilmaps query {results_dir / rel if picked else 'MAP.h5'} "
                   f"\"a place to sleep\" -o bed.ply --png bed.png", highlight=False)
-    failed = [c for c in checks if not c.passed]
-    if failed:
-        console.print(f"[yellow]{len(failed)} expected result(s) not reached at this size: "
-                      "see the table above (reported, not tuned away).[/]", highlight=False)
+    missed = [c for c in checks if c.verdict == "miss"]
+    unresolved = [c for c in checks if not c.passed and c.verdict != "miss"]
+    if missed:
+        console.print(f"[yellow]{len(missed)} expected result(s) missed at this size: see "
+                      "the table above (reported, not tuned away).[/]", highlight=False)
+    if unresolved:
+        console.print(f"[yellow]{len(unresolved)} expected result(s) unresolved: their 95 % "
+                      "interval straddles the threshold; more seeds (--seeds) narrow it.[/]",
+                      highlight=False)
