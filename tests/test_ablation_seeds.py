@@ -195,3 +195,46 @@ def test_two_seed_ablation_end_to_end(tmp_path: Path, monkeypatch: pytest.Monkey
     assert res.exit_code == 2 and "give the seeds once" in res.output
     res = CliRunner().invoke(app, [*args[:-1], "0,x"])
     assert res.exit_code == 2 and "comma-separated integers" in res.output
+
+
+@pytest.mark.slow
+def test_demo_scenes_and_seeds_with_stand_in_cells(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """``demo --scenes 2 --seeds 0,1``: the apartment and random-1 are prepared, every cell
+    runs per seed, the quality table has a group per scene and their mean, the claims
+    are judged over both scenes (stand-ins for the preparation and the cells)."""
+    from typer.testing import CliRunner
+
+    from lilmaps_cli.cli import app
+    from lilmaps_cli.datasets import prepare
+
+    sources: list[str] = []
+
+    def fake_prepare(source: str, path: Path, opts: object, on_progress: object = None
+                     ) -> prepare.PrepareSummary:
+        sources.append(source)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        tiny_scene(Path(path))
+        return prepare.PrepareSummary(path=Path(path), source=source, frames=2, width=8,
+                                      height=6, n_gt_points=30, labels=["wall"], seconds=0.0)
+
+    monkeypatch.setattr(prepare, "prepare_dataset", fake_prepare)
+    monkeypatch.setattr(runs, "run_cell", lambda cell, workdir, **kw: fake_result(cell, workdir))
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(app, ["demo", "--quick", "-o", str(out), "--jobs", "1",
+                                   "--scenes", "2", "--seeds", "0,1"])
+    assert res.exit_code == 0, res.output
+    assert sources == ["synthetic:apartment", "synthetic:random-1"]
+    ablation = out / "ablation_quick_s0"
+    header = (ablation / "map_quality.csv").read_text().splitlines()[0].split(",")
+    assert {"apartment A", "random-1 A", "mean over scenes A", "mean over scenes A_ci_low"
+            } <= set(header)
+    manifest = json.loads((ablation / "manifest.json").read_text())
+    assert manifest["seeds"] == [0, 1] and set(manifest["scenes"]) == {"apartment", "random-1"}
+    flat = " ".join(res.output.split())
+    assert "Expected results" in flat and "verdict" in flat
+    # the stand-in cells give every row the same numbers: LiLMaps ties VLMaps2D, a miss
+    # over 2 scenes x 2 seeds
+    md = (ablation / "report.md").read_text()
+    assert "- **miss**: LiLMaps_GT beats VLMaps2D_GT on every metric" in md
+    assert "n = 4)" in md
