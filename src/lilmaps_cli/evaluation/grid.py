@@ -21,6 +21,10 @@ Per scene the grid holds (``build_grid``):
   exactly the map it gave when it ran the encoder itself); every ENC cell (LiLMaps,
   baselines, tau sweep) reads them (``features:PATH``) instead of encoding again.
 - **cost**: every cell's wall time, frames/s, peak memory and map bytes.
+- **seeds**: all of the above once per seed of ``GridOptions.seeds`` (``RowRef.seed``); the
+  seed is in each cell's spec, so seed 0's ids are those of a one-seed grid. The explicit
+  baselines on GT and SEM input draw nothing at random: one cell (the first seed's) fills
+  every seed's row.
 
 Cells that coincide (LiLMaps_GT is also the tau sweep's GT cell at the default tau) have the
 same id and run once. Results live in ``OUTDIR/cells/<id>.json`` next to the map file; a

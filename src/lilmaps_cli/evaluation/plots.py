@@ -40,7 +40,7 @@ def _save(plt: Any, fig: Any, out_png: str | Path) -> Path:
     return out
 
 
-def tau_sweep_plot(counts: Mapping[str, Mapping[str, Mapping[float, int | None]]],
+def tau_sweep_plot(counts: Mapping[str, Mapping[str, Mapping[float, float | None]]],
                    n_classes: Mapping[str, int], out_png: str | Path, *,
                    log_ratio: float = 30.0) -> Path:
     """``counts[scene][input][tau]`` = stored features (None: missing). Writes ``out_png``.
@@ -110,13 +110,22 @@ def f1_per_class_plot(per_variant: Mapping[str, Mapping[str, Mapping[str, float]
 
 
 def tau_counts(rows: Sequence[RowRef], results: Mapping[str, CellResult]
-               ) -> dict[str, dict[str, dict[float, int | None]]]:
-    """``counts[scene][input][tau]`` from the tau rows of a grid and the cell results."""
-    out: dict[str, dict[str, dict[float, int | None]]] = {}
+               ) -> dict[str, dict[str, dict[float, float | None]]]:
+    """``counts[scene][input][tau]`` from the tau rows of a grid and the cell results: the
+    mean over the seeds' runs (None where none finished)."""
+    runs: dict[str, dict[str, dict[float, dict[str, int | None]]]] = {}
     for r in rows:
         if r.table != "tau":
             continue
         res = results.get(r.cell_id)
         value = None if res is None else res.known_features
-        out.setdefault(r.scene, {}).setdefault(r.input, {})[float(r.tau or 0.0)] = value
-    return out
+        runs.setdefault(r.scene, {}).setdefault(r.input, {}).setdefault(
+            float(r.tau or 0.0), {})[r.cell_id] = value
+    return {scene: {inp: {tau: _mean([v for v in by_cell.values() if v is not None])
+                          for tau, by_cell in per_tau.items()}
+                    for inp, per_tau in per_input.items()}
+            for scene, per_input in runs.items()}
+
+
+def _mean(values: Sequence[int]) -> float | None:
+    return float(sum(values)) / len(values) if values else None

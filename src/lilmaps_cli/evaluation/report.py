@@ -37,6 +37,7 @@ from .tables import (
     Table,
     cost_table,
     decoders_table,
+    mean_f1,
     quality_table,
     tau_table,
     to_csv,
@@ -151,9 +152,13 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
         figures.append("![Stored features per tau](tau_sweep.png)")
     scenes = list(dict.fromkeys(r.scene for r in grid.rows if r.table == "decoders"))
     for scene in scenes:
-        per_variant = {r.label: results[r.cell_id].metrics["per_class"]  # type: ignore[index]
-                       for r in grid.rows if r.table == "decoders" and r.scene == scene
-                       and r.cell_id in results and results[r.cell_id].metrics}
+        runs: dict[str, dict[str, Any]] = {}  # label -> cell id -> per class, every seed
+        for r in grid.rows:
+            if r.table == "decoders" and r.scene == scene and r.cell_id in results \
+                    and results[r.cell_id].metrics:
+                runs.setdefault(r.label, {})[r.cell_id] = \
+                    results[r.cell_id].metrics["per_class"]  # type: ignore[index]
+        per_variant = {label: mean_f1(list(by_cell.values())) for label, by_cell in runs.items()}
         if not per_variant:
             continue
         name = "f1_per_class.png" if len(scenes) == 1 else f"f1_per_class_{scene}.png"
@@ -163,6 +168,8 @@ def write_report(outdir: str | Path, grid: Grid, results: Mapping[str, CellResul
 
     md = ["# lilmaps ablation", "",
           f"Scenes: {', '.join(f'{n} (`{p}`)' for n, p in grid.scenes.items())}.  ",
+          f"Seeds: {', '.join(str(s) for s in grid.seeds)} (every cell once per seed; see "
+          "the tables' notes for the cells that do not depend on it).  ",
           f"Cells: {len(results)} of {len(grid.cells)} finished. Created "
           f"{manifest.get('created', '')} with `{' '.join(manifest.get('command', []))}`.", ""]
     for t in tables:

@@ -392,7 +392,7 @@ def f1_ranges(per_class: Mapping[str, Mapping[str, float]]) -> list[str]:
     return out
 
 
-def _mean_f1(per_class: Sequence[Mapping[str, Mapping[str, float]]]
+def mean_f1(per_class: Sequence[Mapping[str, Mapping[str, float]]]
              ) -> dict[str, dict[str, float]]:
     """Per class, the mean F1 over the seeds' runs (support and the rest: the first's)."""
     out: dict[str, dict[str, float]] = {}
@@ -414,7 +414,7 @@ def decoders_table(rows: Sequence[RowRef], results: Mapping[str, CellResult], *,
     for scene, label in keys:
         mine = d[(d["scene"] == scene) & (d["label"] == label)]
         per = [p for p in mine["per_class"] if isinstance(p, Mapping)]
-        lines.append([scene, label, *(f1_ranges(_mean_f1(per)) if per else [None] * len(bins))])
+        lines.append([scene, label, *(f1_ranges(mean_f1(per)) if per else [None] * len(bins))])
         latex.append(mine["latex"].iloc[0])
     frame = pd.DataFrame(lines, columns=["Scene", "Decoder", *bins])
     seeds = _seeds(d)
