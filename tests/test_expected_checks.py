@@ -237,7 +237,9 @@ def test_count_claims_pass_only_where_every_seed_passes() -> None:
     checks = _by_name(expected_checks(grid, cells))
     tau = checks["tau sweep: features fall as tau grows, GT stores its classes"]
     assert tau.verdict == "miss" and tau.n == 3
-    assert tau.detail.startswith("2 of 3 runs hold it: apt seed 0: tau 0.01 / 0.05: ENC 900")
+    assert tau.detail == ("2 of 3 runs hold it: seeds 0,1: tau 0.01 / 0.05: ENC 900 / 40 "
+                          "(GT classes 30) | seed 2: tau 0.01 / 0.05: ENC 900 / 901 "
+                          "(GT classes 30)")
     size = checks["LiLMaps_ENC map >= 10x smaller than Fusion3D_ENC at comparable accuracy"]
     assert size.verdict == "miss"
     assert size.detail == ("9.2x to 12.0x smaller; A (common support) 97.0 vs 99.0: -2.0 "

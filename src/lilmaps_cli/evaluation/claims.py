@@ -227,7 +227,8 @@ def _tau_check(grid: Grid, results: Mapping[str, CellResult]) -> Check | None:
     per_run = {k: v for k, v in per_run.items() if any(len(p) >= 2 for p in v.values())}
     if not per_run:
         return None
-    texts, bad_runs = [], 0
+    by_text: dict[str, list[tuple[str, int]]] = {}  # identical runs told once
+    bad_runs = 0
     for (scene, seed), per_input in per_run.items():
         bad, parts = [], []
         n_classes = grid.n_classes.get(scene)
@@ -242,10 +243,23 @@ def _tau_check(grid: Grid, results: Mapping[str, CellResult]) -> Check | None:
         taus = sorted({t for pairs in per_input.values() for t, _ in pairs})
         text = (f"tau {' / '.join(f'{t:g}' for t in taus)}: " + "; ".join(parts)
                 + (f" (GT classes {n_classes})" if n_classes is not None else ""))
-        texts.append(text if len(per_run) == 1 else f"{scene} seed {seed}: {text}")
+        by_text.setdefault(text, []).append((scene, seed))
     n = len(per_run)
-    detail = " | ".join(texts)
-    if n > 1:
-        detail = f"{n - bad_runs} of {n} runs hold it: {detail}"
+    if n == 1:
+        detail = next(iter(by_text))
+    else:
+        multi = len(grid.scenes) > 1
+        detail = f"{n - bad_runs} of {n} runs hold it: " + " | ".join(
+            "; ".join(f"{scene + ' ' if multi else ''}seed"
+                      f"{'s' if len(seeds) > 1 else ''} {','.join(str(s) for s in seeds)}"
+                      for scene, seeds in _by_scene(where).items()) + f": {text}"
+            for text, where in by_text.items())
     return Check("tau sweep: features fall as tau grows, GT stores its classes",
                  "pass" if not bad_runs else "miss", detail, n)
+
+
+def _by_scene(runs: list[tuple[str, int]]) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for scene, seed in runs:
+        out.setdefault(scene, []).append(seed)
+    return out

@@ -361,7 +361,7 @@ def quality_table(rows: Sequence[RowRef], results: Mapping[str, CellResult], *,
     notes = [protocol_note(seeds, region)]
     if len(seeds) > 1:
         notes.append("Each cell: mean ± std (n) over the seeds (std with ddof = 1); the "
-                     "markdown adds the 95 % interval [lo, hi], the CSV its _std, _ci_low "
+                     "markdown adds the 95 % interval after it, the CSV its _std, _ci_low "
                      "and _ci_high columns.")
     if len(scenes) > 1:
         notes.append(f"{MEAN_GROUP}: the mean of the per-scene means (each scene weighs "
