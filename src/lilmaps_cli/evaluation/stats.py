@@ -39,11 +39,6 @@ class Spread:
     ci_high: float
     scenes: int = 1
 
-    def scaled(self, factor: float) -> Spread:
-        """The same spread in other units (e.g. fractions to percent)."""
-        return Spread(self.mean * factor, self.std * abs(factor), self.n,
-                      *sorted((self.ci_low * factor, self.ci_high * factor)), self.scenes)
-
 
 def _clean(values_by_scene: Mapping[str, Sequence[float]]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
