@@ -177,6 +177,13 @@ def test_two_seed_ablation_end_to_end(tmp_path: Path, monkeypatch: pytest.Monkey
     assert sorted(set(df["seed"])) == [0, 1]
     lil = df[df["label"] == "LiLMaps_GT"].sort_values("seed")
     assert lil["accuracy"].tolist() == [0.9, 0.92]
+    # without results.csv (a running ablation) the seeds come from the cells' specs
+    csv_text = (out / "results.csv").read_text()
+    (out / "results.csv").unlink()
+    from_cells = load_results(out)
+    assert sorted(zip(from_cells["cell_id"], from_cells["seed"], strict=True)) == sorted(
+        zip(df["cell_id"], df["seed"], strict=True))
+    (out / "results.csv").write_text(csv_text)
     quality = list(csv.DictReader((out / "map_quality.csv").open()))
     row = next(r for r in quality if r["Method"] == "LiLMaps_GT")
     assert (row["tiny A"], row["tiny A_std"], row["tiny A_ci_low"], row["tiny A_ci_high"]) \
