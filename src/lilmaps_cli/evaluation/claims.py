@@ -205,8 +205,8 @@ def _size_check(runs: Mapping[str, Mapping[str, Mapping[int, CellResult]]], ours
             for per in side.values() for v in per.values()]
     common = bool(flat) and bool(np.isfinite(flat).all())
     key = "accuracy_common" if common else "accuracy"
-    size = (f"{ratios[0]:.1f}x smaller" if len(ratios) == 1 else
-            f"{min(ratios):.1f}x to {max(ratios):.1f}x smaller")
+    low, high = (f"{min(ratios):.1f}", f"{max(ratios):.1f}") if ratios else ("-", "-")
+    size = f"{low}x smaller" if low == high else f"{low}x to {high}x smaller"
     size_part = _Part(size, "pass" if ratios and min(ratios) >= SIZE_RATIO else "miss",
                       len(ratios))
     acc = compare(f"A{' (common support)' if common else ''}", m(ours, key), m(fu, key),
