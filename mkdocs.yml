@@ -21,6 +21,7 @@ nav:
   - Faults: faults.md
   - Runs: runs.md
   - Evaluation protocol: protocol.md
+  - Seeds and intervals: seeds-and-intervals.md
   - Results: results.md
   - Speed: speed.md
   - Extending: extending.md
