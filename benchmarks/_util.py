@@ -70,7 +70,7 @@ def machine() -> dict[str, Any]:
     }
 
 
-def _median_seconds(fn: Any, repeats: int, warmup: int) -> float:
+def median_seconds(fn: Any, repeats: int, warmup: int = 0) -> float:
     """Median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` untimed ones."""
     for _ in range(warmup):
         fn()
@@ -101,7 +101,7 @@ def machine_speed(repeats: int = 15) -> dict[str, float]:
             out[key] = _product_ms(dt, repeats, 2, gen)
         src = torch.ones(16 * 1024 * 1024)  # 64 MiB of float32
         dst = torch.empty_like(src)
-        copy_s = _median_seconds(lambda: dst.copy_(src), 5, warmup=1)
+        copy_s = median_seconds(lambda: dst.copy_(src), 5, warmup=1)
         out["copy_64mib_gb_per_s"] = 2 * src.numel() * 4 / copy_s / 1e9  # read + write
         return out
     finally:
@@ -128,7 +128,7 @@ def _product_ms(dtype: Any, repeats: int, warmup: int, gen: Any) -> float:
 
     a = torch.randn(512, 512, generator=gen).to(dtype)
     b = torch.randn(512, 512, generator=gen).to(dtype)
-    return 1e3 * _median_seconds(lambda: a @ b, repeats, warmup)
+    return 1e3 * median_seconds(lambda: a @ b, repeats, warmup)
 
 
 def _speed_line(before: dict[str, float] | None, after: dict[str, float]) -> str:

@@ -22,12 +22,11 @@ import contextlib
 import shutil
 import sys
 import tempfile
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import machine_speed, peak_rss_mb, write_results  # noqa: E402
+from _util import machine_speed, median_seconds, peak_rss_mb, write_results  # noqa: E402
 
 
 @contextlib.contextmanager
@@ -42,15 +41,6 @@ def checksums(on: bool) -> Iterator[None]:
         yield
     finally:
         fileio.checksummable = real
-
-
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return sorted(times)[len(times) // 2]
 
 
 def main() -> None:
