@@ -239,7 +239,7 @@ def test_demo_scenes_and_seeds_with_stand_in_cells(tmp_path: Path,
     manifest = json.loads((ablation / "manifest.json").read_text())
     assert manifest["seeds"] == [0, 1] and set(manifest["scenes"]) == {"apartment", "random-1"}
     flat = " ".join(res.output.split())
-    assert "Expected results" in flat and "verdict" in flat
+    assert "Expected results" in flat and "Verdict" in flat
     # the stand-in cells give every row the same numbers: LiLMaps ties VLMaps2D, a miss
     # over 2 scenes x 2 seeds
     md = (ablation / "report.md").read_text()

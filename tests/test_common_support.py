@@ -84,6 +84,7 @@ def test_quality_table_shows_the_common_columns(tmp_path):
     head = table.header()
     assert [h.split(" ", 1)[1] for h in head[-3:]] == ["A (common)", "mIoU (common)",
                                                       "Cov (common)"]
-    assert table.frame.iloc[1, -3] == pytest.approx(0.75)  # Fusion3D_GT, A (common)
-    assert table.notes and "common" in table.notes[0]
+    assert table.frame.iloc[1, -3].mean == pytest.approx(0.75)  # Fusion3D_GT, A (common)
+    assert table.frame.iloc[1, -3].n == 1
+    assert any("(common)" in note for note in table.notes)
     assert results["fu"].metrics is not None and "accuracy_common" not in results["fu"].metrics

@@ -419,7 +419,7 @@ def test_openscene_points_pickled_by_numpy_1_load(scene: Path, tmp_path: Path) -
     assert evaluate_external(pt, scene, points=old).accuracy == pytest.approx(0.8)
 
 
-def test_protocol_notes_gather_the_seeds_of_one_protocol() -> None:
+def test_protocol_notes_give_one_line_per_protocol_whatever_the_seeds() -> None:
     from types import SimpleNamespace
 
     from lilmaps_cli.evaluation.protocol import NEAREST, Protocol
@@ -430,7 +430,7 @@ def test_protocol_notes_gather_the_seeds_of_one_protocol() -> None:
                                       .to_dict()}) for s in (1, 0, 1)]
     ext = Protocol(classes=("a", "b"), association=NEAREST, max_distance=0.02)
     cells += [SimpleNamespace(metrics={"protocol": ext.to_dict()}), SimpleNamespace(metrics=None)]
-    assert protocol_notes(cells) == [
-        "Protocol: 2 classes (means excl. a), region support, decoded at GT points, seeds 0,1.",
+    assert protocol_notes(cells) == [  # the seeds are in the table's region/seeds line
+        "Protocol: 2 classes (means excl. a), region support, decoded at GT points.",
         "Protocol: 2 classes, nearest predicted point within 2 cm."]
     assert Protocol.from_dict(ext.to_dict()) == ext

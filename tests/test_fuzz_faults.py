@@ -203,14 +203,15 @@ def test_a_checkpoint_that_cannot_be_written_keeps_the_last_good_one(
     out.mkdir()
     _old_outputs(out, "m.h5")
     before = snapshot(out)
-    Refuser(out, nth=2).install(monkeypatch)  # the first checkpoint goes in, the second not
+    # the lock file (m.h5.lock) and the first checkpoint go in, the second checkpoint not
+    Refuser(out, nth=3).install(monkeypatch)
     r = runner.invoke(app, ["map", str(base / "ds.h5"), "-o", str(out / "m.h5"), *MAP_ARGS,
                             "--checkpoint-every", "1"])
     line = _one_error(r.output, 6, r.exit_code, "m.h5.partial", "the disk is full",
                       "last good checkpoint")
     after = snapshot(out)
     assert {k: v for k, v in after.items() if k in before} == before
-    assert set(after) - set(before) == {"m.h5.partial"}, (line, sorted(after))
+    assert set(after) - set(before) == {"m.h5.partial"}, (line, sorted(after))  # lock gone
     monkeypatch.undo()
     state, _ = MapState.load(out / "m.h5.partial")
     assert state.frames_done == 1

@@ -281,7 +281,7 @@ def test_synthetic_matterport21_with_the_builtin_clip_table(tmp_path):
     out = tmp_path / "studio.h5"
     _prepare(["synthetic:studio", "--frames", "3", "--resolution", "48x36", "--density", "150",
               "--label-set", "matterport21", "--text-encoder", "clip:matterport21-vitb32",
-              "-o", str(out)])
+              "--gt-region", "all", "-o", str(out)])  # every GT point, as load_source has
     src = prep.load_source("synthetic:studio", PrepareOptions(frames=3, width=48, height=36,
                                                               density=150.0))
     studio = ["wall", "floor", "chair", "door", "table", "picture", "cabinet", "cushion",

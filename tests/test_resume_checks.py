@@ -37,8 +37,9 @@ def _resume(base: Path, tmp_path: Path, *args: str, dataset: str = "ds.h5",
     d = tmp_path / "case"
     shutil.copytree(base, d)
     if edit_map:  # a map written before maps stored their dataset's digest, from ds.h5 here
-        with h5py.File(d / "m.h5", "a") as f:
+        with h5py.File(d / "m.h5", "a") as f:  # (and before the header's own digest)
             del f.attrs["dataset_digest"]
+            del f.attrs["header_sha256"]
             f.attrs["dataset_path"] = str((d / "ds.h5").resolve())
     before = _digests(d)
     res = CliRunner().invoke(app, ["map", str(d / dataset), "-o", str(d / "m.h5"), "--resume",

@@ -635,10 +635,10 @@ def cost_table(rows: Sequence[RowRef], results: Mapping[str, CellResult], *,
 def checks_table(checks: Sequence[Any]) -> Table:
     """The expected results: one line per check (``name``, ``verdict``: pass, miss or
     unresolved (n = N), ``detail``: the mean differences and their intervals)."""
-    frame = pd.DataFrame({"Result": [c.verdict for c in checks],
+    frame = pd.DataFrame({"Verdict": [c.verdict for c in checks],
                           "Check": [c.name for c in checks],
                           "Numbers": [c.detail for c in checks]},
-                         columns=["Result", "Check", "Numbers"])
+                         columns=["Verdict", "Check", "Numbers"])
     return Table(name="expected_results", title="Expected results: the paper's claims, "
                  "judged on paired (scene, seed) differences", frame=frame,
                  formats=["str"] * 3,
