@@ -136,9 +136,9 @@ def test_full_decoder_at_least_the_simple_decoder(demo: dict[str, Any]) -> None:
 
 
 def test_measurement_update_close_to_none_on_sem(demo: dict[str, Any]) -> None:
-    # At this size the update costs SEM 0.9 A and 2.3 mIoU (72.6 / 47.9 against LiLMaps*'s
-    # 73.5 / 50.2): 12 views give it few re-observations to average, and a misread first
-    # view resists the later right ones. The reduced demo (48 views) gains +2.1 A.
+    # At this size the update may cost SEM a little (docs/results.md): 12 views give it
+    # few re-observations to average, and a misread first view resists the later right
+    # ones; the reduced demo's longer tour gains from it.
     ema, none = demo["rows"]["LiLMaps_SEM"], demo["rows"]["LiLMaps*_SEM"]
     assert metric(ema, "miou") >= metric(none, "miou") - 0.03, (
         f"mIoU LiLMaps_SEM {metric(ema, 'miou'):.4f} vs LiLMaps*_SEM {metric(none, 'miou'):.4f}")

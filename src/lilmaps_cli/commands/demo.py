@@ -52,8 +52,8 @@ class DemoSize:
 
 
 #: the default demo (sized to run in minutes on two CPU cores; docs/results.md)
-REDUCED = DemoSize(name="reduced", frames=48, width=160, height=120, density=400.0,
-                   map_iters=30, decoder_iters=50, pixel_stride=1)
+REDUCED = DemoSize(name="reduced", frames=20, width=160, height=120, density=400.0,
+                   map_iters=14, decoder_iters=40, pixel_stride=1)
 #: a smoke run (the end-to-end test)
 QUICK = DemoSize(name="quick", frames=12, width=160, height=120, density=300.0,
                  map_iters=16, decoder_iters=40, pixel_stride=1, taus=(0.01, 0.02, 0.05),
