@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import re
 import warnings
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +27,7 @@ import numpy as np
 
 from ..errors import InputFormatError
 from .core import shown
+from .table import NPZ_READ_ERRORS, error_reason
 
 #: file extensions of each kind of external prediction
 KINDS = {".ply": "ply", ".npz": "npz", ".pt": "openscene"}
@@ -176,11 +175,6 @@ def read_ply_prediction(path: Path, *, n_labels: int, dim: int | None) -> Predic
                    fields=("vertex.x", "vertex.label", "vertex.f_0"))
 
 
-def _reason(e: BaseException) -> str:
-    lines = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {shown(lines[0], 100)[1:-1]}" if lines else type(e).__name__
-
-
 def read_npz_prediction(path: Path, *, n_labels: int, dim: int | None) -> PredictionArrays:
     _is_file(path, "prediction file")
     try:
@@ -195,9 +189,8 @@ def read_npz_prediction(path: Path, *, n_labels: int, dim: int | None) -> Predic
             features = d["features"] if "features" in d.files else None
     except InputFormatError:
         raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError,
-            AttributeError, TypeError) as e:  # not an npz, object arrays (pickle), corrupt
-        raise InputFormatError(f"not a readable .npz of arrays ({_reason(e)})",
+    except NPZ_READ_ERRORS as e:  # not an npz, object arrays (pickle), corrupt
+        raise InputFormatError(f"not a readable .npz of arrays ({error_reason(e)})",
                                path=path) from None
     return _arrays(path, "npz", points, labels, features, n_labels=n_labels, dim=dim,
                    fields=("points", "labels", "features"))
@@ -245,7 +238,7 @@ def load_torch_file(path: Path, what: str) -> Any:
             raise InputFormatError(
                 f"refused: weights-only loading failed ({shown(refused.group(1), 80)[1:-1]}); "
                 "save it with torch.save (tensors and numpy arrays only)", path=path) from None
-        raise InputFormatError(f"not a readable torch file ({_reason(e)})", path=path) from None
+        raise InputFormatError(f"not a readable torch file ({error_reason(e)})", path=path) from None
 
 
 def _as_array(value: Any) -> Any:

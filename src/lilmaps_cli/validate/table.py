@@ -17,8 +17,13 @@ import numpy as np
 
 from ..errors import InputFormatError
 
+#: what reading a damaged or non-npz file (or one holding pickled objects) can raise
+NPZ_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError,
+                   AttributeError, TypeError)
 
-def _reason(e: BaseException) -> str:
+
+def error_reason(e: BaseException) -> str:
+    """The exception's type and first line, shortened and printable, for an error line."""
     from .core import shown
 
     lines = str(e).strip().splitlines()
@@ -44,9 +49,8 @@ def read_label_table(path: str | Path) -> tuple[list[str], np.ndarray]:
             emb_raw = d["embeddings"]
     except InputFormatError:
         raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError,
-            AttributeError, TypeError) as e:  # not an npz, object arrays (pickle), corrupt
-        raise InputFormatError(f"not a readable .npz embedding table ({_reason(e)})",
+    except NPZ_READ_ERRORS as e:  # not an npz, object arrays (pickle), corrupt
+        raise InputFormatError(f"not a readable .npz embedding table ({error_reason(e)})",
                                path=p) from None
     if labels_raw.ndim != 1 or labels_raw.dtype.kind not in "US":
         raise InputFormatError(f"expected a 1-D array of label texts, got {labels_raw.dtype} "
